@@ -1,0 +1,357 @@
+"""Human-normalized Atari report: aggregates, Atari-10/Atari-3 estimates and plots.
+
+    python tools/atari_report.py SCORES.csv [--out DIR] [--compare A B] [--csv-out FILE]
+    python tools/atari_report.py RUNS_DIR   [--out DIR] [--compare A B] [--csv-out FILE]
+
+SCORES.csv has one row per game and one column per agent (raw game scores; an empty cell means the
+agent has no score for that game), e.g. `tools/paper_200M_scores.csv`. RUNS_DIR is any folder
+containing TensorBoard runs written by the training scripts (`runs/{env}__{exp_name}__{seed}__{time}/`
+with an `args.json` beside the event file); it is searched recursively, so a sweep folder works too.
+
+Metrics (paper appendix, SPEC section 4), per agent:
+- Z = (score - random) / (human - random) with this folder's `atari57_random_human.csv`. A game's
+  score is the mean over its seeds. Games missing from that table (CartPole, ...) are left out of
+  every aggregate but still appear in --csv-out and in the learning curves (raw returns).
+- median / mean HNS: over games of the per-game Z.
+- IQM: mean of the middle 50% (the lowest and highest floor(n/4) values dropped, as
+  scipy.stats.trim_mean(x, 0.25) and rliable do) of the per-run Z, i.e. over seeds x games; from a
+  CSV there is one value per game.
+- Atari-10 / Atari-3: the Aitchison et al. estimates of the 57-game median, from Z in percent:
+  phi_i = log10(1 + max(0, Z_i)), f = sum_i c_i phi_i, estimate = 10^f - 1 (a percent). Undefined
+  (shown as "-") unless the agent has every game of the subset.
+- > human: number of games with Z > 1.
+
+A run's final score is the mean of `eval/episodic_return` over the last 10% of training steps
+(steps >= 0.9 * total_timesteps from args.json, or of the largest logged step without it); runs
+that log no eval returns use `charts/episodic_return` (whole-game unclipped training scores)
+instead. If no episode ended inside that window, the last logged episode is used and a warning
+is printed. The agent label of a run is `{exp_name}_{encoder}` from its args.json, so one script
+run with two encoders gives two agents.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+RANDOM_HUMAN_CSV = HERE / "atari57_random_human.csv"
+
+# Aitchison et al. (2023) subset weights, as listed in the paper's appendix.
+ATARI10 = {"Amidar": 0.0825, "Bowling": 0.0559, "Frostbite": 0.0691, "KungFuMaster": 0.0986,
+           "Riverraid": 0.0486, "BattleZone": 0.1888, "DoubleDunk": 0.0852,
+           "NameThisGame": 0.1287, "Phoenix": 0.1643, "Qbert": 0.0592}
+ATARI3 = {"BattleZone": 0.3706, "NameThisGame": 0.5133, "Phoenix": 0.1015}
+
+EVAL_TAG, TRAIN_TAG = "eval/episodic_return", "charts/episodic_return"
+FINAL_FRACTION = 0.1  # the final score averages the last 10% of training steps
+
+
+def load_random_human(path: Path = RANDOM_HUMAN_CSV) -> dict[str, tuple[float, float]]:
+    with open(path, newline="") as f:
+        return {r["game"]: (float(r["random"]), float(r["human"])) for r in csv.DictReader(f)}
+
+
+RANDOM_HUMAN = load_random_human()
+_CANONICAL = {g.lower(): g for g in RANDOM_HUMAN}
+
+
+def game_name(name: str) -> str:
+    """'ALE/Pong-v5', 'Pong-v5', 'PongNoFrameskip-v4', 'pong' -> 'Pong' (the table's spelling).
+
+    Names the table does not know ('CartPole-v1' -> 'CartPole') are kept, minus the version."""
+    name = name.split("/")[-1]
+    if name.startswith("ALE_"):  # the run folder's env_id with the slash replaced
+        name = name[4:]
+    name = name.rsplit("-v", 1)[0].removesuffix("NoFrameskip").removesuffix("Deterministic")
+    return _CANONICAL.get(name.lower(), name)
+
+
+def normalize(game: str, score: float) -> float:
+    random, human = RANDOM_HUMAN[game]
+    return (score - random) / (human - random)
+
+
+def iqm(values) -> float:
+    """Interquartile mean: drop the floor(n/4) lowest and highest values, average the rest."""
+    x = np.sort(np.asarray(values, dtype=float))
+    k = len(x) // 4
+    return float(x[k:len(x) - k].mean())
+
+
+def subset_estimate(z: dict[str, float], coefs: dict[str, float]) -> float:
+    """Atari-10/Atari-3 estimate of the 57-game median, in percent; z holds fractions (1 = human)."""
+    if not all(g in z for g in coefs):
+        return math.nan
+    f = sum(c * math.log10(1 + max(0.0, 100 * z[g])) for g, c in coefs.items())
+    return 10 ** f - 1
+
+
+def score_profile(z_values, taus) -> np.ndarray:
+    """Fraction of games whose normalized score is strictly above each tau."""
+    z = np.asarray(list(z_values), dtype=float)
+    return (z[None, :] > np.asarray(taus, dtype=float)[:, None]).mean(axis=1)
+
+
+def improvement(z_a: dict[str, float], z_b: dict[str, float]) -> dict[str, float]:
+    """Per-game improvement of agent A over agent B in percent: 100 * (Z_A - Z_B) / |Z_B|.
+
+    Relative to B's normalized score (not to its raw score, which can be negative or arbitrarily
+    offset), as in the paper's per-game figure: this definition reproduces its counts on the 200M
+    table (17 games above +100%, one below -50%). |Z_B| is floored at 0.01 (1% of the human-random
+    gap) so that a baseline at random level gives a large finite value rather than infinity."""
+    return {g: 100 * (z_a[g] - z_b[g]) / max(abs(z_b[g]), 0.01) for g in z_a if g in z_b}
+
+
+def per_game_means(scores: dict[str, dict[str, list[float]]]) -> dict[str, dict[str, float]]:
+    return {a: {g: float(np.mean(v)) for g, v in games.items() if v} for a, games in scores.items()}
+
+
+def normalized(scores: dict[str, dict[str, list[float]]]) -> dict[str, dict[str, float]]:
+    """Per agent, per known game: Z of the mean score over seeds."""
+    return {a: {g: normalize(g, x) for g, x in games.items() if g in RANDOM_HUMAN}
+            for a, games in per_game_means(scores).items()}
+
+
+def aggregate(scores: dict[str, dict[str, list[float]]]) -> dict[str, dict]:
+    """scores[agent][game] = raw final scores, one per seed -> summary metrics per agent."""
+    summary = {}
+    for agent, z in normalized(scores).items():
+        runs = [normalize(g, x) for g, xs in scores[agent].items() if g in RANDOM_HUMAN for x in xs]
+        v = np.array(list(z.values()))
+        summary[agent] = {
+            "num_games": len(v),
+            "num_runs": len(runs),
+            "median_hns": float(np.median(v)) if len(v) else math.nan,
+            "mean_hns": float(v.mean()) if len(v) else math.nan,
+            "iqm_hns": iqm(runs) if runs else math.nan,
+            "atari10_pct": subset_estimate(z, ATARI10),
+            "atari3_pct": subset_estimate(z, ATARI3),
+            "games_above_human": int((v > 1).sum()),
+        }
+    return summary
+
+
+def markdown_table(summary: dict[str, dict]) -> str:
+    def fmt(x, digits):
+        return "-" if x is None or math.isnan(x) else f"{x:.{digits}f}"
+
+    lines = ["| agent | games | median HNS | mean HNS | IQM HNS | Atari-10 (%) | Atari-3 (%) | > human |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for agent, s in summary.items():
+        lines.append(f"| {agent} | {s['num_games']} | {fmt(s['median_hns'], 2)} | {fmt(s['mean_hns'], 2)}"
+                     f" | {fmt(s['iqm_hns'], 2)} | {fmt(s['atari10_pct'], 0)} | {fmt(s['atari3_pct'], 0)}"
+                     f" | {s['games_above_human']} |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- inputs
+
+def read_scores_csv(path: Path) -> dict[str, dict[str, list[float]]]:
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        key, *agents = reader.fieldnames
+        scores = {a: {} for a in agents}
+        for row in reader:
+            for a in agents:
+                if row[a].strip():
+                    scores[a][game_name(row[key])] = [float(row[a])]
+    return scores
+
+
+def write_scores_csv(scores: dict[str, dict[str, list[float]]], path: Path) -> None:
+    """One row per game, one column per agent, the mean over seeds (what read_scores_csv reads)."""
+    means = per_game_means(scores)
+    games = sorted({g for m in means.values() for g in m})
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["game", *means])
+        for g in games:
+            w.writerow([g, *(repr(m[g]) if g in m else "" for m in means.values())])
+
+
+def read_run(run_dir: Path) -> dict:
+    """One TensorBoard run -> label, game, seed, final score and its return curve."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run_dir = Path(run_dir)
+    args_file = run_dir / "args.json"
+    args = json.loads(args_file.read_text()) if args_file.exists() else {}
+    parts = run_dir.name.split("__")  # {env}__{exp_name}__{seed}__{time}, the fallback without args.json
+    env_id = args.get("env_id", parts[0])
+    exp_name = args.get("exp_name", parts[1] if len(parts) > 1 else run_dir.name)
+    encoder = args.get("encoder")
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})  # 0 = keep every point
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    tag = EVAL_TAG if EVAL_TAG in tags else TRAIN_TAG if TRAIN_TAG in tags else None
+    if tag is None:
+        raise ValueError(f"{run_dir}: neither {EVAL_TAG} nor {TRAIN_TAG} was logged")
+    events = acc.Scalars(tag)
+    steps = np.array([e.step for e in events], dtype=float)
+    values = np.array([e.value for e in events], dtype=float)
+    last = args.get("total_timesteps") or max(acc.Scalars(t)[-1].step for t in tags)
+    window = steps >= (1 - FINAL_FRACTION) * last
+    if not window.any():
+        print(f"warning: {run_dir}: no episode ended in the last 10% of steps; using the last one",
+              file=sys.stderr)
+        window = steps == steps.max()
+    return {
+        "path": str(run_dir),
+        "label": f"{exp_name}_{encoder}" if encoder else exp_name,
+        "game": game_name(env_id),
+        "seed": args.get("seed", parts[2] if len(parts) > 2 else None),
+        "tag": tag,
+        "final": float(values[window].mean()),
+        "steps": steps,
+        "values": values,
+    }
+
+
+def read_runs(root: Path) -> list[dict]:
+    run_dirs = sorted({p.parent for p in Path(root).rglob("events.out.tfevents.*")})
+    if not run_dirs:
+        raise SystemExit(f"no TensorBoard event files under {root}")
+    return [read_run(d) for d in run_dirs]
+
+
+def runs_to_scores(runs: list[dict]) -> dict[str, dict[str, list[float]]]:
+    scores: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for r in sorted(runs, key=lambda r: r["label"]):
+        scores[r["label"]][r["game"]].append(r["final"])
+    return {a: dict(g) for a, g in scores.items()}
+
+
+# ---------------------------------------------------------------- plots
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")  # files only, no display needed
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_profile(z: dict[str, dict[str, float]], path: Path) -> None:
+    """Score profile: fraction of games with Z > tau, tau from 0 to the best score (1 to 8)."""
+    plt = _pyplot()
+    top = max((v for games in z.values() for v in games.values()), default=1.0)
+    taus = np.linspace(0, float(np.clip(top, 1, 8)), 201)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for agent, games in z.items():
+        if games:
+            ax.plot(taus, score_profile(games.values(), taus), label=f"{agent} ({len(games)} games)")
+    ax.set(xlabel="human-normalized score tau", ylabel="fraction of games with score > tau",
+           title="Score profile", ylim=(0, 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_improvement(z: dict[str, dict[str, float]], a: str, b: str, path: Path) -> None:
+    """Sorted bars of improvement(A over B) per game on a symlog axis (linear within +-10%)."""
+    plt = _pyplot()
+    imp = sorted(improvement(z[a], z[b]).items(), key=lambda t: t[1])
+    fig, ax = plt.subplots(figsize=(max(6, 0.22 * len(imp) + 2), 4.5))
+    ax.bar(range(len(imp)), [v for _, v in imp], color=["tab:green" if v >= 0 else "tab:red" for _, v in imp])
+    ax.set_yscale("symlog", linthresh=10)
+    ax.axhline(0, color="black", lw=0.8)
+    ax.set_xticks(range(len(imp)), [g for g, _ in imp], rotation=90, fontsize=7)
+    ax.set(ylabel="improvement (%): 100 (Z_A - Z_B) / |Z_B|", title=f"Per-game improvement of {a} over {b}")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _binned(steps, values, edges) -> np.ndarray:
+    """Mean return per step bin; empty bins interpolated so that all seeds share one grid."""
+    idx = np.clip(np.digitize(steps, edges) - 1, 0, len(edges) - 2)
+    sums, counts = np.bincount(idx, values, len(edges) - 1), np.bincount(idx, None, len(edges) - 1)
+    centers = (edges[1:] + edges[:-1]) / 2
+    ok = counts > 0
+    return np.interp(centers, centers[ok], sums[ok] / counts[ok])
+
+
+def plot_curves(runs: list[dict], path: Path, bins: int = 40) -> None:
+    """One panel per game, one line per agent: mean over seeds, band = min..max over seeds.
+
+    Returns are human-normalized for known Atari games, raw otherwise; each run is averaged in
+    `bins` step bins up to the shortest of its agent's runs, so seeds align."""
+    plt = _pyplot()
+    by_game: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    for r in runs:
+        by_game[r["game"]][r["label"]].append(r)
+    games = sorted(by_game)
+    ncols = min(5, len(games))
+    nrows = math.ceil(len(games) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4 * ncols, 3 * nrows), squeeze=False)
+    for ax in axes.flat[len(games):]:
+        ax.axis("off")
+    for ax, game in zip(axes.flat, games):
+        known = game in RANDOM_HUMAN
+        for label, agent_runs in sorted(by_game[game].items()):
+            edges = np.linspace(0, min(r["steps"].max() for r in agent_runs), bins + 1)
+            curves = np.array([_binned(r["steps"], r["values"], edges) for r in agent_runs])
+            if known:
+                curves = normalize(game, curves)
+            x = (edges[1:] + edges[:-1]) / 2
+            line, = ax.plot(x, curves.mean(0), label=f"{label} ({len(agent_runs)} seeds)")
+            ax.fill_between(x, curves.min(0), curves.max(0), color=line.get_color(), alpha=0.2)
+        ax.set(title=game, xlabel="agent steps",
+               ylabel="human-normalized return" if known else "episodic return")
+        ax.grid(alpha=0.3)
+    axes.flat[0].legend(fontsize=7)
+    tags = sorted({r["tag"] for r in runs})
+    fig.suptitle(f"{', '.join(tags)}: mean over seeds, band = min..max")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------- CLI
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("source", type=Path, help="scores CSV (game x agent) or a folder of TensorBoard runs")
+    p.add_argument("--out", type=Path, help="write summary.json and PNG plots into this folder")
+    p.add_argument("--compare", nargs=2, metavar=("A", "B"),
+                   help="agents for the per-game improvement plot (default: the first two)")
+    p.add_argument("--csv-out", type=Path, help="write the per-game table (mean over seeds) as CSV")
+    args = p.parse_args(argv)
+
+    runs = read_runs(args.source) if args.source.is_dir() else None
+    scores = runs_to_scores(runs) if runs else read_scores_csv(args.source)
+    summary = aggregate(scores)
+    print(markdown_table(summary))
+    unknown = sorted({g for games in scores.values() for g in games} - set(RANDOM_HUMAN))
+    if unknown:
+        print(f"\nnot normalized (no random/human score): {', '.join(unknown)}")
+    if args.csv_out:
+        write_scores_csv(scores, args.csv_out)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        z = normalized(scores)
+        strict = {a: {k: None if v != v else v for k, v in s.items()} for a, s in summary.items()}  # no NaN in JSON
+        payload = {"summary": strict, "normalized": z, "raw_mean": per_game_means(scores)}
+        (args.out / "summary.json").write_text(json.dumps(payload, indent=2) + "\n")
+        plot_profile(z, args.out / "score_profile.png")
+        pair = args.compare or [a for a in z if z[a]][:2]
+        if args.compare and not all(z.get(a) for a in pair):
+            raise SystemExit(f"--compare: agents with normalized scores are {[a for a in z if z[a]]}")
+        if len(pair) == 2:
+            plot_improvement(z, *pair, args.out / f"improvement_{pair[0]}_vs_{pair[1]}.png")
+        if runs:
+            plot_curves(runs, args.out / "learning_curves.png")
+        print(f"\nwrote {args.out}/")
+
+
+if __name__ == "__main__":
+    main()
