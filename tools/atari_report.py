@@ -151,6 +151,19 @@ def markdown_table(summary: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def report_text(scores: dict[str, dict[str, list[float]]], summary: dict[str, dict]) -> str:
+    """The aggregate table, then raw mean scores of games that cannot be normalized (CartPole)."""
+    text = markdown_table(summary)
+    unknown = sorted({g for games in scores.values() for g in games} - set(RANDOM_HUMAN))
+    if unknown:
+        means = per_game_means(scores)
+        rows = [f"| {g} | " + " | ".join(f"{m[g]:.1f}" if g in m else "-" for m in means.values()) + " |"
+                for g in unknown]
+        text += ("\n\nraw mean scores (no random/human reference)\n\n| game | " + " | ".join(means) + " |\n|---|"
+                 + "---:|" * len(means) + "\n" + "\n".join(rows))
+    return text
+
+
 # ---------------------------------------------------------------- inputs
 
 def read_scores_csv(path: Path) -> dict[str, dict[str, list[float]]]:
@@ -218,7 +231,13 @@ def read_runs(root: Path) -> list[dict]:
     run_dirs = sorted({p.parent for p in Path(root).rglob("events.out.tfevents.*")})
     if not run_dirs:
         raise SystemExit(f"no TensorBoard event files under {root}")
-    return [read_run(d) for d in run_dirs]
+    runs = []
+    for d in run_dirs:
+        try:
+            runs.append(read_run(d))
+        except ValueError as e:  # e.g. a run still in its first episodes
+            print(f"warning: skipped {e}", file=sys.stderr)
+    return runs
 
 
 def runs_to_scores(runs: list[dict]) -> dict[str, dict[str, list[float]]]:
@@ -292,7 +311,7 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40) -> None:
     games = sorted(by_game)
     ncols = min(5, len(games))
     nrows = math.ceil(len(games) / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4 * ncols, 3 * nrows), squeeze=False)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(max(6, 4 * ncols), 3 * nrows + 0.5), squeeze=False)
     for ax in axes.flat[len(games):]:
         ax.axis("off")
     for ax, game in zip(axes.flat, games):
@@ -307,10 +326,11 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40) -> None:
             ax.fill_between(x, curves.min(0), curves.max(0), color=line.get_color(), alpha=0.2)
         ax.set(title=game, xlabel="agent steps",
                ylabel="human-normalized return" if known else "episodic return")
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
         ax.grid(alpha=0.3)
     axes.flat[0].legend(fontsize=7)
     tags = sorted({r["tag"] for r in runs})
-    fig.suptitle(f"{', '.join(tags)}: mean over seeds, band = min..max")
+    fig.suptitle(f"{', '.join(tags)} (mean over seeds, band: min to max)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -327,13 +347,13 @@ def main(argv=None) -> None:
     p.add_argument("--csv-out", type=Path, help="write the per-game table (mean over seeds) as CSV")
     args = p.parse_args(argv)
 
-    runs = read_runs(args.source) if args.source.is_dir() else None
-    scores = runs_to_scores(runs) if runs else read_scores_csv(args.source)
+    if args.source.is_dir():
+        runs = read_runs(args.source)
+        scores = runs_to_scores(runs)
+    else:
+        runs, scores = [], read_scores_csv(args.source)
     summary = aggregate(scores)
-    print(markdown_table(summary))
-    unknown = sorted({g for games in scores.values() for g in games} - set(RANDOM_HUMAN))
-    if unknown:
-        print(f"\nnot normalized (no random/human score): {', '.join(unknown)}")
+    print(report_text(scores, summary))
     if args.csv_out:
         write_scores_csv(scores, args.csv_out)
     if args.out:
@@ -342,7 +362,8 @@ def main(argv=None) -> None:
         strict = {a: {k: None if v != v else v for k, v in s.items()} for a, s in summary.items()}  # no NaN in JSON
         payload = {"summary": strict, "normalized": z, "raw_mean": per_game_means(scores)}
         (args.out / "summary.json").write_text(json.dumps(payload, indent=2) + "\n")
-        plot_profile(z, args.out / "score_profile.png")
+        if any(z.values()):
+            plot_profile(z, args.out / "score_profile.png")
         pair = args.compare or [a for a in z if z[a]][:2]
         if args.compare and not all(z.get(a) for a in pair):
             raise SystemExit(f"--compare: agents with normalized scores are {[a for a in z if z[a]]}")

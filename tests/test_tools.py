@@ -1,0 +1,293 @@
+"""Tests of tools/atari_report.py and tools/sweep.py.
+
+The sweep tests drive a tiny fake training script (written into tmp_path) that takes the real
+scripts' flags and writes what they write (runs/{run_name}/args.json and a TensorBoard event file
+with charts/episodic_return), so they run in seconds and do not depend on the agents' code.
+"""
+import csv
+import json
+import math
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+TOOLS = REPO / "tools"
+sys.path.insert(0, str(TOOLS))
+import atari_report as ar  # noqa: E402
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def test_random_human_copy_matches_shared():
+    """The project ships its own copy of the table; on dev machines and in CI ../shared has the source."""
+    shared = REPO.parent / "shared" / "data" / "atari57_random_human.csv"
+    if not shared.exists():
+        pytest.skip("no ../shared beside this clone (a user's checkout)")
+    assert (TOOLS / "atari57_random_human.csv").read_text() == shared.read_text()
+
+
+def test_paper_aggregates():
+    summary = ar.aggregate(ar.read_scores_csv(TOOLS / "paper_200M_scores.csv"))
+    expected = {"hadamax_pqn": (3.07, 280), "pqn_resnet15": (2.27, 159), "pqn": (1.79, 194)}
+    for agent, (median, atari10) in expected.items():
+        assert summary[agent]["num_games"] == 57
+        assert round(summary[agent]["median_hns"], 2) == median
+        assert round(summary[agent]["atari10_pct"]) == atari10
+
+
+def test_paper_per_game_improvement_counts():
+    """The paper: more than 17 games above +100% and one game below -50% (Hadamax-PQN over PQN)."""
+    z = ar.normalized(ar.read_scores_csv(TOOLS / "paper_200M_scores.csv"))
+    imp = np.array(list(ar.improvement(z["hadamax_pqn"], z["pqn"]).values()))
+    assert (imp > 100).sum() == 17 and (imp < -50).sum() == 1
+
+
+def tiny_table() -> dict:
+    """Raw scores chosen so that the Z values are round numbers."""
+    def raw(game, z):
+        random, human = ar.RANDOM_HUMAN[game]
+        return random + z * (human - random)
+    z = {"BattleZone": 1.0, "NameThisGame": 0.5, "Phoenix": -0.2}
+    return {"a": {g: [raw(g, v)] for g, v in z.items()}}
+
+
+def test_atari3_estimate_by_hand():
+    z = ar.normalized(tiny_table())["a"]
+    assert z == pytest.approx({"BattleZone": 1.0, "NameThisGame": 0.5, "Phoenix": -0.2})
+    # Z in percent 100, 50, -20 -> phi = log10(101), log10(51), log10(1) = 0
+    f = 0.3706 * math.log10(101) + 0.5133 * math.log10(51) + 0.1015 * 0.0
+    s = ar.aggregate(tiny_table())["a"]
+    assert s["atari3_pct"] == pytest.approx(10 ** f - 1)
+    assert math.isnan(s["atari10_pct"])  # 7 of its games are missing
+    assert s["median_hns"] == pytest.approx(0.5)
+    assert s["games_above_human"] == 0  # Z > 1 strictly
+
+
+def test_atari10_estimate_by_hand():
+    z = {g: 0.01 * i for i, g in enumerate(ar.ATARI10)}  # 0%, 1%, ..., 9%
+    f = sum(c * math.log10(1 + i) for i, c in enumerate(ar.ATARI10.values()))
+    assert ar.subset_estimate(z, ar.ATARI10) == pytest.approx(10 ** f - 1)
+    # the weights sum to 0.9809, so an agent at exactly human level everywhere is estimated at 91%
+    assert ar.subset_estimate({g: 1.0 for g in ar.ATARI10}, ar.ATARI10) == pytest.approx(101 ** 0.9809 - 1)
+    assert ar.subset_estimate({g: -0.5 for g in ar.ATARI10}, ar.ATARI10) == 0.0  # below random clips to 0
+
+
+def iqm_brute_force(values):
+    """Peel the minimum and the maximum off floor(n/4) times, average what is left."""
+    x = list(values)
+    for _ in range(len(values) // 4):
+        x.remove(min(x))
+        x.remove(max(x))
+    return sum(x) / len(x)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 8, 11, 57, 285])
+def test_iqm_matches_brute_force(n):
+    values = np.random.default_rng(n).lognormal(size=n)
+    values[: n // 3] = values[0]  # ties
+    assert ar.iqm(values) == pytest.approx(iqm_brute_force(values))
+
+
+def test_iqm_pools_seeds_and_games():
+    scores = {"a": {g: [ar.RANDOM_HUMAN[g][0]] * 3 for g in ar.ATARI3}}  # 9 runs at Z=0
+    scores["a"]["Pong"] = [ar.RANDOM_HUMAN["Pong"][1]]  # one at Z=1
+    s = ar.aggregate(scores)["a"]
+    assert s["num_runs"] == 10 and s["num_games"] == 4 and s["iqm_hns"] == 0.0
+
+
+def test_score_profile():
+    z = [-0.5, 0.0, 0.5, 1.0, 2.0, 10.0]
+    assert ar.score_profile(z, [-1, 0, 0.5, 1, 5, 10]).tolist() == [1, 4 / 6, 3 / 6, 2 / 6, 1 / 6, 0]
+
+
+def test_improvement_definition():
+    imp = ar.improvement({"x": 3.0, "y": -0.5, "w": 0.2}, {"x": 1.5, "y": -1.0, "w": 0.0, "only_b": 1})
+    assert imp == pytest.approx({"x": 100.0, "y": 50.0, "w": 2000.0})  # |Z_B| floored at 0.01
+
+
+def test_game_names():
+    for name in ["ALE/Pong-v5", "Pong-v5", "ALE_Pong-v5", "PongNoFrameskip-v4", "pong"]:
+        assert ar.game_name(name) == "Pong"
+    assert ar.game_name("ALE/MontezumaRevenge-v5") == "MontezumaRevenge"
+    assert ar.game_name("CartPole-v1") == "CartPole"
+
+
+def is_png(path: Path) -> bool:
+    return path.stat().st_size > 1000 and path.read_bytes()[:8] == PNG_MAGIC
+
+
+def test_cli_on_paper_csv_writes_plots_and_json(tmp_path):
+    out = subprocess.run([sys.executable, TOOLS / "atari_report.py", TOOLS / "paper_200M_scores.csv",
+                          "--out", tmp_path, "--compare", "hadamax_pqn", "pqn", "--csv-out", tmp_path / "t.csv"],
+                         capture_output=True, text=True, check=True).stdout
+    assert "| hadamax_pqn | 57 | 3.07 |" in out
+    assert is_png(tmp_path / "score_profile.png")
+    assert is_png(tmp_path / "improvement_hadamax_pqn_vs_pqn.png")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert round(summary["summary"]["pqn"]["atari10_pct"]) == 194
+    assert ar.read_scores_csv(tmp_path / "t.csv") == ar.read_scores_csv(TOOLS / "paper_200M_scores.csv")
+
+
+def write_fake_tb_run(root: Path, env_id, seed, encoder, points, eval_points=None, total=1000):
+    """A run folder as the training scripts write it, through torch's SummaryWriter."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    name = f"{env_id.replace('ALE/', '')}__pqn_hadamax__{seed}__{1700000000 + len(list(root.iterdir()))}"
+    writer = SummaryWriter(str(root / name))
+    for step, value in points:
+        writer.add_scalar(ar.TRAIN_TAG, value, step)
+    for step, value in eval_points or []:
+        writer.add_scalar(ar.EVAL_TAG, value, step)
+    writer.add_scalar("charts/SPS", 1.0, total)
+    writer.close()
+    args = {"env_id": env_id, "exp_name": "pqn_hadamax", "seed": seed, "encoder": encoder, "total_timesteps": total}
+    (root / name / "args.json").write_text(json.dumps(args))
+
+
+@pytest.fixture(scope="module")
+def fake_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    pong_random, pong_human = ar.RANDOM_HUMAN["Pong"]
+    for seed, last in [(1, 10.0), (2, 20.0)]:
+        # training returns only; the last 10% of 1000 steps holds steps 900 and 1000
+        write_fake_tb_run(root, "Pong-v5", seed, "hadamax", [(100, -21), (500, 0), (900, last - 2), (1000, last + 2)])
+    # eval returns take precedence over training returns
+    write_fake_tb_run(root, "ALE/Pong-v5", 1, "nature", [(950, 99.0)], eval_points=[(800, 0.0), (920, -5.0), (990, -3.0)])
+    # CartPole is not an Atari game: kept raw
+    write_fake_tb_run(root, "CartPole-v1", 1, "hadamax", [(10, 20.0), (990, 500.0)])
+    return root
+
+
+def test_read_runs_final_scores(fake_runs):
+    runs = ar.read_runs(fake_runs)
+    finals = {(r["label"], r["game"], r["seed"]): r["final"] for r in runs}
+    assert finals == {("pqn_hadamax_hadamax", "Pong", 1): 10.0, ("pqn_hadamax_hadamax", "Pong", 2): 20.0,
+                      ("pqn_hadamax_nature", "Pong", 1): -4.0, ("pqn_hadamax_hadamax", "CartPole", 1): 500.0}
+    scores = ar.runs_to_scores(runs)
+    assert scores["pqn_hadamax_hadamax"] == {"CartPole": [500.0], "Pong": [10.0, 20.0]}
+    s = ar.aggregate(scores)["pqn_hadamax_hadamax"]
+    assert s["num_games"] == 1 and s["num_runs"] == 2
+    assert s["median_hns"] == pytest.approx(ar.normalize("Pong", 15.0))
+
+
+def test_cli_on_runs_folder(fake_runs, tmp_path):
+    out = subprocess.run([sys.executable, TOOLS / "atari_report.py", fake_runs, "--out", tmp_path,
+                          "--csv-out", tmp_path / "scores.csv"], capture_output=True, text=True, check=True).stdout
+    assert "| CartPole | 500.0 | - |" in out
+    for png in ["score_profile.png", "learning_curves.png",
+                "improvement_pqn_hadamax_hadamax_vs_pqn_hadamax_nature.png"]:
+        assert is_png(tmp_path / png), png
+    with open(tmp_path / "scores.csv") as f:
+        rows = {r["game"]: r for r in csv.DictReader(f)}
+    assert float(rows["Pong"]["pqn_hadamax_hadamax"]) == 15.0
+    assert float(rows["Pong"]["pqn_hadamax_nature"]) == -4.0
+    assert rows["CartPole"]["pqn_hadamax_nature"] == ""
+
+
+# ---------------------------------------------------------------- sweep
+
+FAKE_SCRIPT = '''
+"""Stands in for a training script: same flags, same outputs, final return = 100 * seed."""
+import argparse, json, os, time
+from pathlib import Path
+from tensorboard.summary.writer.event_file_writer import EventFileWriter
+from tensorboard.compat.proto import event_pb2, summary_pb2
+
+p = argparse.ArgumentParser()
+p.add_argument("--env-id"); p.add_argument("--seed", type=int); p.add_argument("--encoder")
+p.add_argument("--exp-name", default="fake_agent"); p.add_argument("--total-timesteps", type=int, default=100)
+args = p.parse_args()
+with open(CALLS, "a") as f:
+    f.write(f"{os.getcwd()}\\n")
+try:
+    Path(FAIL_ONCE).unlink()  # only one run can win this, even with parallel workers
+    raise SystemExit("simulated crash")
+except FileNotFoundError:
+    pass
+run = Path("runs") / f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+run.mkdir(parents=True)
+(run / "args.json").write_text(json.dumps(vars(args)))
+writer = EventFileWriter(str(run))
+for step, value in [(0, 0.0), (args.total_timesteps, 100.0 * args.seed)]:
+    summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag="charts/episodic_return", simple_value=value)])
+    writer.add_event(event_pb2.Event(wall_time=time.time(), step=step, summary=summary))
+writer.close()
+'''
+
+
+@pytest.fixture
+def fake_script(tmp_path):
+    path = tmp_path / "fake_agent.py"
+    calls, fail_once = tmp_path / "calls.txt", tmp_path / "fail_once"
+    path.write_text(f"CALLS, FAIL_ONCE = {str(calls)!r}, {str(fail_once)!r}\n" + textwrap.dedent(FAKE_SCRIPT))
+    return path, calls, fail_once
+
+
+def sweep(tmp_path, *args, check=True):
+    cmd = [sys.executable, str(TOOLS / "sweep.py"), *map(str, args)]
+    result = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True)
+    assert not check or result.returncode == 0, result.stdout + result.stderr
+    return result
+
+
+def test_sweep_local_resume_and_collect(tmp_path, fake_script):
+    script, calls, fail_once = fake_script
+    grid = ["--name", "s", "--scripts", script, "--games", "Pong,CartPole-v1", "--seeds", 1, 2,
+            "--workers", 2, "--", "--total-timesteps", 50]
+    fail_once.touch()  # the first run to start crashes, and leaves no marker
+    assert sweep(tmp_path, *grid, check=False).returncode == 1
+    markers = sorted((tmp_path / "sweeps" / "s").glob("*/done.json"))
+    assert len(markers) == 3 and len(calls.read_text().splitlines()) == 4
+    done = json.loads(markers[0].read_text())
+    assert done["final_score"] == 100.0 * done["seed"] and done["label"] == "fake_agent_hadamax"
+    assert Path(done["tb_run"]).parent == Path(done["run_dir"]) / "runs"
+    assert done["extra"] == ["--total-timesteps", "50"]
+
+    out = sweep(tmp_path, *grid).stdout  # resume: only the crashed run runs again
+    assert "4 runs, 3 already done, 1 to run" in out
+    assert len(calls.read_text().splitlines()) == 5
+    mtimes = {m: m.stat().st_mtime_ns for m in markers}
+    assert "0 to run" in sweep(tmp_path, *grid).stdout
+    assert len(calls.read_text().splitlines()) == 5
+    assert all(m.stat().st_mtime_ns == t for m, t in mtimes.items())
+    # other extra flags are another run, in another folder
+    assert "4 runs, 0 already done, 4 to run" in sweep(tmp_path, "--dry-run", *grid[:-1], 60).stdout
+
+    out = sweep(tmp_path, "collect", tmp_path / "sweeps" / "s", "--csv-out", tmp_path / "scores.csv").stdout
+    assert "4 finished runs" in out
+    with open(tmp_path / "scores.csv") as f:
+        rows = {r["game"]: r for r in csv.DictReader(f)}
+    assert rows == {"CartPole": {"game": "CartPole", "fake_agent_hadamax": "150.0"},
+                    "Pong": {"game": "Pong", "fake_agent_hadamax": "150.0"}}
+    # atari_report reads the sweep folder's TensorBoard runs directly, to the same table
+    assert ar.runs_to_scores(ar.read_runs(tmp_path / "sweeps" / "s")) == {
+        "fake_agent_hadamax": {"CartPole": [100.0, 200.0], "Pong": [100.0, 200.0]}}
+
+
+def test_sweep_presets_and_run_ids(tmp_path, fake_script):
+    script = fake_script[0]
+    out = sweep(tmp_path, "--name", "p", "--scripts", script, "--games", "atari10", "--seeds", 1, 2, 3,
+                "--encoders", "hadamax", "nature", "--dry-run").stdout
+    assert "60 runs, 0 already done, 60 to run" in out
+    assert "--env-id Phoenix-v5 --seed 3 --encoder nature" in out
+    out2 = sweep(tmp_path, "--name", "p", "--scripts", script, "--games", "atari10", "--seeds", 1, 2, 3,
+                 "--encoders", "hadamax", "nature", "--dry-run").stdout
+    assert out == out2  # deterministic run ids and order
+    assert "57 runs" in sweep(tmp_path, "--name", "p", "--scripts", script, "--games", "atari57", "--dry-run").stdout
+
+
+def test_sweep_submitit_local(tmp_path, fake_script):
+    script, calls, _ = fake_script
+    grid = ["--name", "sub", "--scripts", script, "--games", "Breakout", "--seeds", 1, 3,
+            "--launcher", "submitit-local", "--timeout-min", 5]
+    sweep(tmp_path, *grid)
+    finals = sorted(json.loads(m.read_text())["final_score"]
+                    for m in (tmp_path / "sweeps" / "sub").glob("*/done.json"))
+    assert finals == [100.0, 300.0]
+    assert "0 to run" in sweep(tmp_path, *grid).stdout
+    assert len(calls.read_text().splitlines()) == 2

@@ -1,0 +1,193 @@
+"""Run a grid of (script, game, seed, encoder) training runs, resumably, then collect the scores.
+
+    python tools/sweep.py --name NAME [--scripts pqn_hadamax.py ...] [--games atari10]
+        [--seeds 1 2 3] [--encoders hadamax nature] [--workers 2 | --launcher submitit ...]
+        [-- FLAGS PASSED TO EVERY RUN]
+    python tools/sweep.py collect sweeps/NAME [--csv-out scores.csv]
+
+Every run gets its own folder `sweeps/NAME/{run_id}/` and the script runs with that folder as its
+working directory, so its `runs/{run_name}/` lands there and no two runs can be confused. The
+run_id is deterministic, `{script}__{env}__{encoder}__{seed}__{hash of the extra flags}`, so
+the same command finds the same folders again. A run that exited 0 leaves `done.json` (its
+settings, its TensorBoard run folder and its final score, see atari_report.py); rerunning the
+sweep skips those runs and starts every other one afresh (their partial `runs/` is deleted).
+The script's output goes to `{run_id}/log.txt`.
+
+--games takes a preset (atari10, atari3, atari57) or a comma list: game names become
+`--env-id-format` ids (`Pong` -> `Pong-v5`); entries that already look like env ids
+(`CartPole-v1`, `ALE/Pong-v5`) are passed unchanged.
+
+Launchers: `local` runs --workers runs at a time as subprocesses; `submitit` submits one Slurm
+array job through submitit (one task per unfinished run, --slurm-* options) and waits for it;
+`submitit-local` uses submitit's LocalExecutor, which starts every run at once on this machine
+(for testing the cluster path). Interrupting the wait leaves Slurm jobs running; rerun the same
+command once they have ended to retry failures, or `collect` at any time.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+TOOLS = Path(__file__).resolve().parent
+sys.path.insert(0, str(TOOLS))
+import atari_report  # noqa: E402
+
+REPO = TOOLS.parent
+PRESETS = {"atari10": list(atari_report.ATARI10), "atari3": list(atari_report.ATARI3),
+           "atari57": list(atari_report.RANDOM_HUMAN)}
+
+
+def env_ids(games: str, env_id_format: str) -> list[str]:
+    names = PRESETS.get(games) or [g.strip() for g in games.split(",") if g.strip()]
+    return [g if "/" in g or "-v" in g else env_id_format.format(game=g) for g in names]
+
+
+def run_specs(args, extra: list[str]) -> list[dict]:
+    """The grid as a list of plain dicts (picklable for submitit, and written into done.json)."""
+    digest = hashlib.sha1(json.dumps(extra).encode()).hexdigest()[:8]
+    sweep_dir = (args.root / args.name).resolve()
+    specs = []
+    for script in args.scripts:
+        path = Path(script) if Path(script).exists() else REPO / script
+        if not path.exists():
+            raise SystemExit(f"no such script: {script}")
+        for env_id in env_ids(args.games, args.env_id_format):
+            for encoder in args.encoders:
+                for seed in args.seeds:
+                    run_id = f"{path.stem}__{env_id.replace('/', '_')}__{encoder}__{seed}__{digest}"
+                    specs.append({"run_id": run_id, "script": str(path.resolve()), "env_id": env_id,
+                                  "encoder": encoder, "seed": seed, "extra": extra,
+                                  "run_dir": str(sweep_dir / run_id)})
+    return specs
+
+
+def command(spec: dict) -> list[str]:
+    return [sys.executable, spec["script"], "--env-id", spec["env_id"], "--seed", str(spec["seed"]),
+            "--encoder", spec["encoder"], *spec["extra"]]
+
+
+def run_one(spec: dict) -> dict:
+    """Train one run in its own folder and leave done.json; raises if the script failed."""
+    run_dir = Path(spec["run_dir"])
+    marker = run_dir / "done.json"
+    if marker.exists():  # a resubmitted job whose run finished meanwhile
+        return json.loads(marker.read_text())
+    shutil.rmtree(run_dir / "runs", ignore_errors=True)  # leftovers of an interrupted attempt
+    run_dir.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    with open(run_dir / "log.txt", "w") as log:
+        rc = subprocess.run(command(spec), cwd=run_dir, stdout=log, stderr=subprocess.STDOUT).returncode
+    if rc != 0:
+        raise RuntimeError(f"{spec['run_id']} exited with {rc}, see {run_dir / 'log.txt'}")
+    tb_runs = sorted({p.parent for p in (run_dir / "runs").glob("*/events.out.tfevents.*")})
+    if len(tb_runs) != 1:
+        raise RuntimeError(f"{spec['run_id']}: expected one TensorBoard run in {run_dir / 'runs'}, found {len(tb_runs)}")
+    run = atari_report.read_run(tb_runs[0])
+    result = {**spec, "tb_run": str(tb_runs[0]), "label": run["label"], "game": run["game"],
+              "score_tag": run["tag"], "final_score": run["final"], "wall_s": round(time.time() - start, 1)}
+    tmp = marker.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=2) + "\n")
+    tmp.replace(marker)  # atomic: a marker is either complete or absent
+    return result
+
+
+def launch(args, todo: list[dict]) -> list[str]:
+    """Run the unfinished specs; returns one error message per failed run."""
+    if args.launcher == "local":
+        with ThreadPoolExecutor(args.workers) as pool:  # threads suffice: the work is in subprocesses
+            futures = [pool.submit(run_one, s) for s in todo]
+            errors = []
+            for s, f in zip(todo, futures):
+                if f.exception():
+                    errors.append(str(f.exception()))
+                else:
+                    print(f"done {s['run_id']}: {f.result()['final_score']:.2f}", flush=True)
+            return errors
+
+    import submitit
+
+    # Jobs unpickle run_one in a fresh interpreter, which must be able to import atari_report;
+    # the environment is inherited by LocalExecutor's processes and by sbatch (--export=ALL).
+    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(TOOLS), os.environ.get("PYTHONPATH")]))
+    executor = submitit.AutoExecutor(folder=args.root / args.name / "submitit",
+                                     cluster="local" if args.launcher == "submitit-local" else "slurm")
+    executor.update_parameters(name=f"sweep_{args.name}", timeout_min=args.timeout_min,
+                               cpus_per_task=args.cpus_per_task, gpus_per_node=args.gpus_per_node,
+                               mem_gb=args.mem_gb, slurm_array_parallelism=args.slurm_array_parallelism,
+                               **({"slurm_partition": args.slurm_partition} if args.slurm_partition else {}))
+    jobs = executor.map_array(run_one, todo)
+    print(f"submitted {len(jobs)} jobs: {jobs[0].job_id if jobs else ''} ...", flush=True)
+    errors = []
+    for s, job in zip(todo, jobs):
+        try:
+            print(f"done {s['run_id']}: {job.result()['final_score']:.2f}", flush=True)
+        except Exception as e:  # submitit re-raises the job's error with its traceback
+            errors.append(f"{s['run_id']} (job {job.job_id}): {e}")
+    return errors
+
+
+def sweep(argv: list[str]) -> int:
+    argv, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="flags after -- go to every run")
+    p.add_argument("--name", required=True, help="the sweep's name: its folder is ROOT/NAME")
+    p.add_argument("--root", type=Path, default=Path("sweeps"))
+    p.add_argument("--scripts", nargs="+", default=["pqn_hadamax.py"], help="paths, or names at the repo root")
+    p.add_argument("--games", default="atari10", help="atari10, atari3, atari57, or a comma list")
+    p.add_argument("--env-id-format", default="{game}-v5", help="how a game name becomes an env id")
+    p.add_argument("--seeds", nargs="+", type=int, default=[1])
+    p.add_argument("--encoders", nargs="+", default=["hadamax"])
+    p.add_argument("--launcher", choices=["local", "submitit", "submitit-local"], default="local")
+    p.add_argument("--workers", type=int, default=1, help="parallel runs for --launcher local")
+    p.add_argument("--dry-run", action="store_true", help="print the commands of unfinished runs and stop")
+    g = p.add_argument_group("submitit")
+    g.add_argument("--timeout-min", type=int, default=24 * 60)
+    g.add_argument("--cpus-per-task", type=int, default=8)
+    g.add_argument("--gpus-per-node", type=int, default=1)
+    g.add_argument("--mem-gb", type=int, default=32)
+    g.add_argument("--slurm-partition")
+    g.add_argument("--slurm-array-parallelism", type=int, default=64, help="runs at once on the cluster")
+    args = p.parse_args(argv)
+
+    specs = run_specs(args, extra)
+    todo = [s for s in specs if not (Path(s["run_dir"]) / "done.json").exists()]
+    print(f"sweep {args.name}: {len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to run",
+          flush=True)
+    if args.dry_run:
+        for s in todo:
+            print(f"(cd {s['run_dir']} && {' '.join(command(s))})")
+        return 0
+    errors = launch(args, todo) if todo else []
+    for e in errors:
+        print(f"FAILED {e}", file=sys.stderr)
+    return 1 if errors else 0
+
+
+def collect(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="sweep.py collect", description="Scores of a sweep's finished runs.")
+    p.add_argument("sweep_dir", type=Path)
+    p.add_argument("--csv-out", type=Path, help="per-game table for atari_report.py (mean over seeds)")
+    args = p.parse_args(argv)
+    scores: dict[str, dict[str, list[float]]] = {}
+    markers = sorted(args.sweep_dir.glob("*/done.json"))
+    for m in markers:
+        done = json.loads(m.read_text())
+        scores.setdefault(done["label"], {}).setdefault(done["game"], []).append(done["final_score"])
+    print(f"{len(markers)} finished runs in {args.sweep_dir}\n")
+    print(atari_report.report_text(scores, atari_report.aggregate(scores)))
+    if args.csv_out:
+        atari_report.write_scores_csv(scores, args.csv_out)
+        print(f"\nwrote {args.csv_out}")
+    return 0
+
+
+if __name__ == "__main__":
+    argv = sys.argv[1:]
+    sys.exit(collect(argv[1:]) if argv[:1] == ["collect"] else sweep(argv))
