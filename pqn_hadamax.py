@@ -1,0 +1,658 @@
+"""Hadamax-PQN: Parallel Q-learning with the Hadamax encoder, in one file.
+
+PQN (Gallici et al., 2024) trains a Q-network on λ-returns from many parallel envs, with LayerNorm
+instead of a replay buffer and a target network. Hadamax (Kooi et al., 2025) replaces the Nature CNN
+with three blocks of Hadamard products of two GELU-activated conv branches, down-sampled by max-pooling.
+
+    python pqn_hadamax.py --env-id Pong-v5
+    python pqn_hadamax.py --env-id CartPole-v1 --num-envs 32 --num-steps 64 --update-epochs 4 \
+        --num-minibatches 16 --learning-rate 1e-4 --q-lambda 0.95 --end-e 0.2 --exploration-fraction 0.2
+"""
+
+import ctypes
+import difflib
+import json
+import math
+import os
+import random
+import re
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (part of the run folder's name)"""
+    seed: int = 1
+    """seed of the experiment (envs, exploration and weights)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic algorithms where available"""
+    cuda: bool = True
+    """if toggled, use the GPU when one is visible (a warning, then the CPU, when none is)"""
+    track: bool = False
+    """if toggled, log the run to Weights and Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "hadamax"
+    """the Weights and Biases project name"""
+    wandb_entity: str | None = None
+    """the Weights and Biases entity (team)"""
+    capture_video: bool = False
+    """if toggled, save videos of the final greedy evaluation to `videos/{run_name}` (needs `pip install moviepy`)"""
+    save_model: bool = False
+    """if toggled, save the weights and args to `runs/{run_name}` and evaluate them greedily"""
+    eval_episodes: int = 10
+    """number of greedy games played by the evaluation after `--save-model`"""
+
+    # Environment
+    env_id: str = "Breakout-v5"
+    """the environment id: an Atari game as `Pong-v5` or `ALE/Pong-v5`, or any gymnasium id with discrete actions"""
+    total_timesteps: int = 10_000_000
+    """total agent steps over all training envs (Atari frames = 4 x agent steps)"""
+    num_envs: int = 128
+    """the number of parallel training environments"""
+    num_eval_envs: int = 4
+    """the number of extra environments played greedily alongside training (logged as eval/episodic_return)"""
+
+    # Encoder
+    encoder: Literal["hadamax", "nature", "impala"] = "hadamax"
+    """the encoder: Hadamax, the Nature CNN baseline, or Impala ResNet-15 (MLP counterparts on vector observations)"""
+    hadamard: bool = True
+    """ablation switch: with --no-hadamard every Hadamax block keeps one branch (no Hadamard product)"""
+    maxpool: bool = True
+    """ablation switch: with --no-maxpool the Hadamax blocks drop max-pooling and take the Nature strides back"""
+    activation: Literal["gelu", "relu"] = "gelu"
+    """ablation switch: the Hadamax activation (tanh-approximated GELU, or ReLU)"""
+    depth: Literal[3, 5, 7] = 3
+    """Hadamax conv layers: 5 or 7 duplicate blocks 2 and 3 (without pooling the duplicates)"""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """the compute precision: bf16 runs the network under autocast (weights and optimizer stay fp32)"""
+
+    # PQN
+    learning_rate: float = 2.5e-4
+    """the learning rate of the RAdam optimizer"""
+    anneal_lr: bool = False
+    """if toggled, the learning rate decays linearly to 0 over training"""
+    num_steps: int = 32
+    """the number of steps each env runs per rollout"""
+    num_minibatches: int = 32
+    """the number of minibatches each rollout is split into"""
+    update_epochs: int = 2
+    """the number of passes over each rollout"""
+    gamma: float = 0.99
+    """the discount factor"""
+    q_lambda: float = 0.65
+    """the λ of the λ-returns"""
+    start_e: float = 1.0
+    """the starting epsilon of the epsilon-greedy exploration"""
+    end_e: float = 0.001
+    """the final epsilon"""
+    exploration_fraction: float = 0.1
+    """the fraction of `total_timesteps` over which epsilon decays linearly from start-e to end-e"""
+    max_grad_norm: float = 10.0
+    """the maximum global norm of the gradients"""
+    reward_scale: float = 1.0
+    """training rewards are multiplied by this (after sign-clipping on Atari); logged returns are raw"""
+
+
+# --------------------------------------------------------------------------------------------------
+# Environments: ale-py's C++ vector env for Atari, gymnasium's vector API for everything else.
+# --------------------------------------------------------------------------------------------------
+ATARI_SETTINGS = dict(
+    frameskip=4,
+    maxpool=True,  # max over the last two frames of each skip
+    grayscale=True,
+    img_height=84,
+    img_width=84,
+    stack_num=4,
+    noop_max=30,
+    use_fire_reset=True,
+    repeat_action_probability=0.0,
+    full_action_space=False,
+    max_num_frames_per_episode=108_000,  # 27,000 agent steps
+    reward_clipping=False,  # raw rewards, so whole-game scores can be logged; training clips them
+    episodic_life=False,  # ale-py's episodic_life restarts the whole game at a life loss
+)
+
+
+def atari_rom(env_id: str) -> str | None:
+    """The ale-py ROM name for `Pong-v5` / `ALE/Pong-v5` (`pong`), or None when env_id names no Atari game."""
+    from ale_py import roms
+
+    match = re.fullmatch(r"(?:ALE/)?([A-Za-z]+)-v5", env_id)
+    if match is None:
+        return None
+    rom = re.sub(r"(?<!^)(?=[A-Z])", "_", match.group(1)).lower()
+    return rom if rom in roms.get_all_rom_ids() else None
+
+
+def check_env_id(env_id: str) -> str | None:
+    """Returns the Atari ROM name (None for a gymnasium id); exits with close matches for an unknown id."""
+    rom = atari_rom(env_id)
+    if rom is not None or env_id in gym.registry:
+        return rom
+    from ale_py import roms
+
+    atari_ids = ["".join(part.title() for part in r.split("_")) + "-v5" for r in roms.get_all_rom_ids()]
+    close = difflib.get_close_matches(env_id.removeprefix("ALE/"), atari_ids + list(gym.registry), n=3, cutoff=0.6)
+    hint = f" Did you mean {', '.join(close)}?" if close else " Use an Atari game as `Pong-v5` or a gymnasium id."
+    raise SystemExit(f"error: unknown env id {env_id!r}.{hint}")
+
+
+class VecEnv:
+    """Vectorised envs with one interface over ale-py's AtariVectorEnv and gymnasium's vector envs.
+
+    Envs reset in the same step in which they end (so `obs` after a done is the first of the next
+    episode, and the real last observation is returned separately). On Atari, a life loss ends the
+    training episode when `life_loss` is set, while scores and lengths are counted over whole games.
+    """
+
+    def __init__(self, env_id: str, num_envs: int, seed: int, life_loss: bool = True):
+        rom = check_env_id(env_id)
+        self.is_atari = rom is not None
+        self.seed = seed
+        if self.is_atari:
+            from ale_py.vector_env import AtariVectorEnv
+
+            self.envs = AtariVectorEnv(
+                rom, num_envs, life_loss_info=life_loss, autoreset_mode="SameStep", **ATARI_SETTINGS
+            )
+        else:
+            self.envs = gym.make_vec(
+                env_id,
+                num_envs,
+                vectorization_mode="sync",
+                vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
+            )
+        if not isinstance(self.envs.single_action_space, gym.spaces.Discrete):
+            space = self.envs.single_action_space
+            self.envs.close()
+            raise SystemExit(f"error: {env_id} has a {type(space).__name__} action space; Q-learning needs Discrete actions.")
+        self.num_envs = num_envs
+        self.single_observation_space = self.envs.single_observation_space
+        self.num_actions = int(self.envs.single_action_space.n)
+        self.game_return = np.zeros(num_envs, dtype=np.float64)
+        self.game_length = np.zeros(num_envs, dtype=np.int64)
+
+    def reset(self) -> np.ndarray:
+        obs, info = self.envs.reset(seed=self.seed)
+        self.lives = info.get("lives")
+        self.game_return[:] = 0
+        self.game_length[:] = 0
+        return obs
+
+    def step(self, actions: np.ndarray):
+        """Returns obs, raw reward, terminated, truncated, final_obs and the games that ended.
+
+        final_obs is the real observation after this step (obs with the done envs' last observations
+        put back), for algorithms that bootstrap from it; `ended` is (env indices, scores, lengths).
+        """
+        obs, reward, terminated, truncated, info = self.envs.step(actions)
+        done = terminated | truncated
+        final_obs = obs
+        if done.any():
+            final_obs = obs.copy()
+            if self.is_atari:
+                final_obs[done] = info["final_obs"][done]
+            else:
+                final_obs[done] = np.stack(info["final_obs"][done])
+        self.game_return += reward
+        self.game_length += 1
+        if self.is_atari:
+            # A life loss keeps the game's life counter going down; a new game restarts it at its top.
+            game_over = truncated | (terminated & (info["lives"] >= self.lives))
+            self.lives = info["lives"]
+        else:
+            game_over = done
+        ended = np.flatnonzero(game_over)
+        scores, lengths = self.game_return[ended].copy(), self.game_length[ended].copy()
+        self.game_return[ended] = 0
+        self.game_length[ended] = 0
+        return obs, reward, terminated, truncated, final_obs, (ended, scores, lengths)
+
+    def close(self):
+        self.envs.close()
+
+
+# --------------------------------------------------------------------------------------------------
+# Encoders. Hadamax follows the authors' JAX reference: SAME padding with the extra row at the end,
+# LayerNorm over channels at every pixel, tanh GELU, -inf pool padding, JAX's truncated-normal inits.
+# --------------------------------------------------------------------------------------------------
+def variance_scaling_(weight: torch.Tensor, scale: float, mode: str) -> torch.Tensor:
+    """JAX's variance_scaling(scale, mode, "truncated_normal"): glorot=(1, fan_avg), he=(2, fan_in), lecun=(1, fan_in)."""
+    receptive = weight[0][0].numel() if weight.dim() > 2 else 1
+    fan_in, fan_out = weight.shape[1] * receptive, weight.shape[0] * receptive
+    fan = {"fan_in": fan_in, "fan_out": fan_out, "fan_avg": (fan_in + fan_out) / 2}[mode]
+    std = math.sqrt(scale / fan) / 0.87962566103423978  # the std of a unit normal truncated to [-2, 2]
+    with torch.no_grad():
+        return nn.init.trunc_normal_(weight, std=std, a=-2 * std, b=2 * std)
+
+
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """TensorFlow/JAX SAME padding of one axis: output ceil(size / stride), the odd pixel padded at the end."""
+    total = max((math.ceil(size / stride) - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+class ChannelLayerNorm(nn.Module):
+    """LayerNorm over the channels of an NCHW map, separately at every pixel (flax LayerNorm on NHWC)."""
+
+    def __init__(self, channels: int, eps: float = 1e-6):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # In channels_last memory both permutes are free views.
+        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps).permute(0, 3, 1, 2)
+
+
+class HadamaxBlock(nn.Module):
+    """MaxPool(act(LN(conv1(x))) * act(LN(conv2(x)))): two SAME conv branches multiplied element-wise."""
+
+    def __init__(self, in_channels, out_channels, kernel, stride=1, pool=0, pool_stride=1, pool_same=True,
+                 hadamard=True, activation="gelu"):
+        super().__init__()
+        self.kernel, self.stride = kernel, stride
+        self.pool, self.pool_stride, self.pool_same = pool, pool_stride, pool_same
+        self.convs = nn.ModuleList(nn.Conv2d(in_channels, out_channels, kernel, stride) for _ in range(2 if hadamard else 1))
+        self.norms = nn.ModuleList(ChannelLayerNorm(out_channels) for _ in self.convs)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        for conv in self.convs:
+            variance_scaling_(conv.weight, 1.0, "fan_avg")
+            nn.init.zeros_(conv.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        top, bottom = same_padding(x.shape[2], self.kernel, self.stride)
+        left, right = same_padding(x.shape[3], self.kernel, self.stride)
+        x = F.pad(x, (left, right, top, bottom))
+        out = None
+        for conv, norm in zip(self.convs, self.norms):
+            branch = self.act(norm(conv(x)))
+            out = branch if out is None else out * branch
+        if self.pool:
+            if self.pool_same:
+                top, bottom = same_padding(out.shape[2], self.pool, self.pool_stride)
+                left, right = same_padding(out.shape[3], self.pool, self.pool_stride)
+                out = F.pad(out, (left, right, top, bottom), value=float("-inf"))
+            out = F.max_pool2d(out, self.pool, self.pool_stride)
+        return out
+
+
+class Hadamax(nn.Module):
+    """The Hadamax encoder: uint8 (B, 4, 84, 84) -> 512 features (3 Hadamax blocks, Linear 512, LN, GELU)."""
+
+    def __init__(self, obs_shape, hadamard=True, maxpool=True, activation="gelu", depth=3):
+        super().__init__()
+        common = dict(hadamard=hadamard, activation=activation)
+        if maxpool:
+            first, second, third = (dict(stride=1, pool=4, pool_stride=4, pool_same=False),
+                                    dict(stride=1, pool=2, pool_stride=2), dict(stride=1, pool=3, pool_stride=1))
+        else:  # the Nature strides do the down-sampling
+            first, second, third = dict(stride=4), dict(stride=2), dict(stride=1)
+        repeats = (depth - 3) // 2
+        blocks = [HadamaxBlock(obs_shape[0], 32, 8, **first, **common), HadamaxBlock(32, 64, 4, **second, **common)]
+        blocks += [HadamaxBlock(64, 64, 4, **common) for _ in range(repeats)]
+        blocks += [HadamaxBlock(64, 64, 3, **third, **common)]
+        blocks += [HadamaxBlock(64, 64, 3, **common) for _ in range(repeats)]
+        self.blocks = nn.Sequential(*blocks, nn.Flatten())
+        with torch.no_grad():
+            flat = self.blocks(torch.zeros(1, *obs_shape)).shape[1]
+        self.fc = nn.Linear(flat, 512)
+        variance_scaling_(self.fc.weight, 2.0, "fan_in")
+        nn.init.zeros_(self.fc.bias)
+        self.norm = nn.LayerNorm(512, eps=1e-6)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        self.out_features = 512
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        return self.act(self.norm(self.fc(self.blocks(x))))
+
+
+class NatureEncoder(nn.Module):
+    """PQN's Nature CNN: 3 VALID convs (8/4, 4/2, 3/1), each LN(channels) + ReLU, then Linear 512, LN, ReLU."""
+
+    def __init__(self, obs_shape):
+        super().__init__()
+        layers = []
+        for in_channels, out_channels, kernel, stride in ((obs_shape[0], 32, 8, 4), (32, 64, 4, 2), (64, 64, 3, 1)):
+            layers += [nn.Conv2d(in_channels, out_channels, kernel, stride), ChannelLayerNorm(out_channels), nn.ReLU()]
+        self.convs = nn.Sequential(*layers, nn.Flatten())
+        with torch.no_grad():
+            flat = self.convs(torch.zeros(1, *obs_shape)).shape[1]
+        self.head = nn.Sequential(nn.Linear(flat, 512), nn.LayerNorm(512, eps=1e-6), nn.ReLU())
+        for module in self.modules():
+            if isinstance(module, (nn.Conv2d, nn.Linear)):
+                variance_scaling_(module.weight, 2.0, "fan_in")
+                nn.init.zeros_(module.bias)
+        self.out_features = 512
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        return self.head(self.convs(x))
+
+
+class ImpalaEncoder(nn.Module):
+    """Impala ResNet-15: 5 stages of conv 3x3, max-pool 3x3/2 SAME and two residual blocks; Linear 256, ReLU."""
+
+    def __init__(self, obs_shape, channels=(16, 32, 32, 64, 64)):
+        super().__init__()
+        self.stages = nn.ModuleList()
+        in_channels = obs_shape[0]
+        for out_channels in channels:
+            self.stages.append(nn.ModuleDict(dict(
+                conv=nn.Conv2d(in_channels, out_channels, 3, padding=1),
+                res=nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in range(4)),
+            )))
+            in_channels = out_channels
+        with torch.no_grad():
+            flat = self._torso(torch.zeros(1, *obs_shape)).shape[1]
+        self.fc = nn.Linear(flat, 256)
+        for module in self.modules():
+            if isinstance(module, (nn.Conv2d, nn.Linear)):
+                variance_scaling_(module.weight, 2.0, "fan_in")
+                nn.init.zeros_(module.bias)
+        self.out_features = 256
+
+    def _torso(self, x: torch.Tensor) -> torch.Tensor:
+        for stage in self.stages:
+            x = stage["conv"](x)
+            top, bottom = same_padding(x.shape[2], 3, 2)
+            left, right = same_padding(x.shape[3], 3, 2)
+            x = F.max_pool2d(F.pad(x, (left, right, top, bottom), value=float("-inf")), 3, 2)
+            for first, second in zip(stage["res"][0::2], stage["res"][1::2]):
+                x = x + second(F.relu(first(F.relu(x))))
+        return torch.flatten(F.relu(x), 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        return F.relu(self.fc(self._torso(x)))
+
+
+class MLPEncoder(nn.Module):
+    """For vector observations: 2 x 256 layers, each GELU(LN(x W1)) * GELU(LN(x W2)) (a Hadamax block
+    without conv and pooling) or, with hadamard=False, act(LN(x W)) as in PQN's MLP."""
+
+    def __init__(self, obs_dim, hadamard=True, activation="gelu", hidden=256, layers=2):
+        super().__init__()
+        branches = 2 if hadamard else 1
+        self.layers = nn.ModuleList()
+        for i in range(layers):
+            self.layers.append(nn.ModuleList(
+                nn.Sequential(nn.Linear(obs_dim if i == 0 else hidden, hidden), nn.LayerNorm(hidden, eps=1e-6))
+                for _ in range(branches)
+            ))
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                variance_scaling_(module.weight, 2.0, "fan_in")
+                nn.init.zeros_(module.bias)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        self.out_features = hidden
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.float()
+        for branches in self.layers:
+            out = None
+            for branch in branches:
+                h = self.act(branch(x))
+                out = h if out is None else out * h
+            x = out
+        return x
+
+
+def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, activation="gelu", depth=3) -> nn.Module:
+    """The encoder named by the args: images (C, H, W) get a CNN, flat vectors the MLP counterpart."""
+    if len(obs_shape) == 3:
+        if encoder == "hadamax":
+            return Hadamax(obs_shape, hadamard=hadamard, maxpool=maxpool, activation=activation, depth=depth)
+        return NatureEncoder(obs_shape) if encoder == "nature" else ImpalaEncoder(obs_shape)
+    if len(obs_shape) != 1:
+        raise SystemExit(f"error: observations of shape {tuple(obs_shape)} are neither images (C, H, W) nor vectors.")
+    if encoder == "impala":
+        raise SystemExit("error: --encoder impala needs image observations; use hadamax or nature.")
+    if encoder == "nature":  # PQN's LayerNorm + ReLU MLP
+        return MLPEncoder(obs_shape[0], hadamard=False, activation="relu")
+    return MLPEncoder(obs_shape[0], hadamard=hadamard, activation=activation)
+
+
+def tune_malloc():
+    """Stop glibc from returning large blocks to the OS: the eager network allocates and frees
+    tens of MB per layer, and page faults on fresh memory dominate the CPU profile otherwise."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL("libc.so.6")
+        except OSError:
+            return
+        M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+        libc.mallopt(M_MMAP_MAX, 0)
+        libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+
+
+def pick_device(cuda: bool) -> torch.device:
+    if cuda and not torch.cuda.is_available():
+        print("warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)", file=sys.stderr)
+    return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+
+
+def save_atomically(obj, path: str):
+    """torch.save to a temporary file, then rename: a crash mid-write never leaves a truncated file."""
+    tmp = f"{path}.tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------------------
+# PQN
+# --------------------------------------------------------------------------------------------------
+class QNetwork(nn.Module):
+    def __init__(self, encoder: nn.Module, num_actions: int):
+        super().__init__()
+        self.encoder = encoder
+        self.q = nn.Linear(encoder.out_features, num_actions)
+        variance_scaling_(self.q.weight, 1.0, "fan_in")
+        nn.init.zeros_(self.q.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.q(self.encoder(x))
+
+
+def lambda_returns(rewards, dones, q_max, last_q_max, gamma: float, q_lambda: float) -> torch.Tensor:
+    """λ-returns over a rollout of shape (T, N).
+
+    q_max[t] = max_a Q(o_t, a) as recorded while acting, last_q_max = max_a Q(o_T, a), dones[t] the
+    done flag after step t. The recursion starts from the one-step target of the last step.
+    """
+    returns = torch.empty_like(rewards)
+    next_return = rewards[-1] + gamma * (1.0 - dones[-1]) * last_q_max
+    returns[-1] = next_return
+    for t in range(rewards.shape[0] - 2, -1, -1):
+        bootstrap = (1.0 - q_lambda) * q_max[t + 1] + q_lambda * next_return
+        next_return = rewards[t] + gamma * (1.0 - dones[t]) * bootstrap
+        returns[t] = next_return
+    return returns
+
+
+def check_args(args: Args):
+    """Refuse sizes that cannot work before any env or network is built."""
+    for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "eval_episodes"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
+    if args.num_eval_envs < 0:
+        raise SystemExit(f"error: --num-eval-envs must be 0 or more, got {args.num_eval_envs}.")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        raise SystemExit(
+            f"error: --num-minibatches {args.num_minibatches} does not divide the rollout of "
+            f"{args.num_envs} envs x {args.num_steps} steps = {batch_size} transitions."
+        )
+    if args.total_timesteps < batch_size:
+        raise SystemExit(f"error: --total-timesteps {args.total_timesteps} is less than one rollout ({batch_size}).")
+    if not 0.0 <= args.q_lambda <= 1.0 or not 0.0 <= args.gamma <= 1.0:
+        raise SystemExit("error: --gamma and --q-lambda must lie in [0, 1].")
+
+
+def evaluate(model: nn.Module, env_id: str, episodes: int, seed: int, device: torch.device,
+             autocast_dtype=None, capture_frames: bool = False):
+    """Greedy (epsilon 0) whole-game scores of `model`; also the first game's frames when asked."""
+    num_envs = min(episodes, 8)
+    envs = VecEnv(env_id, num_envs, seed, life_loss=False)
+    obs = envs.reset()
+    scores, frames = [], []
+    model.eval()
+    while len(scores) < episodes:
+        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=autocast_dtype is not None):
+            actions = model(torch.as_tensor(obs, device=device)).argmax(1).cpu().numpy()
+        if capture_frames and not scores and envs.is_atari:
+            frames.append(obs[0, -1])
+        obs, _, _, _, _, (ended, game_scores, _) = envs.step(actions)
+        scores += game_scores.tolist()
+    envs.close()
+    model.train()
+    return scores[:episodes], frames
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401
+        except ImportError:
+            raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
+    tune_malloc()
+    device = pick_device(args.cuda)
+    num_updates = args.total_timesteps // (args.num_envs * args.num_steps)
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = batch_size // args.num_minibatches
+    run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+
+    # Training and greedy eval envs share one vector (the eval ones are the last num_eval_envs).
+    envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed)
+    obs_shape = envs.single_observation_space.shape
+    encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
+    q_network = QNetwork(encoder, envs.num_actions).to(device, memory_format=torch.channels_last)
+    optimizer = torch.optim.RAdam(q_network.parameters(), lr=args.learning_rate)
+    num_params = sum(p.numel() for p in q_network.parameters())
+    print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
+          f"{num_updates} updates on {device}")
+
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    with open(f"runs/{run_name}/args.json", "w") as f:
+        json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
+
+    n, eval_slice = args.num_envs, slice(args.num_envs, None)
+    obs_dtype = torch.uint8 if envs.is_atari else torch.float32
+    rollout_obs = torch.zeros((args.num_steps, n) + obs_shape, dtype=obs_dtype, device=device)
+    rollout_actions = torch.zeros((args.num_steps, n), dtype=torch.long, device=device)
+    rollout_rewards = torch.zeros((args.num_steps, n), device=device)
+    rollout_dones = torch.zeros((args.num_steps, n), device=device)
+    rollout_q_max = torch.zeros((args.num_steps, n), device=device)
+    use_bf16 = args.precision == "bf16"
+
+    global_step, start_time, last_print = 0, time.time(), 0.0
+    recent_returns = []
+    next_obs = torch.as_tensor(envs.reset(), device=device)
+    for update in range(1, num_updates + 1):
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (update - 1.0) / num_updates)
+        for step in range(args.num_steps):
+            epsilon = max(args.end_e, args.start_e + (args.end_e - args.start_e) * global_step
+                          / (args.exploration_fraction * args.total_timesteps))
+            with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+                q_values = q_network(next_obs).float()
+            q_max, greedy = q_values.max(1)
+            explore = torch.rand(n, device=device) < epsilon
+            random_actions = torch.randint(0, envs.num_actions, (n,), device=device)
+            actions = greedy.clone()
+            actions[:n] = torch.where(explore, random_actions, greedy[:n])
+            rollout_obs[step] = next_obs[:n]
+            rollout_actions[step] = actions[:n]
+            rollout_q_max[step] = q_max[:n]
+
+            obs, reward, terminated, truncated, _, (ended, scores, lengths) = envs.step(actions.cpu().numpy())
+            global_step += n
+            train_reward = np.sign(reward[:n]) if envs.is_atari else reward[:n]
+            rollout_rewards[step] = torch.as_tensor(train_reward * args.reward_scale, device=device)
+            rollout_dones[step] = torch.as_tensor((terminated | truncated)[:n], device=device)
+            next_obs = torch.as_tensor(obs, device=device)
+            for env_index, score, length in zip(ended, scores, lengths):
+                tag = "charts" if env_index < n else "eval"
+                writer.add_scalar(f"{tag}/episodic_return", score, global_step)
+                writer.add_scalar(f"{tag}/episodic_length", length, global_step)
+                if env_index < n:
+                    recent_returns = (recent_returns + [score])[-100:]
+
+        with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+            last_q_max = q_network(next_obs[:n]).float().max(1).values
+        returns = lambda_returns(rollout_rewards, rollout_dones, rollout_q_max, last_q_max, args.gamma, args.q_lambda)
+
+        b_obs = rollout_obs.reshape((-1,) + obs_shape)
+        b_actions, b_returns = rollout_actions.reshape(-1), returns.reshape(-1)
+        losses, q_taken = [], []
+        for epoch in range(args.update_epochs):
+            permutation = torch.randperm(batch_size, device=device)
+            for start in range(0, batch_size, minibatch_size):
+                index = permutation[start:start + minibatch_size]
+                with torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+                    q = q_network(b_obs[index]).float().gather(1, b_actions[index, None]).squeeze(1)
+                loss = 0.5 * F.mse_loss(q, b_returns[index])
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(q_network.parameters(), args.max_grad_norm)
+                optimizer.step()
+                losses.append(loss.detach())
+                q_taken.append(q.detach().mean())
+
+        sps = int(global_step / (time.time() - start_time))
+        writer.add_scalar("losses/td_loss", torch.stack(losses).mean().item(), global_step)
+        writer.add_scalar("losses/q_values", torch.stack(q_taken).mean().item(), global_step)
+        writer.add_scalar("charts/epsilon", epsilon, global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/SPS", sps, global_step)
+        if time.time() - last_print > 10 or update == num_updates:
+            last_print = time.time()
+            recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+            eta = (args.total_timesteps - global_step) / max(sps, 1)
+            print(f"step {global_step:>10,}/{args.total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  "
+                  f"epsilon {epsilon:.3f}  ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}", flush=True)
+
+    envs.close()
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.pt"
+        save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": envs.num_actions}, model_path)
+        print(f"model saved to {model_path}")
+        scores, frames = evaluate(q_network, args.env_id, args.eval_episodes, args.seed + 10_000, device,
+                                  torch.bfloat16 if use_bf16 else None, capture_frames=args.capture_video)
+        for i, score in enumerate(scores):
+            writer.add_scalar("eval/final_episodic_return", score, i)
+        with open(f"runs/{run_name}/eval.json", "w") as f:
+            json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
+        print(f"greedy evaluation over {len(scores)} games: mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
+        if args.capture_video and frames:
+            from gymnasium.utils.save_video import save_video
+
+            save_video([np.repeat(f[..., None], 3, axis=2) for f in frames], f"videos/{run_name}", fps=15,
+                       name_prefix="eval")
+    writer.close()
