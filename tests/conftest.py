@@ -1,0 +1,40 @@
+"""Shared test helpers: run a script as a user would (a subprocess in its own folder) and read its logs."""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+SCRIPTS = ["pqn_hadamax.py", "dqn_hadamax.py", "c51_hadamax.py", "rainbow_hadamax.py"]
+
+
+def run_script(script: str, *flags: str, cwd: pathlib.Path, timeout: float = 600, check: bool = True):
+    """Runs ROOT/script (or cwd/script when it was copied there) with flags; returns the CompletedProcess."""
+    path = cwd / script if (cwd / script).exists() else ROOT / script
+    proc = subprocess.run([sys.executable, str(path), *flags], cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} {' '.join(flags)} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def read_run(cwd: pathlib.Path) -> tuple[pathlib.Path, dict[str, list[tuple[int, float]]]]:
+    """The single run folder under cwd/runs and its scalars as {tag: [(step, value), ...]}."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (run_dir,) = (cwd / "runs").iterdir()
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    scalars = {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+    return run_dir, scalars
+
+
+def load_args(run_dir: pathlib.Path) -> dict:
+    return json.loads((run_dir / "args.json").read_text())
+
+
+@pytest.fixture
+def root() -> pathlib.Path:
+    return ROOT
