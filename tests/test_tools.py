@@ -291,3 +291,17 @@ def test_sweep_submitit_local(tmp_path, fake_script):
     assert finals == [100.0, 300.0]
     assert "0 to run" in sweep(tmp_path, *grid).stdout
     assert len(calls.read_text().splitlines()) == 2
+
+
+@pytest.mark.skipif(not (REPO / "pqn_hadamax.py").exists(), reason="pqn_hadamax.py not written yet")
+def test_sweep_with_pqn_hadamax_on_cartpole(tmp_path, monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # two runs share the 2 cores; spare them oversubscription
+    sweep(tmp_path, "--name", "cp", "--games", "CartPole-v1", "--seeds", 1, 2, "--workers", 2,
+          "--", "--total-timesteps", 2048, "--num-envs", 4, "--num-steps", 8)
+    done = [json.loads(m.read_text()) for m in sorted((tmp_path / "sweeps" / "cp").glob("*/done.json"))]
+    assert [d["seed"] for d in done] == [1, 2]
+    assert all(d["label"] == "pqn_hadamax_hadamax" and d["score_tag"] == ar.EVAL_TAG for d in done)
+    sweep(tmp_path, "collect", tmp_path / "sweeps" / "cp", "--csv-out", tmp_path / "cp.csv")
+    scores = ar.read_scores_csv(tmp_path / "cp.csv")
+    assert scores["pqn_hadamax_hadamax"]["CartPole"][0] == pytest.approx(np.mean([d["final_score"] for d in done]))
+    assert scores["pqn_hadamax_hadamax"]["CartPole"][0] >= 8  # a CartPole game lasts at least 8 steps
