@@ -21,6 +21,15 @@ Metrics (paper appendix, SPEC section 4), per agent:
   (shown as "-") unless the agent has every game of the subset.
 - > human: number of games with Z > 1.
 
+Plots and files written by --out DIR:
+- score_profile.png: fraction of games with Z > tau for tau from 0 to the best Z (at least 1,
+  at most 8), one line per agent.
+- improvement_A_vs_B.png: per-game improvement of A over B, 100 * (Z_A - Z_B) / |Z_B| percent
+  (|Z_B| floored at 0.01), sorted, on a symlog axis; A, B from --compare, else the first two agents.
+- learning_curves.png (runs folders only): one panel per game, return (Z when the game has
+  random/human scores, raw otherwise) against agent steps, mean over seeds, band = min to max.
+- summary.json: the table above, per-game Z and per-game raw means.
+
 A run's final score is the mean of `eval/episodic_return` over the last 10% of training steps
 (steps >= 0.9 * total_timesteps from args.json, or of the largest logged step without it); runs
 that log no eval returns use `charts/episodic_return` (whole-game unclipped training scores)
@@ -339,7 +348,7 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40) -> None:
 # ---------------------------------------------------------------- CLI
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("source", type=Path, help="scores CSV (game x agent) or a folder of TensorBoard runs")
     p.add_argument("--out", type=Path, help="write summary.json and PNG plots into this folder")
     p.add_argument("--compare", nargs=2, metavar=("A", "B"),
@@ -359,7 +368,8 @@ def main(argv=None) -> None:
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         z = normalized(scores)
-        strict = {a: {k: None if v != v else v for k, v in s.items()} for a, s in summary.items()}  # no NaN in JSON
+        # strict JSON has no NaN: undefined metrics (e.g. Atari-10 without its games) become null
+        strict = {a: {k: None if v != v else v for k, v in s.items()} for a, s in summary.items()}
         payload = {"summary": strict, "normalized": z, "raw_mean": per_game_means(scores)}
         (args.out / "summary.json").write_text(json.dumps(payload, indent=2) + "\n")
         if any(z.values()):

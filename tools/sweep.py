@@ -33,7 +33,7 @@ import shutil
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 TOOLS = Path(__file__).resolve().parent
@@ -89,7 +89,7 @@ def run_one(spec: dict) -> dict:
         raise RuntimeError(f"{spec['run_id']} exited with {rc}, see {run_dir / 'log.txt'}")
     tb_runs = sorted({p.parent for p in (run_dir / "runs").glob("*/events.out.tfevents.*")})
     if len(tb_runs) != 1:
-        raise RuntimeError(f"{spec['run_id']}: expected one TensorBoard run in {run_dir / 'runs'}, found {len(tb_runs)}")
+        raise RuntimeError(f"{spec['run_id']}: {len(tb_runs)} TensorBoard runs in {run_dir / 'runs'}, expected one")
     run = atari_report.read_run(tb_runs[0])
     result = {**spec, "tb_run": str(tb_runs[0]), "label": run["label"], "game": run["game"],
               "score_tag": run["tag"], "final_score": run["final"], "wall_s": round(time.time() - start, 1)}
@@ -102,15 +102,16 @@ def run_one(spec: dict) -> dict:
 def launch(args, todo: list[dict]) -> list[str]:
     """Run the unfinished specs; returns one error message per failed run."""
     if args.launcher == "local":
+        errors = []
         with ThreadPoolExecutor(args.workers) as pool:  # threads suffice: the work is in subprocesses
-            futures = [pool.submit(run_one, s) for s in todo]
-            errors = []
-            for s, f in zip(todo, futures):
+            futures = {pool.submit(run_one, s): s for s in todo}
+            for f in as_completed(futures):
                 if f.exception():
                     errors.append(str(f.exception()))
+                    print(f"failed {futures[f]['run_id']}", flush=True)
                 else:
-                    print(f"done {s['run_id']}: {f.result()['final_score']:.2f}", flush=True)
-            return errors
+                    print(f"done {futures[f]['run_id']}: {f.result()['final_score']:.2f}", flush=True)
+        return errors
 
     import submitit
 
@@ -136,7 +137,7 @@ def launch(args, todo: list[dict]) -> list[str]:
 
 def sweep(argv: list[str]) -> int:
     argv, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="flags after -- go to every run")
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--name", required=True, help="the sweep's name: its folder is ROOT/NAME")
     p.add_argument("--root", type=Path, default=Path("sweeps"))
     p.add_argument("--scripts", nargs="+", default=["pqn_hadamax.py"], help="paths, or names at the repo root")
