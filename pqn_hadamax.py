@@ -243,6 +243,13 @@ def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
     return total // 2, total - total // 2
 
 
+def pad_same(x: torch.Tensor, kernel: int, stride: int, value: float = 0.0) -> torch.Tensor:
+    """Pads an NCHW map for a SAME conv (value 0) or a SAME max-pool (value -inf)."""
+    top, bottom = same_padding(x.shape[2], kernel, stride)
+    left, right = same_padding(x.shape[3], kernel, stride)
+    return F.pad(x, (left, right, top, bottom), value=value)
+
+
 class ChannelLayerNorm(nn.Module):
     """LayerNorm over the channels of an NCHW map, separately at every pixel (flax LayerNorm on NHWC)."""
 
@@ -273,18 +280,14 @@ class HadamaxBlock(nn.Module):
             nn.init.zeros_(conv.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        top, bottom = same_padding(x.shape[2], self.kernel, self.stride)
-        left, right = same_padding(x.shape[3], self.kernel, self.stride)
-        x = F.pad(x, (left, right, top, bottom))
+        x = pad_same(x, self.kernel, self.stride)
         out = None
         for conv, norm in zip(self.convs, self.norms):
             branch = self.act(norm(conv(x)))
             out = branch if out is None else out * branch
         if self.pool:
             if self.pool_same:
-                top, bottom = same_padding(out.shape[2], self.pool, self.pool_stride)
-                left, right = same_padding(out.shape[3], self.pool, self.pool_stride)
-                out = F.pad(out, (left, right, top, bottom), value=float("-inf"))
+                out = pad_same(out, self.pool, self.pool_stride, float("-inf"))
             out = F.max_pool2d(out, self.pool, self.pool_stride)
         return out
 
@@ -368,9 +371,7 @@ class ImpalaEncoder(nn.Module):
     def _torso(self, x: torch.Tensor) -> torch.Tensor:
         for stage in self.stages:
             x = stage["conv"](x)
-            top, bottom = same_padding(x.shape[2], 3, 2)
-            left, right = same_padding(x.shape[3], 3, 2)
-            x = F.max_pool2d(F.pad(x, (left, right, top, bottom), value=float("-inf")), 3, 2)
+            x = F.max_pool2d(pad_same(x, 3, 2, float("-inf")), 3, 2)
             for first, second in zip(stage["res"][0::2], stage["res"][1::2]):
                 x = x + second(F.relu(first(F.relu(x))))
         return torch.flatten(F.relu(x), 1)
