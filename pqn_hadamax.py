@@ -193,26 +193,27 @@ class VecEnv:
     def step(self, actions: np.ndarray):
         """Returns obs, raw reward, terminated, truncated, final_obs and the games that ended.
 
-        final_obs is the real observation after this step (obs with the done envs' last observations
-        put back), for algorithms that bootstrap from it; `ended` is (env indices, scores, lengths).
+        final_obs is the real observation after this step (obs, with the last observations of the envs
+        whose game ended put back in place of their reset frames), for algorithms that bootstrap from it; `ended` is (env indices, scores, lengths).
         """
         obs, reward, terminated, truncated, info = self.envs.step(actions)
-        done = terminated | truncated
-        final_obs = obs
-        if done.any():
-            final_obs = obs.copy()
-            if self.is_atari:
-                final_obs[done] = info["final_obs"][done]
-            else:
-                final_obs[done] = np.stack(info["final_obs"][done])
         self.game_return += reward
         self.game_length += 1
         if self.is_atari:
-            # A life loss keeps the game's life counter going down; a new game restarts it at its top.
+            # A life loss counts the game's lives down; a new game starts again from the top.
             game_over = truncated | (terminated & (info["lives"] >= self.lives))
             self.lives = info["lives"]
         else:
-            game_over = done
+            game_over = terminated | truncated
+        final_obs = obs
+        if game_over.any():
+            # Only envs that reset hold their last observation apart: after a life loss the game goes on
+            # in obs (and ale-py's final_obs for such an env is stale).
+            final_obs = obs.copy()
+            if self.is_atari:
+                final_obs[game_over] = info["final_obs"][game_over]
+            else:
+                final_obs[game_over] = np.stack(info["final_obs"][game_over])
         ended = np.flatnonzero(game_over)
         scores, lengths = self.game_return[ended].copy(), self.game_length[ended].copy()
         self.game_return[ended] = 0

@@ -1,0 +1,65 @@
+"""The pieces every script repeats (single-file design) must stay identical: a drifted copy fails here."""
+
+import ast
+import pathlib
+
+import pytest
+
+from conftest import ROOT, SCRIPTS
+
+SHARED = ["ATARI_SETTINGS", "atari_rom", "check_env_id", "VecEnv", "variance_scaling_", "same_padding", "pad_same",
+          "ChannelLayerNorm", "HadamaxBlock", "Hadamax", "NatureEncoder", "ImpalaEncoder", "MLPEncoder", "make_encoder",
+          "tune_malloc", "pick_device", "save_atomically"]
+SHARED_ARGS = ["exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
+               "capture_video", "save_model", "eval_episodes", "env_id", "num_eval_envs", "encoder", "hadamard",
+               "maxpool", "activation", "depth", "precision"]
+
+
+def definitions(path: pathlib.Path) -> dict[str, str]:
+    """Top-level classes, functions and assignments by name, with each Args field (and its docstring)."""
+    source = path.read_text()
+    tree = ast.parse(source)
+    found = {}
+    for node in tree.body:
+        if isinstance(node, (ast.ClassDef, ast.FunctionDef)):
+            found[node.name] = ast.get_source_segment(source, node)
+        elif isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Name):
+            found[node.targets[0].id] = ast.get_source_segment(source, node)
+        if isinstance(node, ast.ClassDef) and node.name == "Args":
+            body = node.body
+            for i, item in enumerate(body):
+                if isinstance(item, ast.AnnAssign):
+                    doc = body[i + 1] if i + 1 < len(body) and isinstance(body[i + 1], ast.Expr) else None
+                    found[f"Args.{item.target.id}"] = ast.get_source_segment(source, item) + (
+                        "\n" + ast.get_source_segment(source, doc) if doc else "")
+    return found
+
+
+def present_scripts():
+    return [s for s in SCRIPTS if (ROOT / s).exists()]
+
+
+def test_the_main_script_defines_every_shared_piece():
+    defs = definitions(ROOT / "pqn_hadamax.py")
+    assert set(SHARED) <= set(defs)
+    assert {f"Args.{name}" for name in SHARED_ARGS} <= set(defs)
+
+
+@pytest.mark.parametrize("script", [s for s in SCRIPTS if s != "pqn_hadamax.py"])
+def test_shared_pieces_are_identical(script):
+    if not (ROOT / script).exists():
+        pytest.fail(f"{script} is missing")
+    reference, other = definitions(ROOT / "pqn_hadamax.py"), definitions(ROOT / script)
+    for name in SHARED + [f"Args.{a}" for a in SHARED_ARGS]:
+        assert name in other, f"{script} lacks {name}"
+        assert other[name] == reference[name], f"{name} in {script} differs from pqn_hadamax.py"
+
+
+def test_no_script_imports_another_project_file():
+    local = {p.stem for p in ROOT.glob("*.py")} | {"tools", "tests", "conftest"}
+    for script in present_scripts():
+        for node in ast.walk(ast.parse((ROOT / script).read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            for name in names:
+                assert name.split(".")[0] not in local, f"{script} imports {name}"
