@@ -448,10 +448,77 @@ def pick_device(cuda: bool) -> torch.device:
 
 
 def save_atomically(obj, path: str):
-    """torch.save to a temporary file, then rename: a crash mid-write never leaves a truncated file."""
+    """torch.save to a temporary file, fsync, then rename: a kill or a full disk mid-write leaves the
+    previous file at `path` intact (and no temporary file behind)."""
     tmp = f"{path}.tmp"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(obj, tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def load_checkpoint(path: str, script: str) -> dict:
+    """A checkpoint written by `script`; a missing, corrupt or foreign file exits with one line."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise SystemExit(f"error: --resume {path}: no such file.")
+    except Exception as e:
+        raise SystemExit(f"error: --resume {path} is not a readable checkpoint ({type(e).__name__}); pick an intact one.")
+    if not isinstance(checkpoint, dict) or "script" not in checkpoint:
+        raise SystemExit(f"error: --resume {path} is not a checkpoint of these scripts.")
+    if checkpoint["script"] != script:
+        raise SystemExit(f"error: --resume {path} was written by {checkpoint['script']}, not {script}.")
+    return checkpoint
+
+
+def rng_states() -> dict:
+    """Every random generator a run draws from, for checkpoints that resume bit for bit."""
+    states = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def set_rng_states(states: dict):
+    random.setstate(states["python"])
+    np.random.set_state(states["numpy"])
+    torch.set_rng_state(states["torch"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+def srank(features: torch.Tensor, delta: float = 0.01) -> int:
+    """Effective rank: the fewest singular values whose sum reaches a (1 - delta) share of the total."""
+    singular_values = torch.linalg.svdvals(features.double())
+    cumulative = torch.cumsum(singular_values, 0)
+    return int((cumulative < (1.0 - delta) * cumulative[-1]).sum().item()) + 1
+
+
+def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, float]:
+    """The paper's representation analysis on one batch: srank of each Hadamax block's (or Nature conv
+    layer's) output and of the penultimate features, and the fraction of penultimate units whose
+    variance over the batch is below 1e-4 (dead units)."""
+    captured = []
+    hooked = [m for m in encoder.modules() if isinstance(m, HadamaxBlock)]
+    if isinstance(encoder, NatureEncoder):
+        hooked = [m for m in encoder.convs if isinstance(m, nn.ReLU)]
+    hooks = [m.register_forward_hook(lambda module, inputs, output: captured.append(output)) for m in hooked]
+    try:
+        with torch.no_grad():
+            penultimate = encoder(obs).float()
+    finally:
+        for hook in hooks:
+            hook.remove()
+    metrics = {f"representation/srank_layer{i + 1}": srank(h.float().flatten(1)) for i, h in enumerate(captured)}
+    metrics["representation/srank_penultimate"] = srank(penultimate)
+    metrics["representation/dead_fraction"] = (penultimate.var(0) < 1e-4).float().mean().item()
+    return metrics
 
 
 # --------------------------------------------------------------------------------------------------
