@@ -102,6 +102,8 @@ class Args:
     """the maximum global norm of the gradients"""
     reward_scale: float = 1.0
     """training rewards are multiplied by this (after sign-clipping on Atari); logged returns are raw"""
+    compile: bool = False
+    """if toggled, torch.compile the acting network (on a GPU also training, with CUDA graphs); slower to start"""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -552,6 +554,71 @@ def lambda_returns(rewards, dones, q_max, last_q_max, gamma: float, q_lambda: fl
     return returns
 
 
+def make_optimizer(q_network: nn.Module, learning_rate: float) -> torch.optim.Optimizer:
+    """RAdam with the multi-tensor (foreach) update: the same update rule as the per-tensor loop, in a
+    few kernels over all parameters instead of ~10 per tensor (it differs from that loop only by rounding)."""
+    return torch.optim.RAdam(q_network.parameters(), lr=learning_rate, foreach=True)
+
+
+def act(q_network: nn.Module, obs: torch.Tensor, epsilon: float, num_train: int, num_actions: int, bf16: bool):
+    """One acting pass over all envs: epsilon-greedy actions for the first num_train (training) envs, greedy
+    ones for the eval envs after them, and max_a Q(o, a) of the training envs. Stays on the device."""
+    with torch.inference_mode(), torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
+        q_max, actions = q_network(obs).float().max(1)
+        explore = torch.rand(num_train, device=obs.device) < epsilon
+        random_actions = torch.randint(0, num_actions, (num_train,), device=obs.device)
+        actions[:num_train] = torch.where(explore, random_actions, actions[:num_train])
+    return actions, q_max[:num_train]
+
+
+def max_q(q_network: nn.Module, obs: torch.Tensor, bf16: bool) -> torch.Tensor:
+    """max_a Q(o, a) without gradient. Called on the whole env vector (the acting pass's batch), so that
+    --compile reuses the acting graph instead of compiling another one for the training envs alone."""
+    with torch.inference_mode(), torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
+        return q_network(obs).float().max(1).values
+
+
+def train_step(q_network: nn.Module, optimizer: torch.optim.Optimizer, obs: torch.Tensor, actions: torch.Tensor,
+               returns: torch.Tensor, max_grad_norm: float, bf16: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """One gradient step on 0.5 * mean (Q(o, a) - G)^2; returns the loss and the mean Q(o, a) (no host sync)."""
+    with torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
+        q = q_network(obs).float().gather(1, actions[:, None]).squeeze(1)
+    loss = 0.5 * F.mse_loss(q, returns)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(q_network.parameters(), max_grad_norm, foreach=True)
+    optimizer.step()
+    return loss.detach(), q.detach().mean()
+
+
+def train_on_rollout(q_network: nn.Module, optimizer: torch.optim.Optimizer, b_obs: torch.Tensor,
+                     b_actions: torch.Tensor, b_returns: torch.Tensor, update_epochs: int, num_minibatches: int,
+                     max_grad_norm: float, bf16: bool):
+    """update_epochs passes over the rollout in num_minibatches shuffled minibatches; mean loss and mean Q."""
+    batch_size = b_obs.shape[0]
+    minibatch_size = batch_size // num_minibatches
+    losses, q_taken = [], []
+    for epoch in range(update_epochs):
+        permutation = torch.randperm(batch_size, device=b_obs.device)
+        for start in range(0, batch_size, minibatch_size):
+            index = permutation[start:start + minibatch_size]
+            loss, q = train_step(q_network, optimizer, b_obs[index], b_actions[index], b_returns[index],
+                                 max_grad_norm, bf16)
+            losses.append(loss)
+            q_taken.append(q)
+    return torch.stack(losses).mean(), torch.stack(q_taken).mean()
+
+
+def compile_networks(q_network: nn.Module, device: torch.device) -> tuple[nn.Module, nn.Module]:
+    """The networks for acting and for training under --compile. On a GPU both are compiled with CUDA
+    graphs ("reduce-overhead"). On the CPU only acting is: Inductor's fused backward of this network ran
+    slower than the eager one there (benchmarks/speed.py measures both)."""
+    if device.type == "cuda":
+        compiled = torch.compile(q_network, mode="reduce-overhead", dynamic=False)
+        return compiled, compiled
+    return torch.compile(q_network, dynamic=False), q_network
+
+
 def check_args(args: Args):
     """Refuse sizes that cannot work before any env or network is built."""
     for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "eval_episodes"):
@@ -602,8 +669,6 @@ if __name__ == "__main__":
     tune_malloc()
     device = pick_device(args.cuda)
     num_updates = args.total_timesteps // (args.num_envs * args.num_steps)
-    batch_size = args.num_envs * args.num_steps
-    minibatch_size = batch_size // args.num_minibatches
     run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
 
     random.seed(args.seed)
@@ -616,7 +681,9 @@ if __name__ == "__main__":
     obs_shape = envs.single_observation_space.shape
     encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
     q_network = QNetwork(encoder, envs.num_actions).to(device, memory_format=torch.channels_last)
-    optimizer = torch.optim.RAdam(q_network.parameters(), lr=args.learning_rate)
+    optimizer = make_optimizer(q_network, args.learning_rate)
+    # --compile: separate compiled networks for acting and training (sharing q_network's parameters).
+    acting_network, training_network = compile_networks(q_network, device) if args.compile else (q_network,) * 2
     num_params = sum(p.numel() for p in q_network.parameters())
     print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
           f"{num_updates} updates on {device}")
@@ -649,16 +716,10 @@ if __name__ == "__main__":
         for step in range(args.num_steps):
             epsilon = max(args.end_e, args.start_e + (args.end_e - args.start_e) * global_step
                           / (args.exploration_fraction * args.total_timesteps))
-            with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                q_values = q_network(next_obs).float()
-            q_max, greedy = q_values.max(1)
-            explore = torch.rand(n, device=device) < epsilon
-            random_actions = torch.randint(0, envs.num_actions, (n,), device=device)
-            actions = greedy.clone()
-            actions[:n] = torch.where(explore, random_actions, greedy[:n])
+            actions, q_max = act(acting_network, next_obs, epsilon, n, envs.num_actions, use_bf16)
             rollout_obs[step] = next_obs[:n]
             rollout_actions[step] = actions[:n]
-            rollout_q_max[step] = q_max[:n]
+            rollout_q_max[step] = q_max
 
             obs, reward, terminated, truncated, _, (ended, scores, lengths) = envs.step(actions.cpu().numpy())
             global_step += n
@@ -673,30 +734,17 @@ if __name__ == "__main__":
                 if env_index < n:
                     recent_returns = (recent_returns + [score])[-100:]
 
-        with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-            last_q_max = q_network(next_obs[:n]).float().max(1).values
+        last_q_max = max_q(acting_network, next_obs, use_bf16)[:n]
         returns = lambda_returns(rollout_rewards, rollout_dones, rollout_q_max, last_q_max, args.gamma, args.q_lambda)
 
         b_obs = rollout_obs.reshape((-1,) + obs_shape)
         b_actions, b_returns = rollout_actions.reshape(-1), returns.reshape(-1)
-        losses, q_taken = [], []
-        for epoch in range(args.update_epochs):
-            permutation = torch.randperm(batch_size, device=device)
-            for start in range(0, batch_size, minibatch_size):
-                index = permutation[start:start + minibatch_size]
-                with torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                    q = q_network(b_obs[index]).float().gather(1, b_actions[index, None]).squeeze(1)
-                loss = 0.5 * F.mse_loss(q, b_returns[index])
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                nn.utils.clip_grad_norm_(q_network.parameters(), args.max_grad_norm)
-                optimizer.step()
-                losses.append(loss.detach())
-                q_taken.append(q.detach().mean())
+        td_loss, q_taken = train_on_rollout(training_network, optimizer, b_obs, b_actions, b_returns,
+                                            args.update_epochs, args.num_minibatches, args.max_grad_norm, use_bf16)
 
         sps = int(global_step / (time.time() - start_time))
-        writer.add_scalar("losses/td_loss", torch.stack(losses).mean().item(), global_step)
-        writer.add_scalar("losses/q_values", torch.stack(q_taken).mean().item(), global_step)
+        writer.add_scalar("losses/td_loss", td_loss.item(), global_step)  # one host sync per update
+        writer.add_scalar("losses/q_values", q_taken.item(), global_step)
         writer.add_scalar("charts/epsilon", epsilon, global_step)
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
