@@ -1,0 +1,1105 @@
+"""Hadamax-Rainbow: Rainbow DQN (Hessel et al., 2018) with the Hadamax encoder, in one file.
+
+All six Rainbow components on top of the Hadamax encoder's 512 features (CleanRL's defaults, SPEC 3):
+factorised-Gaussian noisy linear layers (the only exploration), dueling value/advantage streams over a
+51-atom distribution on [-10, 10] (C51), double-Q action selection for the distributional target,
+3-step returns, prioritized replay (sum tree, alpha 0.5, beta 0.4 -> 1.0), and a target network.
+
+The replay memory stores one frame per transition (uint8 84x84 on Atari) and rebuilds the 4-frame
+stacks at sample time exactly as ale-py's vector env builds them; n-step returns never cross an
+episode end and the last transitions of an episode are kept with their shorter returns.
+
+    python rainbow_hadamax.py --env-id Breakout-v5
+    python rainbow_hadamax.py --env-id CartPole-v1 --total-timesteps 30000 --learning-starts 1000 \
+        --train-frequency 1 --target-network-frequency 500 --learning-rate 1e-3 --v-min 0 --v-max 100
+"""
+
+import ctypes
+import difflib
+import json
+import math
+import os
+import random
+import re
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (part of the run folder's name)"""
+    seed: int = 1
+    """seed of the experiment (envs, exploration and weights)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic algorithms where available"""
+    cuda: bool = True
+    """if toggled, use the GPU when one is visible (a warning, then the CPU, when none is)"""
+    track: bool = False
+    """if toggled, log the run to Weights and Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "hadamax"
+    """the Weights and Biases project name"""
+    wandb_entity: str | None = None
+    """the Weights and Biases entity (team)"""
+    capture_video: bool = False
+    """if toggled, save videos of the final greedy evaluation to `videos/{run_name}` (needs `pip install moviepy`)"""
+    save_model: bool = False
+    """if toggled, save the weights and args to `runs/{run_name}` and evaluate them greedily"""
+    eval_episodes: int = 10
+    """number of greedy games played by the evaluation after `--save-model`"""
+
+    # Environment
+    env_id: str = "Breakout-v5"
+    """the environment id: an Atari game as `Pong-v5` or `ALE/Pong-v5`, or any gymnasium id with discrete actions"""
+    total_timesteps: int = 10_000_000
+    """total agent steps over all training envs (Atari frames = 4 x agent steps)"""
+    num_envs: int = 1
+    """the number of parallel training environments (each vector step adds num_envs transitions)"""
+    num_eval_envs: int = 4
+    """the number of extra environments played greedily alongside training (logged as eval/episodic_return)"""
+
+    # Encoder
+    encoder: Literal["hadamax", "nature", "impala"] = "hadamax"
+    """the encoder: Hadamax, the Nature CNN baseline, or Impala ResNet-15 (MLP counterparts on vector observations)"""
+    hadamard: bool = True
+    """ablation switch: with --no-hadamard every Hadamax block keeps one branch (no Hadamard product)"""
+    maxpool: bool = True
+    """ablation switch: with --no-maxpool the Hadamax blocks drop max-pooling and take the Nature strides back"""
+    activation: Literal["gelu", "relu"] = "gelu"
+    """ablation switch: the Hadamax activation (tanh-approximated GELU, or ReLU)"""
+    depth: Literal[3, 5, 7] = 3
+    """Hadamax conv layers: 5 or 7 duplicate blocks 2 and 3 (without pooling the duplicates)"""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """the compute precision: bf16 runs the network under autocast (weights and optimizer stay fp32)"""
+
+    # Rainbow (CleanRL's rainbow_atari.py defaults)
+    learning_rate: float = 6.25e-5
+    """the learning rate of the Adam optimizer"""
+    adam_eps: float = 1.5e-4
+    """the epsilon of the Adam optimizer"""
+    buffer_size: int = 1_000_000
+    """the replay memory size in frames (one per transition, plus one per game end for its real last frame)"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    tau: float = 1.0
+    """the target network update rate (1: a hard copy)"""
+    target_network_frequency: int = 8000
+    """the agent steps between target network updates"""
+    batch_size: int = 32
+    """the batch size of samples from the replay memory"""
+    learning_starts: int = 80_000
+    """the agent step at which learning starts"""
+    train_frequency: int = 4
+    """agent steps per gradient step (with N envs, N / train-frequency gradient steps per vector step)"""
+    n_step: int = 3
+    """the number of steps of the n-step returns"""
+    prioritized_replay_alpha: float = 0.5
+    """the prioritization exponent alpha of the prioritized replay"""
+    prioritized_replay_beta: float = 0.4
+    """the initial importance-sampling exponent beta, annealed linearly to 1 over training"""
+    prioritized_replay_eps: float = 1e-6
+    """added to the per-sample losses to make the priorities"""
+    n_atoms: int = 51
+    """the number of atoms of the return distribution"""
+    v_min: float = -10
+    """the return lower bound (the first atom)"""
+    v_max: float = 10
+    """the return upper bound (the last atom)"""
+    noisy_sigma0: float = 0.5
+    """the initial noise scale sigma0 of the factorised Gaussian noisy layers"""
+
+
+# --------------------------------------------------------------------------------------------------
+# Environments: ale-py's C++ vector env for Atari, gymnasium's vector API for everything else.
+# --------------------------------------------------------------------------------------------------
+ATARI_SETTINGS = dict(
+    frameskip=4,
+    maxpool=True,  # max over the last two frames of each skip
+    grayscale=True,
+    img_height=84,
+    img_width=84,
+    stack_num=4,
+    noop_max=30,
+    use_fire_reset=True,
+    repeat_action_probability=0.0,
+    full_action_space=False,
+    max_num_frames_per_episode=108_000,  # 27,000 agent steps
+    reward_clipping=False,  # raw rewards, so whole-game scores can be logged; training clips them
+    episodic_life=False,  # ale-py's episodic_life restarts the whole game at a life loss
+)
+
+
+def atari_rom(env_id: str) -> str | None:
+    """The ale-py ROM name for `Pong-v5` / `ALE/Pong-v5` (`pong`), or None when env_id names no Atari game."""
+    from ale_py import roms
+
+    match = re.fullmatch(r"(?:ALE/)?([A-Za-z]+)-v5", env_id)
+    if match is None:
+        return None
+    rom = re.sub(r"(?<!^)(?=[A-Z])", "_", match.group(1)).lower()
+    return rom if rom in roms.get_all_rom_ids() else None
+
+
+def check_env_id(env_id: str) -> str | None:
+    """Returns the Atari ROM name (None for a gymnasium id); exits with close matches for an unknown id."""
+    rom = atari_rom(env_id)
+    if rom is not None or env_id in gym.registry:
+        return rom
+    from ale_py import roms
+
+    atari_ids = ["".join(part.title() for part in r.split("_")) + "-v5" for r in roms.get_all_rom_ids()]
+    close = difflib.get_close_matches(env_id.removeprefix("ALE/"), atari_ids + list(gym.registry), n=3, cutoff=0.6)
+    hint = f" Did you mean {', '.join(close)}?" if close else " Use an Atari game as `Pong-v5` or a gymnasium id."
+    raise SystemExit(f"error: unknown env id {env_id!r}.{hint}")
+
+
+class VecEnv:
+    """Vectorised envs with one interface over ale-py's AtariVectorEnv and gymnasium's vector envs.
+
+    Envs reset in the same step in which they end (so `obs` after a done is the first of the next
+    episode, and the real last observation is returned separately). On Atari, a life loss ends the
+    training episode when `life_loss` is set, while scores and lengths are counted over whole games.
+    """
+
+    def __init__(self, env_id: str, num_envs: int, seed: int, life_loss: bool = True):
+        rom = check_env_id(env_id)
+        self.is_atari = rom is not None
+        self.seed = seed
+        if self.is_atari:
+            from ale_py.vector_env import AtariVectorEnv
+
+            self.envs = AtariVectorEnv(
+                rom, num_envs, life_loss_info=life_loss, autoreset_mode="SameStep", **ATARI_SETTINGS
+            )
+        else:
+            self.envs = gym.make_vec(
+                env_id,
+                num_envs,
+                vectorization_mode="sync",
+                vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
+            )
+        if not isinstance(self.envs.single_action_space, gym.spaces.Discrete):
+            space = self.envs.single_action_space
+            self.envs.close()
+            raise SystemExit(f"error: {env_id} has a {type(space).__name__} action space; Q-learning needs Discrete actions.")
+        self.num_envs = num_envs
+        self.single_observation_space = self.envs.single_observation_space
+        self.num_actions = int(self.envs.single_action_space.n)
+        self.game_return = np.zeros(num_envs, dtype=np.float64)
+        self.game_length = np.zeros(num_envs, dtype=np.int64)
+
+    def reset(self) -> np.ndarray:
+        obs, info = self.envs.reset(seed=self.seed)
+        self.lives = info.get("lives")
+        self.game_return[:] = 0
+        self.game_length[:] = 0
+        return obs
+
+    def step(self, actions: np.ndarray):
+        """Returns obs, raw reward, terminated, truncated, final_obs and the games that ended.
+
+        final_obs is the real observation after this step (obs, with the last observations of the envs
+        whose game ended put back in place of their reset frames), for algorithms that bootstrap from it; `ended` is (env indices, scores, lengths).
+        """
+        obs, reward, terminated, truncated, info = self.envs.step(actions)
+        self.game_return += reward
+        self.game_length += 1
+        if self.is_atari:
+            # A life loss counts the game's lives down; a new game starts again from the top.
+            game_over = truncated | (terminated & (info["lives"] >= self.lives))
+            self.lives = info["lives"]
+        else:
+            game_over = terminated | truncated
+        final_obs = obs
+        if game_over.any():
+            # Only envs that reset hold their last observation apart: after a life loss the game goes on
+            # in obs (and ale-py's final_obs for such an env is stale).
+            final_obs = obs.copy()
+            if self.is_atari:
+                final_obs[game_over] = info["final_obs"][game_over]
+            else:
+                final_obs[game_over] = np.stack(info["final_obs"][game_over])
+        ended = np.flatnonzero(game_over)
+        scores, lengths = self.game_return[ended].copy(), self.game_length[ended].copy()
+        self.game_return[ended] = 0
+        self.game_length[ended] = 0
+        return obs, reward, terminated, truncated, final_obs, (ended, scores, lengths)
+
+    def close(self):
+        self.envs.close()
+
+
+# --------------------------------------------------------------------------------------------------
+# Encoders. Hadamax follows the authors' JAX reference: SAME padding with the extra row at the end,
+# LayerNorm over channels at every pixel, tanh GELU, -inf pool padding, JAX's truncated-normal inits.
+# --------------------------------------------------------------------------------------------------
+def variance_scaling_(weight: torch.Tensor, scale: float, mode: str) -> torch.Tensor:
+    """JAX's variance_scaling(scale, mode, "truncated_normal"): glorot=(1, fan_avg), he=(2, fan_in), lecun=(1, fan_in)."""
+    receptive = weight[0][0].numel() if weight.dim() > 2 else 1
+    fan_in, fan_out = weight.shape[1] * receptive, weight.shape[0] * receptive
+    fan = {"fan_in": fan_in, "fan_out": fan_out, "fan_avg": (fan_in + fan_out) / 2}[mode]
+    std = math.sqrt(scale / fan) / 0.87962566103423978  # the std of a unit normal truncated to [-2, 2]
+    with torch.no_grad():
+        return nn.init.trunc_normal_(weight, std=std, a=-2 * std, b=2 * std)
+
+
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """TensorFlow/JAX SAME padding of one axis: output ceil(size / stride), the odd pixel padded at the end."""
+    total = max((math.ceil(size / stride) - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+def pad_same(x: torch.Tensor, kernel: int, stride: int, value: float = 0.0) -> torch.Tensor:
+    """Pads an NCHW map for a SAME conv (value 0) or a SAME max-pool (value -inf)."""
+    top, bottom = same_padding(x.shape[2], kernel, stride)
+    left, right = same_padding(x.shape[3], kernel, stride)
+    return F.pad(x, (left, right, top, bottom), value=value)
+
+
+class ChannelLayerNorm(nn.Module):
+    """LayerNorm over the channels of an NCHW map, separately at every pixel (flax LayerNorm on NHWC)."""
+
+    def __init__(self, channels: int, eps: float = 1e-6):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # In channels_last memory both permutes are free views.
+        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps).permute(0, 3, 1, 2)
+
+
+class HadamaxBlock(nn.Module):
+    """MaxPool(act(LN(conv1(x))) * act(LN(conv2(x)))): two SAME conv branches multiplied element-wise."""
+
+    def __init__(self, in_channels, out_channels, kernel, stride=1, pool=0, pool_stride=1, pool_same=True,
+                 hadamard=True, activation="gelu"):
+        super().__init__()
+        self.kernel, self.stride = kernel, stride
+        self.pool, self.pool_stride, self.pool_same = pool, pool_stride, pool_same
+        self.convs = nn.ModuleList(nn.Conv2d(in_channels, out_channels, kernel, stride) for _ in range(2 if hadamard else 1))
+        self.norms = nn.ModuleList(ChannelLayerNorm(out_channels) for _ in self.convs)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        for conv in self.convs:
+            variance_scaling_(conv.weight, 1.0, "fan_avg")
+            nn.init.zeros_(conv.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = pad_same(x, self.kernel, self.stride)
+        out = None
+        for conv, norm in zip(self.convs, self.norms):
+            branch = self.act(norm(conv(x)))
+            out = branch if out is None else out * branch
+        if self.pool:
+            if self.pool_same:
+                out = pad_same(out, self.pool, self.pool_stride, float("-inf"))
+            out = F.max_pool2d(out, self.pool, self.pool_stride)
+        return out
+
+
+class Hadamax(nn.Module):
+    """The Hadamax encoder: uint8 (B, 4, 84, 84) -> 512 features (3 Hadamax blocks, Linear 512, LN, GELU)."""
+
+    def __init__(self, obs_shape, hadamard=True, maxpool=True, activation="gelu", depth=3):
+        super().__init__()
+        common = dict(hadamard=hadamard, activation=activation)
+        if maxpool:
+            first, second, third = (dict(stride=1, pool=4, pool_stride=4, pool_same=False),
+                                    dict(stride=1, pool=2, pool_stride=2), dict(stride=1, pool=3, pool_stride=1))
+        else:  # the Nature strides do the down-sampling
+            first, second, third = dict(stride=4), dict(stride=2), dict(stride=1)
+        repeats = (depth - 3) // 2
+        blocks = [HadamaxBlock(obs_shape[0], 32, 8, **first, **common), HadamaxBlock(32, 64, 4, **second, **common)]
+        blocks += [HadamaxBlock(64, 64, 4, **common) for _ in range(repeats)]
+        blocks += [HadamaxBlock(64, 64, 3, **third, **common)]
+        blocks += [HadamaxBlock(64, 64, 3, **common) for _ in range(repeats)]
+        self.blocks = nn.Sequential(*blocks, nn.Flatten())
+        with torch.no_grad():
+            flat = self.blocks(torch.zeros(1, *obs_shape)).shape[1]
+        self.fc = nn.Linear(flat, 512)
+        variance_scaling_(self.fc.weight, 2.0, "fan_in")
+        nn.init.zeros_(self.fc.bias)
+        self.norm = nn.LayerNorm(512, eps=1e-6)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        self.out_features = 512
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        return self.act(self.norm(self.fc(self.blocks(x))))
+
+
+class NatureEncoder(nn.Module):
+    """PQN's Nature CNN: 3 VALID convs (8/4, 4/2, 3/1), each LN(channels) + ReLU, then Linear 512, LN, ReLU."""
+
+    def __init__(self, obs_shape):
+        super().__init__()
+        layers = []
+        for in_channels, out_channels, kernel, stride in ((obs_shape[0], 32, 8, 4), (32, 64, 4, 2), (64, 64, 3, 1)):
+            layers += [nn.Conv2d(in_channels, out_channels, kernel, stride), ChannelLayerNorm(out_channels), nn.ReLU()]
+        self.convs = nn.Sequential(*layers, nn.Flatten())
+        with torch.no_grad():
+            flat = self.convs(torch.zeros(1, *obs_shape)).shape[1]
+        self.head = nn.Sequential(nn.Linear(flat, 512), nn.LayerNorm(512, eps=1e-6), nn.ReLU())
+        for module in self.modules():
+            if isinstance(module, (nn.Conv2d, nn.Linear)):
+                variance_scaling_(module.weight, 2.0, "fan_in")
+                nn.init.zeros_(module.bias)
+        self.out_features = 512
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        return self.head(self.convs(x))
+
+
+class ImpalaEncoder(nn.Module):
+    """Impala ResNet-15: 5 stages of conv 3x3, max-pool 3x3/2 SAME and two residual blocks; Linear 256, ReLU."""
+
+    def __init__(self, obs_shape, channels=(16, 32, 32, 64, 64)):
+        super().__init__()
+        self.stages = nn.ModuleList()
+        in_channels = obs_shape[0]
+        for out_channels in channels:
+            self.stages.append(nn.ModuleDict(dict(
+                conv=nn.Conv2d(in_channels, out_channels, 3, padding=1),
+                res=nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in range(4)),
+            )))
+            in_channels = out_channels
+        with torch.no_grad():
+            flat = self._torso(torch.zeros(1, *obs_shape)).shape[1]
+        self.fc = nn.Linear(flat, 256)
+        for module in self.modules():
+            if isinstance(module, (nn.Conv2d, nn.Linear)):
+                variance_scaling_(module.weight, 2.0, "fan_in")
+                nn.init.zeros_(module.bias)
+        self.out_features = 256
+
+    def _torso(self, x: torch.Tensor) -> torch.Tensor:
+        for stage in self.stages:
+            x = stage["conv"](x)
+            x = F.max_pool2d(pad_same(x, 3, 2, float("-inf")), 3, 2)
+            for first, second in zip(stage["res"][0::2], stage["res"][1::2]):
+                x = x + second(F.relu(first(F.relu(x))))
+        return torch.flatten(F.relu(x), 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        return F.relu(self.fc(self._torso(x)))
+
+
+class MLPEncoder(nn.Module):
+    """For vector observations: 2 x 256 layers, each GELU(LN(x W1)) * GELU(LN(x W2)) (a Hadamax block
+    without conv and pooling) or, with hadamard=False, act(LN(x W)) as in PQN's MLP."""
+
+    def __init__(self, obs_dim, hadamard=True, activation="gelu", hidden=256, layers=2):
+        super().__init__()
+        branches = 2 if hadamard else 1
+        self.layers = nn.ModuleList()
+        for i in range(layers):
+            self.layers.append(nn.ModuleList(
+                nn.Sequential(nn.Linear(obs_dim if i == 0 else hidden, hidden), nn.LayerNorm(hidden, eps=1e-6))
+                for _ in range(branches)
+            ))
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                variance_scaling_(module.weight, 2.0, "fan_in")
+                nn.init.zeros_(module.bias)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        self.out_features = hidden
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.float()
+        for branches in self.layers:
+            out = None
+            for branch in branches:
+                h = self.act(branch(x))
+                out = h if out is None else out * h
+            x = out
+        return x
+
+
+def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, activation="gelu", depth=3) -> nn.Module:
+    """The encoder named by the args: images (C, H, W) get a CNN, flat vectors the MLP counterpart."""
+    if len(obs_shape) == 3:
+        if encoder == "hadamax":
+            return Hadamax(obs_shape, hadamard=hadamard, maxpool=maxpool, activation=activation, depth=depth)
+        return NatureEncoder(obs_shape) if encoder == "nature" else ImpalaEncoder(obs_shape)
+    if len(obs_shape) != 1:
+        raise SystemExit(f"error: observations of shape {tuple(obs_shape)} are neither images (C, H, W) nor vectors.")
+    if encoder == "impala":
+        raise SystemExit("error: --encoder impala needs image observations; use hadamax or nature.")
+    if encoder == "nature":  # PQN's LayerNorm + ReLU MLP
+        return MLPEncoder(obs_shape[0], hadamard=False, activation="relu")
+    return MLPEncoder(obs_shape[0], hadamard=hadamard, activation=activation)
+
+
+def tune_malloc():
+    """Stop glibc from returning large blocks to the OS: the eager network allocates and frees
+    tens of MB per layer, and page faults on fresh memory dominate the CPU profile otherwise."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL("libc.so.6")
+        except OSError:
+            return
+        M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+        libc.mallopt(M_MMAP_MAX, 0)
+        libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+
+
+def pick_device(cuda: bool) -> torch.device:
+    if cuda and not torch.cuda.is_available():
+        print("warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)", file=sys.stderr)
+    return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+
+
+def save_atomically(obj, path: str):
+    """torch.save to a temporary file, fsync, then rename: a kill or a full disk mid-write leaves the
+    previous file at `path` intact (and no temporary file behind)."""
+    tmp = f"{path}.tmp"
+    try:
+        torch.save(obj, tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def load_checkpoint(path: str, script: str) -> dict:
+    """A checkpoint written by `script`; a missing, corrupt or foreign file exits with one line."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise SystemExit(f"error: --resume {path}: no such file.")
+    except Exception as e:
+        raise SystemExit(f"error: --resume {path} is not a readable checkpoint ({type(e).__name__}); pick an intact one.")
+    if not isinstance(checkpoint, dict) or "script" not in checkpoint:
+        raise SystemExit(f"error: --resume {path} is not a checkpoint of these scripts.")
+    if checkpoint["script"] != script:
+        raise SystemExit(f"error: --resume {path} was written by {checkpoint['script']}, not {script}.")
+    return checkpoint
+
+
+def rng_states() -> dict:
+    """Every random generator a run draws from, for checkpoints that resume bit for bit."""
+    states = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def set_rng_states(states: dict):
+    random.setstate(states["python"])
+    np.random.set_state(states["numpy"])
+    torch.set_rng_state(states["torch"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+def srank(features: torch.Tensor, delta: float = 0.01) -> int:
+    """Effective rank: the fewest singular values whose sum reaches a (1 - delta) share of the total."""
+    singular_values = torch.linalg.svdvals(features.double())
+    cumulative = torch.cumsum(singular_values, 0)
+    return int((cumulative < (1.0 - delta) * cumulative[-1]).sum().item()) + 1
+
+
+def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, float]:
+    """The paper's representation analysis on one batch: srank of each Hadamax block's (or Nature conv
+    layer's) output and of the penultimate features, and the fraction of penultimate units whose
+    variance over the batch is below 1e-4 (dead units)."""
+    captured = []
+    hooked = [m for m in encoder.modules() if isinstance(m, HadamaxBlock)]
+    if isinstance(encoder, NatureEncoder):
+        hooked = [m for m in encoder.convs if isinstance(m, nn.ReLU)]
+    hooks = [m.register_forward_hook(lambda module, inputs, output: captured.append(output)) for m in hooked]
+    try:
+        with torch.no_grad():
+            penultimate = encoder(obs).float()
+    finally:
+        for hook in hooks:
+            hook.remove()
+    metrics = {f"representation/srank_layer{i + 1}": srank(h.float().flatten(1)) for i, h in enumerate(captured)}
+    metrics["representation/srank_penultimate"] = srank(penultimate)
+    metrics["representation/dead_fraction"] = (penultimate.var(0) < 1e-4).float().mean().item()
+    return metrics
+
+
+# --------------------------------------------------------------------------------------------------
+# Rainbow: a noisy dueling distributional head on the encoder's features, the double-Q C51 target,
+# and an n-step prioritized replay memory of single frames.
+# --------------------------------------------------------------------------------------------------
+class NoisyLinear(nn.Module):
+    """Factorised Gaussian noisy linear layer (Fortunato et al., 2018).
+
+    W = mu_W + sigma_W * f(eps_out) f(eps_in)^T and b = mu_b + sigma_b * f(eps_out), with
+    f(x) = sign(x) sqrt(|x|) of unit normals; mu ~ U(-1/sqrt(in), 1/sqrt(in)), sigma = sigma0 / sqrt(in).
+    The noise is used in training mode (or with noise=True); without it the layer is the plain linear
+    layer of the mean weights. `reset_noise` draws new eps_in and eps_out.
+    """
+
+    def __init__(self, in_features: int, out_features: int, sigma0: float = 0.5):
+        super().__init__()
+        self.in_features, self.out_features = in_features, out_features
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight_mu = nn.Parameter(torch.empty(out_features, in_features).uniform_(-bound, bound))
+        self.weight_sigma = nn.Parameter(torch.full((out_features, in_features), sigma0 * bound))
+        self.bias_mu = nn.Parameter(torch.empty(out_features).uniform_(-bound, bound))
+        self.bias_sigma = nn.Parameter(torch.full((out_features,), sigma0 * bound))
+        self.register_buffer("eps_in", torch.zeros(in_features))
+        self.register_buffer("eps_out", torch.zeros(out_features))
+        self.reset_noise()
+
+    @torch.no_grad()
+    def reset_noise(self):
+        for eps in (self.eps_in, self.eps_out):
+            eps.normal_()
+            eps.copy_(eps.sign() * eps.abs().sqrt())
+
+    def noisy_weight(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The weight and bias with the current noise."""
+        weight = self.weight_mu + self.weight_sigma * torch.outer(self.eps_out, self.eps_in)
+        return weight, self.bias_mu + self.bias_sigma * self.eps_out
+
+    def forward(self, x: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
+        if noise is None:
+            noise = self.training
+        if not noise:
+            return F.linear(x, self.weight_mu, self.bias_mu)
+        return F.linear(x, *self.noisy_weight())
+
+
+class RainbowNetwork(nn.Module):
+    """Encoder features -> noisy dueling streams -> log-probabilities (B, actions, atoms) of the returns.
+
+    The value stream gives V (B, 1, atoms) and the advantage stream A (B, actions, atoms); the logits are
+    V + A - mean_a A (Wang et al., 2016, per atom, as in Rainbow), soft-maxed over the atoms.
+    """
+
+    def __init__(self, encoder: nn.Module, num_actions: int, n_atoms: int = 51, v_min: float = -10.0,
+                 v_max: float = 10.0, sigma0: float = 0.5):
+        super().__init__()
+        self.encoder = encoder
+        self.num_actions, self.n_atoms, self.v_min, self.v_max = num_actions, n_atoms, float(v_min), float(v_max)
+        self.value = NoisyLinear(encoder.out_features, n_atoms, sigma0)
+        self.advantage = NoisyLinear(encoder.out_features, num_actions * n_atoms, sigma0)
+        self.register_buffer("support", torch.linspace(v_min, v_max, n_atoms))
+
+    def head(self, features: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
+        """The dueling logits (B, actions, atoms) of the features."""
+        value = self.value(features, noise).view(-1, 1, self.n_atoms)
+        advantage = self.advantage(features, noise).view(-1, self.num_actions, self.n_atoms)
+        return value + advantage - advantage.mean(dim=1, keepdim=True)
+
+    def forward(self, x: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
+        """Log-probabilities (B, actions, atoms); noise follows the training mode unless given."""
+        return F.log_softmax(self.head(self.encoder(x), noise).float(), dim=2)
+
+    def q_values(self, x: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
+        return (self.forward(x, noise).exp() * self.support).sum(2)
+
+    def act(self, x: torch.Tensor, num_noisy: int) -> torch.Tensor:
+        """Q-values of one batch in which the first num_noisy rows use the noise and the rest the mean weights."""
+        features = self.encoder(x)
+        logits = torch.cat([self.head(features[:num_noisy], True), self.head(features[num_noisy:], False)])
+        return (F.softmax(logits.float(), dim=2) * self.support).sum(2)
+
+    def reset_noise(self):
+        self.value.reset_noise()
+        self.advantage.reset_noise()
+
+
+def project_distribution(probs: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor,
+                         v_min: float, v_max: float) -> torch.Tensor:
+    """C51's projection (Bellemare et al., 2017, Algorithm 1): the distribution `probs` (B, atoms) on the
+    support z moved to r + discount * z, clipped to [v_min, v_max], and split between the two nearest
+    atoms of z (all of an atom's mass to one atom when it lands exactly on it)."""
+    n_atoms = probs.shape[1]
+    support = torch.linspace(v_min, v_max, n_atoms, device=probs.device, dtype=probs.dtype)
+    delta = (v_max - v_min) / (n_atoms - 1)
+    tz = (rewards[:, None] + discounts[:, None] * support[None]).clamp(v_min, v_max)
+    b = ((tz - v_min) / delta).clamp(0, n_atoms - 1)
+    lower, upper = b.floor(), b.ceil()
+    target = torch.zeros_like(probs)
+    target.scatter_add_(1, lower.long(), probs * (upper - b + (lower == upper).to(probs.dtype)))
+    target.scatter_add_(1, upper.long(), probs * (b - lower))
+    return target
+
+
+def double_q_target(next_q_online: torch.Tensor, next_probs_target: torch.Tensor, rewards: torch.Tensor,
+                    discounts: torch.Tensor, v_min: float, v_max: float) -> torch.Tensor:
+    """The distributional double-Q target: the online network picks a* = argmax_a Q_online(s', a), the
+    target network's distribution of a* is projected onto the support after r + discount * z.
+
+    next_q_online (B, actions), next_probs_target (B, actions, atoms), rewards and discounts (B,) (the
+    n-step return and gamma^n, or 0 after a termination). Returns the target probabilities (B, atoms).
+    """
+    best = next_q_online.argmax(1)
+    probs = next_probs_target[torch.arange(best.shape[0], device=best.device), best]
+    return project_distribution(probs, rewards, discounts, v_min, v_max)
+
+
+def available_memory() -> int | None:
+    """MemAvailable of /proc/meminfo in bytes (None where there is none)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def replay_bytes(capacity: int, frame_shape, frame_dtype) -> int:
+    """The memory a PrioritizedReplay of `capacity` frames allocates (frames, per-slot arrays, two trees)."""
+    per_slot = int(np.prod(frame_shape)) * np.dtype(frame_dtype).itemsize + 8 + 4 + 3 + 4 + 4 + 1
+    return capacity * per_slot + 2 * 2 * SumTree.leaves_for(capacity) * 8
+
+
+def check_replay_fits(capacity: int, frame_shape, frame_dtype):
+    needed, available = replay_bytes(capacity, frame_shape, frame_dtype), available_memory()
+    if available is not None and needed > available:
+        raise SystemExit(f"error: a replay memory of {capacity:,} frames of shape {tuple(frame_shape)} needs "
+                         f"{needed / 2**30:.1f} GiB but only {available / 2**30:.1f} GiB is available; lower --buffer-size.")
+
+
+class SumTree:
+    """Sums and minima of non-negative priorities over `size` leaves, in numpy.
+
+    A binary heap in arrays (root at 1, leaves at [leaves, 2 * leaves)); batched updates and descents
+    loop over the tree's depth only, never over the items. The minimum skips zero priorities (empty slots).
+    """
+
+    @staticmethod
+    def leaves_for(size: int) -> int:
+        return 1 << max(size - 1, 1).bit_length()
+
+    def __init__(self, size: int):
+        self.size = size
+        self.leaves = self.leaves_for(size)
+        self.depth = self.leaves.bit_length() - 1
+        self.sum = np.zeros(2 * self.leaves)
+        self.min = np.full(2 * self.leaves, np.inf)
+
+    def total(self) -> float:
+        return float(self.sum[1])
+
+    def min_positive(self) -> float:
+        return float(self.min[1])
+
+    def get(self, indices: np.ndarray) -> np.ndarray:
+        return self.sum[self.leaves + np.asarray(indices)]
+
+    def update(self, indices: np.ndarray, values: np.ndarray):
+        nodes = np.asarray(indices, dtype=np.int64) + self.leaves
+        values = np.broadcast_to(np.asarray(values, dtype=np.float64), nodes.shape)
+        self.sum[nodes] = values
+        self.min[nodes] = np.where(values > 0, values, np.inf)
+        nodes = np.unique(nodes >> 1)
+        for _ in range(self.depth):
+            self.sum[nodes] = self.sum[2 * nodes] + self.sum[2 * nodes + 1]
+            self.min[nodes] = np.minimum(self.min[2 * nodes], self.min[2 * nodes + 1])
+            nodes = np.unique(nodes >> 1)
+
+    def stratified(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """batch_size leaves drawn in proportion to their priorities, one in each of batch_size equal slices
+        of the total (stratified sampling, as in Schaul et al., 2016), in one vectorised descent."""
+        total = self.total()
+        mass = (np.arange(batch_size) + rng.random(batch_size)) * (total / batch_size)
+        return self.find(np.minimum(mass, total))
+
+    def find(self, mass: np.ndarray) -> np.ndarray:
+        """The leaves at which the cumulative sums reach `mass` (values in [0, total]), all in one descent;
+        a child of zero sum is never entered, so rounding cannot land on an empty leaf."""
+        mass = np.array(mass, dtype=np.float64)
+        nodes = np.ones(mass.shape, dtype=np.int64)
+        for _ in range(self.depth):
+            left = 2 * nodes
+            left_sum, right_sum = self.sum[left], self.sum[left + 1]
+            right = np.where(left_sum > 0, (mass > left_sum) & (right_sum > 0), True)
+            mass = np.where(right, mass - left_sum, mass)
+            nodes = left + right
+        return nodes - self.leaves
+
+
+class PrioritizedReplay:
+    """Prioritized n-step replay of single frames, one ring per env.
+
+    Every slot of env e's ring holds the newest frame of one observation (the whole observation for
+    vector envs). A transition's slot t holds the observation o_t at which action a_t was taken, a_t, the
+    reward r_t and whether the step ended the episode. When an env is reset (a game over or a truncation,
+    not a life loss: ale-py keeps playing after a life loss, so the next observation is the real one),
+    the real last observation of the game no longer follows in the ring, so its newest frame gets a slot of
+    its own right after the last transition: the bootstrap observation of a truncated episode's last
+    transitions. Those slots are never sampled.
+
+    Stacks are rebuilt from the ring: frame k of the stack of slot t is slot t - 3 + k, or zeros where that
+    is before the game's first observation. That is what ale-py's AtariVectorEnv stacks hold after a reset
+    (three zero frames and the first frame); it does not clear them at a life loss, so neither does this.
+
+    n-step returns stop at the first episode end (life loss, game over or truncation), so none crosses an
+    episode boundary: G = sum_{k<m} gamma^k r_{t+k}, m = min(n, steps to the end), bootstrapped with
+    gamma^m from o_{t+m} unless the episode terminated within the window (discount 0). A transition enters
+    the sum tree (at the maximum priority so far) once its window is complete: n steps later, or at its
+    episode's end, so the last n - 1 transitions of every episode are kept with their shorter returns.
+    Writing a slot removes the transition it held and the stack - 1 after it (their stacks read it).
+    """
+
+    def __init__(self, num_envs: int, capacity: int, frame_shape, frame_dtype, stack: int, n_step: int,
+                 gamma: float, alpha: float, eps: float, seed: int = 0):
+        self.num_envs, self.ring = num_envs, capacity // num_envs
+        self.frame_shape, self.stack, self.n_step = tuple(frame_shape), stack, n_step
+        self.alpha, self.eps = alpha, eps
+        if self.ring < n_step + stack + 2:
+            raise SystemExit(f"error: --buffer-size {capacity} gives each of the {num_envs} envs {self.ring} slots; "
+                             f"at least {n_step + stack + 2} are needed.")
+        check_replay_fits(num_envs * self.ring, frame_shape, frame_dtype)
+        shape = (num_envs, self.ring)
+        self.frames = np.zeros(shape + self.frame_shape, dtype=frame_dtype)
+        self.actions = np.zeros(shape, dtype=np.int64)
+        self.rewards = np.zeros(shape, dtype=np.float32)
+        self.terminated = np.zeros(shape, dtype=bool)
+        self.done = np.zeros(shape, dtype=bool)
+        self.history = np.zeros(shape, dtype=np.uint8)  # earlier frames of the same game in the stack (< stack)
+        self.returns = np.zeros(shape, dtype=np.float32)
+        self.discounts = np.zeros(shape, dtype=np.float32)
+        self.horizon = np.zeros(shape, dtype=np.uint8)  # m: the bootstrap observation is in slot t + m
+        self.tree = SumTree(num_envs * self.ring)
+        self.max_priority = 1.0
+        self.gamma_powers = gamma ** np.arange(n_step + 1)
+        self.pos = np.zeros(num_envs, dtype=np.int64)
+        self.next_history = np.zeros(num_envs, dtype=np.int64)
+        self.pending = np.zeros(num_envs, dtype=np.int64)  # transitions of the running episode not yet sampleable
+        self.rng = np.random.default_rng(seed)
+        self._envs = np.arange(num_envs)
+        self._pending_update = None
+
+    def __len__(self) -> int:
+        """The number of sampleable transitions."""
+        return int(np.count_nonzero(self.tree.sum[self.tree.leaves:self.tree.leaves + self.tree.size]))
+
+    def _newest(self, obs: np.ndarray) -> np.ndarray:
+        return obs[:, -1] if self.stack > 1 else obs
+
+    def _write(self, envs: np.ndarray, slots: np.ndarray, frames: np.ndarray):
+        self.frames[envs, slots] = frames
+        self.history[envs, slots] = self.next_history[envs]
+        self.next_history[envs] = np.minimum(self.next_history[envs] + 1, self.stack - 1)
+
+    def add(self, obs, actions, rewards, terminated, truncated, final_obs, reset):
+        """One vector step of every env: the observations the actions were taken at, the rewards, the end
+        flags, the real next observations (read only where `reset`) and which envs were reset."""
+        self.flush()
+        envs, ring, reset = self._envs, self.ring, np.asarray(reset, dtype=bool)
+        slots = self.pos
+        self._write(envs, slots, self._newest(obs))
+        self.actions[envs, slots] = actions
+        self.rewards[envs, slots] = rewards
+        self.terminated[envs, slots] = terminated
+        done = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
+        self.done[envs, slots] = done
+        written_envs, written_slots = [envs], [slots]
+        resets = np.flatnonzero(reset)
+        if resets.size:  # the real last frame of each ended game, in the slot after its last transition
+            final_slots = (slots[resets] + 1) % ring
+            self._write(resets, final_slots, self._newest(final_obs[resets]))
+            self.done[resets, final_slots] = True
+            self.next_history[resets] = 0
+            written_envs.append(resets)
+            written_slots.append(final_slots)
+        self.pos = (slots + 1 + reset) % ring
+
+        # Transitions whose window is complete: the one n steps back, or the whole rest of an ended episode.
+        self.pending += 1
+        counts = np.where(done, self.pending, self.pending > self.n_step)
+        first = np.where(done, slots - self.pending + 1, slots - self.n_step)
+        self.pending = np.where(done, 0, np.minimum(self.pending, self.n_step))
+        ready_envs = np.repeat(envs, counts)
+        ready_slots = (np.repeat(first - np.cumsum(counts) + counts, counts) + np.arange(ready_envs.size)) % ring
+        self._complete(ready_envs, ready_slots)
+
+        written_envs, written_slots = np.concatenate(written_envs), np.concatenate(written_slots)
+        removed = (written_envs[:, None] * ring + (written_slots[:, None] + np.arange(self.stack)) % ring).ravel()
+        ready = ready_envs * ring + ready_slots
+        removed = np.setdiff1d(removed, ready)
+        self.tree.update(np.concatenate([removed, ready]),
+                         np.concatenate([np.zeros(removed.size), np.full(ready.size, self.max_priority ** self.alpha)]))
+
+    def _complete(self, envs: np.ndarray, slots: np.ndarray):
+        """n-step return, discount and horizon of the transitions at (envs, slots)."""
+        ret = np.zeros(envs.size)
+        alive = np.ones(envs.size, dtype=bool)
+        terminated = np.zeros(envs.size, dtype=bool)
+        horizon = np.zeros(envs.size, dtype=np.int64)
+        for k in range(self.n_step):
+            s = (slots + k) % self.ring
+            ret += np.where(alive, self.gamma_powers[k] * self.rewards[envs, s], 0.0)
+            horizon += alive
+            terminated |= alive & self.terminated[envs, s]
+            alive &= ~self.done[envs, s]
+        self.returns[envs, slots] = ret
+        self.discounts[envs, slots] = np.where(terminated, 0.0, self.gamma_powers[horizon])
+        self.horizon[envs, slots] = horizon
+
+    def stacks(self, envs: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """The observations of slots (envs, slots): stacks rebuilt from the ring (zeros before a game's start)."""
+        if self.stack == 1:
+            return self.frames[envs, slots]
+        back = np.arange(self.stack - 1, -1, -1)
+        out = self.frames[envs[:, None], (slots[:, None] - back) % self.ring]
+        out[back > self.history[envs, slots][:, None]] = 0
+        return out
+
+    def sample(self, batch_size: int, beta: float) -> dict:
+        """A batch drawn with probability proportional to the priorities, one draw in each of batch_size
+        equal slices of the total (stratified), and importance weights (N P(i))^-beta normalised by the
+        largest possible weight (that of the smallest priority): (p_min / p_i)^beta."""
+        self.flush()
+        indices = self.tree.stratified(batch_size, self.rng)
+        priorities = self.tree.get(indices)
+        envs, slots = np.divmod(indices, self.ring)
+        next_slots = (slots + self.horizon[envs, slots]) % self.ring
+        return dict(
+            obs=self.stacks(envs, slots),
+            actions=self.actions[envs, slots],
+            returns=self.returns[envs, slots],
+            discounts=self.discounts[envs, slots],
+            next_obs=self.stacks(envs, next_slots),
+            weights=((self.tree.min_positive() / priorities) ** beta).astype(np.float32),
+            indices=indices,
+        )
+
+    def update_priorities(self, indices: np.ndarray, losses: torch.Tensor | np.ndarray):
+        """New priorities (|loss| + eps)^alpha. A GPU tensor is copied without waiting; the update is applied
+        before the next add or sample (by then acting has usually synchronised anyway)."""
+        event = None
+        if isinstance(losses, torch.Tensor):
+            losses = losses.detach()
+            if losses.is_cuda:
+                losses = losses.to("cpu", non_blocking=True)
+                event = torch.cuda.Event()
+                event.record()
+        self.flush()
+        self._pending_update = (indices, losses, event)
+
+    def flush(self):
+        if self._pending_update is None:
+            return
+        indices, losses, event = self._pending_update
+        self._pending_update = None
+        if event is not None:
+            event.synchronize()
+        losses = losses.numpy() if isinstance(losses, torch.Tensor) else np.asarray(losses)
+        priorities = np.abs(losses.astype(np.float64)) + self.eps
+        self.max_priority = max(self.max_priority, float(priorities.max()))
+        self.tree.update(indices, priorities ** self.alpha)
+
+
+def check_args(args: Args):
+    """Refuse settings that cannot work before any env or network is built."""
+    for name in ("total_timesteps", "num_envs", "buffer_size", "batch_size", "learning_starts", "train_frequency",
+                 "target_network_frequency", "n_step", "eval_episodes"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
+    if args.num_eval_envs < 0:
+        raise SystemExit(f"error: --num-eval-envs must be 0 or more, got {args.num_eval_envs}.")
+    if args.n_atoms < 2:
+        raise SystemExit(f"error: --n-atoms must be at least 2, got {args.n_atoms}.")
+    if not args.v_min < args.v_max:
+        raise SystemExit(f"error: --v-min {args.v_min} must be less than --v-max {args.v_max}.")
+    if args.learning_starts < args.batch_size:
+        raise SystemExit(f"error: --learning-starts {args.learning_starts} is less than --batch-size {args.batch_size}.")
+    if args.n_step > 255:
+        raise SystemExit(f"error: --n-step must be at most 255, got {args.n_step}.")
+    if not 0.0 <= args.gamma <= 1.0 or not 0.0 < args.tau <= 1.0:
+        raise SystemExit("error: --gamma must lie in [0, 1] and --tau in (0, 1].")
+    if args.prioritized_replay_alpha < 0 or not 0.0 <= args.prioritized_replay_beta <= 1.0:
+        raise SystemExit("error: --prioritized-replay-alpha must be 0 or more and --prioritized-replay-beta in [0, 1].")
+    if args.prioritized_replay_eps <= 0:
+        raise SystemExit(f"error: --prioritized-replay-eps must be positive, got {args.prioritized_replay_eps}.")
+    if args.learning_rate <= 0 or args.adam_eps <= 0 or args.noisy_sigma0 < 0:
+        raise SystemExit("error: --learning-rate and --adam-eps must be positive and --noisy-sigma0 0 or more.")
+    ring = args.buffer_size // args.num_envs
+    if ring < args.n_step + 6:
+        raise SystemExit(f"error: --buffer-size {args.buffer_size} gives each of the {args.num_envs} envs {ring} slots; "
+                         f"at least {args.n_step + 6} are needed.")
+    if check_env_id(args.env_id) is not None:  # Atari frames: uint8 84x84 (other envs are checked once built)
+        check_replay_fits(args.num_envs * ring, (84, 84), np.uint8)
+
+
+def evaluate(model: nn.Module, env_id: str, episodes: int, seed: int, device: torch.device,
+             autocast_dtype=None, capture_frames: bool = False):
+    """Greedy whole-game scores of `model` with the noise off; also the first game's frames when asked."""
+    num_envs = min(episodes, 8)
+    envs = VecEnv(env_id, num_envs, seed, life_loss=False)
+    obs = envs.reset()
+    scores, frames = [], []
+    model.eval()
+    while len(scores) < episodes:
+        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=autocast_dtype is not None):
+            actions = model.q_values(torch.as_tensor(obs, device=device)).argmax(1).cpu().numpy()
+        if capture_frames and not scores and envs.is_atari:
+            frames.append(obs[0, -1])
+        obs, _, _, _, _, (ended, game_scores, _) = envs.step(actions)
+        scores += game_scores.tolist()
+    envs.close()
+    model.train()
+    return scores[:episodes], frames
+
+
+def make_network(obs_shape, num_actions: int, args: Args) -> RainbowNetwork:
+    encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
+    return RainbowNetwork(encoder, num_actions, args.n_atoms, args.v_min, args.v_max, args.noisy_sigma0)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401
+        except ImportError:
+            raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
+    tune_malloc()
+    device = pick_device(args.cuda)
+    run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+
+    # Training and greedy (noise-off) eval envs share one vector (the eval ones are the last num_eval_envs).
+    n = args.num_envs
+    envs = VecEnv(args.env_id, n + args.num_eval_envs, args.seed)
+    obs_shape = envs.single_observation_space.shape
+    if device.type == "cpu" and len(obs_shape) == 1:
+        # The MLP's layers at batch 32 are too small to split across threads: one thread is several times
+        # faster (10x on a busy 2-core machine), and leaves the other cores to the envs.
+        torch.set_num_threads(1)
+    stacked = envs.is_atari and len(obs_shape) == 3
+    memory = PrioritizedReplay(n, args.buffer_size, obs_shape[1:] if stacked else obs_shape,
+                               np.uint8 if envs.is_atari else np.float32, obs_shape[0] if stacked else 1, args.n_step,
+                               args.gamma, args.prioritized_replay_alpha, args.prioritized_replay_eps, args.seed)
+    q_network = make_network(obs_shape, envs.num_actions, args).to(device, memory_format=torch.channels_last)
+    target_network = make_network(obs_shape, envs.num_actions, args).to(device, memory_format=torch.channels_last)
+    target_network.load_state_dict(q_network.state_dict())
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+    num_params = sum(p.numel() for p in q_network.parameters())
+    print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
+          f"{args.total_timesteps:,} steps on {device}")
+
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    with open(f"runs/{run_name}/args.json", "w") as f:
+        json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
+
+    use_bf16 = args.precision == "bf16"
+    gamma_n = args.gamma ** args.n_step
+    batch_rows = torch.arange(args.batch_size, device=device)
+    global_step, gradient_steps, train_credit, beta = 0, 0, 0.0, args.prioritized_replay_beta
+    start_time, last_print = time.time(), 0.0
+    recent_returns, loss = [], None
+    obs = envs.reset()
+    while global_step < args.total_timesteps:
+        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+            actions = q_network.act(torch.as_tensor(obs, device=device), n).argmax(1).cpu().numpy()
+        next_obs, reward, terminated, truncated, final_obs, (ended, scores, lengths) = envs.step(actions)
+        reset = np.zeros(n, dtype=bool)
+        reset[ended[ended < n]] = True
+        train_reward = np.sign(reward[:n]) if envs.is_atari else reward[:n]
+        memory.add(obs[:n], actions[:n], train_reward, terminated[:n], truncated[:n], final_obs[:n], reset)
+        obs = next_obs
+        global_step += n
+        for env_index, score, length in zip(ended, scores, lengths):
+            tag = "charts" if env_index < n else "eval"
+            writer.add_scalar(f"{tag}/episodic_return", score, global_step)
+            writer.add_scalar(f"{tag}/episodic_length", length, global_step)
+            if env_index < n:
+                recent_returns = (recent_returns + [score])[-100:]
+
+        if global_step > args.learning_starts and memory.tree.total() > 0:
+            beta = min(1.0, args.prioritized_replay_beta + global_step * (1.0 - args.prioritized_replay_beta)
+                       / args.total_timesteps)
+            train_credit += n / args.train_frequency
+            while train_credit >= 1.0:
+                train_credit -= 1.0
+                q_network.reset_noise()
+                target_network.reset_noise()
+                batch = memory.sample(args.batch_size, beta)
+                b_obs = torch.as_tensor(batch["obs"], device=device)
+                b_next_obs = torch.as_tensor(batch["next_obs"], device=device)
+                b_actions = torch.as_tensor(batch["actions"], device=device)
+                b_returns = torch.as_tensor(batch["returns"], device=device)
+                b_discounts = torch.as_tensor(batch["discounts"], device=device)
+                b_weights = torch.as_tensor(batch["weights"], device=device)
+                with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+                    next_probs = target_network(b_next_obs).exp()
+                    next_q_online = q_network.q_values(b_next_obs)
+                    target = double_q_target(next_q_online, next_probs, b_returns, b_discounts, args.v_min, args.v_max)
+                with torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+                    log_probs = q_network(b_obs)[batch_rows, b_actions]  # (B, atoms)
+                loss_per_sample = -(target * log_probs).sum(1)
+                loss = (loss_per_sample * b_weights).mean()
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                memory.update_priorities(batch["indices"], loss_per_sample)
+                if gradient_steps % 100 == 0:
+                    q_taken = (log_probs.detach().exp() * q_network.support).sum(1).mean()
+                    writer.add_scalar("losses/loss", loss.item(), global_step)
+                    writer.add_scalar("losses/q_values", q_taken.item(), global_step)
+                    writer.add_scalar("charts/beta", beta, global_step)
+                    writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
+                gradient_steps += 1
+            # Target updates by agent steps: every time global_step passes a multiple of the frequency.
+            if global_step // args.target_network_frequency > (global_step - n) // args.target_network_frequency:
+                with torch.no_grad():
+                    for target_param, param in zip(target_network.parameters(), q_network.parameters()):
+                        target_param.lerp_(param, args.tau)
+
+        if time.time() - last_print > 10 or global_step >= args.total_timesteps:
+            last_print = time.time()
+            sps = int(global_step / (time.time() - start_time))
+            recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+            eta = (args.total_timesteps - global_step) / max(sps, 1)
+            print(f"step {global_step:>10,}/{args.total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  "
+                  f"beta {beta:.3f}  gradient steps {gradient_steps:,}  ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}",
+                  flush=True)
+
+    memory.flush()
+    envs.close()
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.pt"
+        save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": envs.num_actions}, model_path)
+        print(f"model saved to {model_path}")
+        scores, frames = evaluate(q_network, args.env_id, args.eval_episodes, args.seed + 10_000, device,
+                                  torch.bfloat16 if use_bf16 else None, capture_frames=args.capture_video)
+        for i, score in enumerate(scores):
+            writer.add_scalar("eval/final_episodic_return", score, i)
+        with open(f"runs/{run_name}/eval.json", "w") as f:
+            json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
+        print(f"greedy evaluation over {len(scores)} games: mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
+        if args.capture_video and frames:
+            from gymnasium.utils.save_video import save_video
+
+            save_video([np.repeat(f[..., None], 3, axis=2) for f in frames], f"videos/{run_name}", fps=15,
+                       name_prefix="eval")
+    writer.close()

@@ -1,0 +1,590 @@
+"""rainbow_hadamax.py: each Rainbow component against an independent reference, then whole runs."""
+
+import math
+import re
+import shutil
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from scipy import stats
+
+import rainbow_hadamax as rb
+from conftest import read_run, run_script
+
+
+# --------------------------------------------------------------------------------------------------
+# 1. Noisy nets
+# --------------------------------------------------------------------------------------------------
+def test_noisy_linear_mean_path_is_a_plain_linear_layer():
+    torch.manual_seed(0)
+    layer = rb.NoisyLinear(300, 40, sigma0=0.5)
+    bound = 1 / math.sqrt(300)
+    assert layer.weight_mu.abs().max() <= bound and layer.bias_mu.abs().max() <= bound
+    assert torch.allclose(layer.weight_sigma, torch.full((40, 300), 0.5 * bound))
+    assert torch.allclose(layer.bias_sigma, torch.full((40,), 0.5 * bound))
+    plain = torch.nn.Linear(300, 40)
+    with torch.no_grad():
+        plain.weight.copy_(layer.weight_mu)
+        plain.bias.copy_(layer.bias_mu)
+    x = torch.randn(16, 300)
+    layer.eval()  # evaluation turns the noise off
+    torch.testing.assert_close(layer(x), plain(x), rtol=0, atol=0)
+    layer.reset_noise()
+    torch.testing.assert_close(layer(x), plain(x), rtol=0, atol=0)
+    layer.train()  # in training mode the noise is on, unless turned off per call
+    assert not torch.allclose(layer(x), plain(x))
+    torch.testing.assert_close(layer(x, noise=False), plain(x), rtol=0, atol=0)
+    # gradients reach the means and the noise scales
+    layer(x).sum().backward()
+    assert layer.weight_sigma.grad.abs().sum() > 0 and layer.bias_mu.grad.abs().sum() > 0
+
+
+def test_noisy_linear_noise_is_factorised_gaussian_with_the_right_statistics():
+    torch.manual_seed(1)
+    fan_in, fan_out, draws = 64, 48, 3000
+    layer = rb.NoisyLinear(fan_in, fan_out, sigma0=0.5)
+    with torch.no_grad():  # larger, unequal noise scales make the output statistics informative
+        layer.weight_sigma.uniform_(0.05, 0.3)
+        layer.bias_sigma.uniform_(0.05, 0.3)
+    layer.requires_grad_(False)
+    x = torch.randn(fan_in)
+    eps_in, eps_out, weight_noise, bias_noise, outputs = [], [], [], [], []
+    for _ in range(draws):
+        layer.reset_noise()
+        weight, bias = layer.noisy_weight()
+        w_eps = (weight - layer.weight_mu) / layer.weight_sigma
+        b_eps = (bias - layer.bias_mu) / layer.bias_sigma
+        # factorised: W noise = f(eps_out) f(eps_in)^T, b noise = f(eps_out)
+        torch.testing.assert_close(w_eps, torch.outer(layer.eps_out, layer.eps_in), rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(b_eps, layer.eps_out, rtol=1e-4, atol=1e-5)
+        eps_in.append(layer.eps_in.clone())
+        eps_out.append(layer.eps_out.clone())
+        weight_noise.append(w_eps[:4, :4].flatten())
+        bias_noise.append(b_eps)
+        outputs.append(layer(x[None])[0])
+    eps_in, eps_out = torch.stack(eps_in).numpy(), torch.stack(eps_out).numpy()
+    # f(e) = sign(e) sqrt(|e|) of a unit normal e: sign(f) f^2 is a unit normal again.
+    for eps in (eps_in, eps_out):
+        assert stats.kstest((np.sign(eps) * eps**2).ravel(), "norm").pvalue > 1e-3
+    # E f = 0, E f^2 = E|e| = sqrt(2/pi); a weight entry f_i f_j has variance 2/pi.
+    weight_noise, bias_noise = torch.stack(weight_noise).numpy(), torch.stack(bias_noise).numpy()
+    assert abs(weight_noise.mean()) < 0.02 and abs(weight_noise.var() - 2 / np.pi) < 0.03
+    assert abs(bias_noise.mean()) < 0.02 and abs(bias_noise.var() - np.sqrt(2 / np.pi)) < 0.03
+    # Outputs: mean = the mean path; Var y_i = sqrt(2/pi) (sqrt(2/pi) sum_j sigma_ij^2 x_j^2 + sigma_b_i^2).
+    outputs = torch.stack(outputs).numpy()
+    mean_path = layer(x[None], noise=False)[0].detach().numpy()
+    c = np.sqrt(2 / np.pi)
+    expected_var = c * (c * (layer.weight_sigma.detach().numpy() ** 2 * x.numpy() ** 2).sum(1)
+                        + layer.bias_sigma.detach().numpy() ** 2)
+    stderr = np.sqrt(expected_var / draws)
+    assert np.all(np.abs(outputs.mean(0) - mean_path) < 5 * stderr)
+    np.testing.assert_allclose(outputs.var(0), expected_var, rtol=0.25)
+    assert abs(np.mean(outputs.var(0) / expected_var) - 1) < 0.05
+
+
+def test_acting_uses_noise_for_training_rows_and_mean_weights_for_eval_rows():
+    torch.manual_seed(2)
+    net = rb.RainbowNetwork(rb.MLPEncoder(4), num_actions=3, n_atoms=11, v_min=-5, v_max=5)
+    x = torch.randn(6, 4)
+    with torch.no_grad():
+        q = net.act(x, 4)
+        torch.testing.assert_close(q[:4], net.q_values(x[:4], noise=True))
+        torch.testing.assert_close(q[4:], net.q_values(x[4:], noise=False))
+        net.eval()
+        torch.testing.assert_close(net.q_values(x), net.q_values(x, noise=False))
+        before = net.q_values(x, noise=True)
+        net.reset_noise()
+        assert not torch.allclose(before, net.q_values(x, noise=True))
+
+
+# --------------------------------------------------------------------------------------------------
+# 2. Dueling streams over the atoms
+# --------------------------------------------------------------------------------------------------
+def test_dueling_combination_and_distribution():
+    torch.manual_seed(3)
+    actions, atoms = 5, 51
+    net = rb.RainbowNetwork(rb.MLPEncoder(8), num_actions=actions, n_atoms=atoms, v_min=-10, v_max=10)
+    x = torch.randn(7, 8)
+    with torch.no_grad():
+        features = net.encoder(x)
+        v = F.linear(features, *net.value.noisy_weight()).view(7, 1, atoms)
+        a = F.linear(features, *net.advantage.noisy_weight()).view(7, actions, atoms)
+        expected = v + a - a.mean(1, keepdim=True)
+        torch.testing.assert_close(net.head(features), expected)
+        log_probs = net(x)
+        torch.testing.assert_close(log_probs, torch.log_softmax(expected, 2))
+        torch.testing.assert_close(log_probs.exp().sum(2), torch.ones(7, actions))
+        support = torch.linspace(-10, 10, atoms)
+        torch.testing.assert_close(net.q_values(x), (log_probs.exp() * support).sum(2))
+        # The advantage is identified only up to a per-atom shift shared by all actions: adding one changes nothing.
+        shift = torch.randn(atoms)
+        net.advantage.bias_mu += shift.repeat(actions)
+        torch.testing.assert_close(net(x), log_probs, rtol=1e-5, atol=1e-5)
+    assert net.value.out_features == atoms and net.advantage.out_features == actions * atoms
+
+
+def test_the_rainbow_head_sits_on_the_hadamax_features():
+    net = rb.RainbowNetwork(rb.Hadamax((4, 84, 84)), num_actions=6)
+    encoder_params = 4_126_150 - (512 * 6 + 6)  # SPEC 1 less the plain output layer
+    head_params = 2 * (512 * 51 + 51) + 2 * (512 * 6 * 51 + 6 * 51)
+    assert sum(p.numel() for p in net.parameters()) == encoder_params + head_params
+    with torch.no_grad():
+        out = net(torch.randint(0, 256, (2, 4, 84, 84), dtype=torch.uint8))
+    assert out.shape == (2, 6, 51)
+
+
+# --------------------------------------------------------------------------------------------------
+# 3. The distributional double-Q target
+# --------------------------------------------------------------------------------------------------
+def brute_force_target(next_q_online, next_probs_target, rewards, discounts, v_min, v_max):
+    """Bellemare et al. (2017), Algorithm 1, one sample and one atom at a time, in float64."""
+    B, _, atoms = next_probs_target.shape
+    z = np.linspace(v_min, v_max, atoms)
+    dz = (v_max - v_min) / (atoms - 1)
+    out = np.zeros((B, atoms))
+    for i in range(B):
+        best = int(np.argmax(next_q_online[i]))
+        for j in range(atoms):
+            tz = min(max(rewards[i] + discounts[i] * z[j], v_min), v_max)
+            b = (tz - v_min) / dz
+            b = round(b) if abs(b - round(b)) < 1e-9 else b  # lands on an atom
+            lo, hi = math.floor(b), math.ceil(b)
+            p = next_probs_target[i, best, j]
+            if lo == hi:
+                out[i, lo] += p
+            else:
+                out[i, lo] += p * (hi - b)
+                out[i, hi] += p * (b - lo)
+    return out
+
+
+@pytest.mark.parametrize("v_min, v_max, atoms", [(-10.0, 10.0, 51), (0.0, 100.0, 51), (-1.0, 2.0, 7)])
+def test_double_q_target_matches_brute_force(v_min, v_max, atoms):
+    rng = np.random.default_rng(4)
+    B, A = 96, 4
+    dz = (v_max - v_min) / (atoms - 1)
+    rewards = rng.normal(0, (v_max - v_min) / 4, B)
+    discounts = np.full(B, 0.99**3)
+    rewards[:12], discounts[:12] = 0.0, 1.0  # every atom lands exactly on the support
+    rewards[12:24], discounts[12:24] = dz * rng.integers(-3, 4, 12), 1.0  # exact, shifted, edge atoms clipped
+    rewards[24:32] = v_max + (v_max - v_min) * (1 + rng.random(8))  # every atom clipped at v_max
+    rewards[32:40] = v_min - (v_max - v_min) * (1 + rng.random(8))  # every atom clipped at v_min
+    discounts[40:52] = 0.0  # terminal: all mass at r
+    rewards[44:48] = v_min + dz * rng.integers(0, atoms, 4)  # terminal and exactly on an atom
+    next_q_online = rng.normal(size=(B, A))
+    next_probs = rng.dirichlet(np.ones(atoms), size=(B, A))
+    got = rb.double_q_target(*(torch.tensor(a, dtype=torch.float64) for a in (next_q_online, next_probs, rewards, discounts)),
+                             v_min, v_max).numpy()
+    expected = brute_force_target(next_q_online, next_probs, rewards, discounts, v_min, v_max)
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+    np.testing.assert_allclose(got.sum(1), 1.0, atol=1e-12)  # mass is conserved
+    assert np.allclose(got[24:32, -1], 1.0) and np.allclose(got[32:40, 0], 1.0)
+    # float32, as in training
+    got32 = rb.double_q_target(*(torch.tensor(a, dtype=torch.float32) for a in (next_q_online, next_probs, rewards, discounts)),
+                               v_min, v_max).numpy()
+    np.testing.assert_allclose(got32, expected, atol=2e-5)
+
+
+def test_double_q_selects_with_the_online_network_and_evaluates_with_the_target():
+    atoms = 11
+    next_probs = torch.zeros(1, 2, atoms, dtype=torch.float64)
+    next_probs[0, 0, 0] = 1.0  # target network: action 0 returns v_min, action 1 returns v_max
+    next_probs[0, 1, -1] = 1.0
+    online_prefers_0 = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+    target = rb.double_q_target(online_prefers_0, next_probs, torch.zeros(1, dtype=torch.float64),
+                                torch.ones(1, dtype=torch.float64), -5.0, 5.0)
+    assert target[0, 0] == 1.0  # the online argmax (action 0), not the target argmax (action 1)
+
+
+# --------------------------------------------------------------------------------------------------
+# 4. n-step returns, 5. prioritized replay: the replay memory
+# --------------------------------------------------------------------------------------------------
+def make_memory(num_envs, ring, n_step=3, gamma=0.9, stack=1, frame_shape=(4,), dtype=np.float32, alpha=0.5, seed=0):
+    return rb.PrioritizedReplay(num_envs, num_envs * ring, frame_shape, dtype, stack, n_step, gamma, alpha, 1e-6, seed)
+
+
+def sampleable(memory):
+    """(envs, slots) of every transition the sum tree can draw."""
+    leaves = memory.tree.get(np.arange(memory.tree.size))
+    return np.divmod(np.flatnonzero(leaves > 0), memory.ring)
+
+
+def simulate(num_envs, steps, rng, reset_on_termination, log):
+    """Random episodes of random lengths (1 to ~25 steps), ending by termination or truncation; observations
+    name their transition (env, global step). With reset_on_termination False a termination is a life
+    loss: play goes on, so the next observation is the real one (ale-py); otherwise every end resets."""
+    log.extend([] for _ in range(num_envs))  # per env: (obs, action, reward, terminated, truncated, real_next_obs, reset)
+    obs = np.zeros((num_envs, 4), dtype=np.float32)
+    obs[:, 0] = np.arange(num_envs)
+    for t in range(steps):
+        actions = rng.integers(0, 5, num_envs)
+        rewards = rng.normal(size=num_envs).astype(np.float32)
+        ends = rng.random(num_envs) < rng.choice([0.04, 0.15, 0.5], num_envs)
+        truncated = ends & (rng.random(num_envs) < 0.4)
+        terminated = ends & ~truncated
+        reset = truncated | (terminated if reset_on_termination else terminated & (rng.random(num_envs) < 0.3))
+        nxt = np.zeros((num_envs, 4), dtype=np.float32)
+        nxt[:, 0], nxt[:, 1] = np.arange(num_envs), t + 1
+        final = nxt.copy()
+        final[:, 2] = -1  # the real last observation of a reset env is not the next one
+        final[~reset] = nxt[~reset]
+        real_next = np.where(reset[:, None], final, nxt)
+        for e in range(num_envs):
+            log[e].append((obs[e].copy(), actions[e], rewards[e], terminated[e], truncated[e], real_next[e].copy(), reset[e]))
+        yield obs, actions, rewards, terminated, truncated, final, reset
+        obs = nxt
+
+
+def reference_n_step(steps, t, n, gamma):
+    """Brute force: (return, discount, bootstrap observation) of transition t of one env's log, or None
+    while its window is incomplete."""
+    ret = 0.0
+    for k in range(n):
+        if t + k >= len(steps):
+            return None
+        _, _, reward, terminated, truncated, real_next, _ = steps[t + k]
+        ret += gamma**k * reward
+        if terminated:
+            return ret, 0.0, None
+        if truncated:
+            return ret, gamma ** (k + 1), real_next
+    if t + n >= len(steps):  # o_{t+n} is not written yet
+        return None
+    return ret, gamma**n, steps[t + n - 1][5]
+
+
+@pytest.mark.parametrize("reset_on_termination", [True, False])
+@pytest.mark.parametrize("n_step", [1, 3, 5])
+def test_n_step_returns_match_brute_force_over_random_episodes(n_step, reset_on_termination):
+    rng = np.random.default_rng(n_step)
+    num_envs, ring, steps, gamma = 5, 57, 400, 0.9
+    memory = make_memory(num_envs, ring, n_step=n_step, gamma=gamma)
+    log = []
+    for k, step in enumerate(simulate(num_envs, steps, rng, reset_on_termination, log)):
+        memory.add(*step)
+        if k % 37 == 36 or k == steps - 1:  # check at many points, before and after the ring wraps
+            check_memory_against_log(memory, log, n_step, gamma, ring)
+    # the episodes' last n-1 transitions are in (CleanRL's Rainbow drops them)
+    envs, slots = sampleable(memory)
+    discounts = memory.discounts[envs, slots]
+    assert (discounts == 0).any()
+    assert n_step == 1 or ((discounts > 0) & (discounts > gamma**n_step * 1.001)).any()  # truncated, shorter windows
+
+
+def check_memory_against_log(memory, log, n_step, gamma, ring):
+    envs, slots = sampleable(memory)
+    obs = memory.stacks(envs, slots)
+    got = {}
+    for i, (e, step) in enumerate(zip(envs, obs[:, 1].astype(int))):
+        assert obs[i, 0] == e
+        got[(int(e), int(step))] = i
+    next_obs = memory.stacks(envs, (slots + memory.horizon[envs, slots]) % ring)
+    expected = set()
+    for e, steps in enumerate(log):
+        # Slots written in order: one per transition, one more for each reset (the real last observation).
+        entries = []
+        for t, s in enumerate(steps):
+            entries.append(t)
+            if s[6]:
+                entries.append(None)
+        for t in entries[-ring:]:  # still in the ring (with stack 1 nothing else is lost)
+            if t is not None and reference_n_step(steps, t, n_step, gamma) is not None:
+                expected.add((e, t))
+    assert set(got) == expected
+    for (e, t), i in got.items():
+        ret, discount, boot = reference_n_step(log[e], t, n_step, gamma)
+        assert memory.actions[envs[i], slots[i]] == log[e][t][1]
+        assert memory.returns[envs[i], slots[i]] == pytest.approx(ret, abs=1e-5)
+        assert memory.discounts[envs[i], slots[i]] == pytest.approx(discount, abs=1e-7)
+        if discount > 0:
+            np.testing.assert_array_equal(next_obs[i], boot)
+
+
+def test_sum_tree_matches_brute_force_sums_and_minima():
+    rng = np.random.default_rng(5)
+    for size in (1, 2, 3, 100, 1000):
+        tree = rb.SumTree(size)
+        values = np.zeros(size)
+        for _ in range(30):
+            idx = rng.integers(0, size, rng.integers(1, 40))
+            new = np.where(rng.random(idx.size) < 0.2, 0.0, rng.random(idx.size))
+            tree.update(idx, new)
+            for i, v in zip(idx, new):  # duplicates: the last value wins
+                values[i] = v
+            assert tree.total() == pytest.approx(values.sum(), rel=1e-12, abs=1e-12)
+            positive = values[values > 0]
+            assert tree.min_positive() == (positive.min() if positive.size else np.inf)
+            np.testing.assert_array_equal(tree.get(np.arange(size)), values)
+
+
+@pytest.mark.parametrize("size", [37, 256])
+def test_sum_tree_sampling_frequencies_match_priorities(size):
+    rng = np.random.default_rng(6)
+    priorities = rng.uniform(0.05, 1.0, size) ** 2
+    priorities[rng.random(size) < 0.25] = 0.0  # empty slots are never drawn
+    priorities[0] = priorities[-1] = 0.0
+    tree = rb.SumTree(size)
+    tree.update(np.arange(size), priorities)
+    batches, batch_size = 6000, 32
+    counts = np.zeros(size)
+    for _ in range(batches):
+        np.add.at(counts, tree.stratified(batch_size, rng), 1)
+    assert counts[priorities == 0].sum() == 0
+    positive = priorities > 0
+    expected = batches * batch_size * priorities[positive] / priorities.sum()
+    assert stats.chisquare(counts[positive], expected).pvalue > 1e-3
+    large = expected > 1000
+    np.testing.assert_allclose(counts[positive][large] / expected[large], 1.0, atol=0.12)
+
+
+def test_descent_never_lands_on_an_empty_leaf():
+    tree = rb.SumTree(8)
+    tree.update(np.arange(8), [0.1, 0, 0, 0.3, 0, 0, 0, 1e-9])
+    mass = np.concatenate([np.linspace(0, tree.total(), 1001), [tree.total() * (1 + 1e-12), 0.1, 0.4, 0.4 + 1e-9]])
+    found = tree.find(mass)
+    assert set(found) <= {0, 3, 7}
+    assert found[0] == 0 and found[-4] == 7
+
+
+def fill_memory(num_envs=2, ring=50, steps=60, seed=7, alpha=0.5):
+    memory = make_memory(num_envs, ring, alpha=alpha, seed=seed)
+    for step in simulate(num_envs, steps, np.random.default_rng(seed), True, []):
+        memory.add(*step)
+    return memory
+
+
+def test_new_transitions_enter_at_the_maximum_priority_and_updates_take_effect():
+    memory = fill_memory()
+    envs, slots = sampleable(memory)
+    indices = envs * memory.ring + slots
+    assert np.all(memory.tree.get(indices) == 1.0)  # the initial maximum priority
+    # Per-sample losses become priorities (|loss| + eps)^alpha, and the largest becomes the new transitions' one.
+    losses = np.linspace(0.0, 3.0, indices.size)
+    memory.update_priorities(indices, torch.tensor(losses, dtype=torch.float32))
+    memory.flush()
+    np.testing.assert_allclose(memory.tree.get(indices), (losses + 1e-6) ** 0.5, rtol=1e-6)
+    assert memory.max_priority == pytest.approx(3.0 + 1e-6)
+    # Sampling now follows the new priorities: the top-loss transition is drawn far more often than a low one.
+    counts = np.zeros(memory.tree.size)
+    for _ in range(3000):
+        np.add.at(counts, memory.sample(8, 0.4)["indices"], 1)
+    expected = 3000 * 8 * memory.tree.get(np.arange(memory.tree.size)) / memory.tree.total()
+    positive = expected > 0
+    assert counts[~positive].sum() == 0
+    assert stats.chisquare(counts[positive], expected[positive]).pvalue > 1e-3
+    # New transitions enter at the new maximum.
+    before = set(np.flatnonzero(memory.tree.get(np.arange(memory.tree.size))))
+    rng = np.random.default_rng(8)
+    for step in simulate(2, 5, rng, True, []):
+        memory.add(*step)
+    new = np.array(sorted(set(np.flatnonzero(memory.tree.get(np.arange(memory.tree.size)))) - before))
+    assert new.size and np.allclose(memory.tree.get(new), (3.0 + 1e-6) ** 0.5)
+
+
+def test_importance_weights_are_normalised_by_the_largest_possible_weight():
+    memory = fill_memory(ring=80, steps=120)
+    envs, slots = sampleable(memory)
+    indices = envs * memory.ring + slots
+    rng = np.random.default_rng(9)
+    losses = rng.uniform(0.1, 5.0, indices.size)
+    memory.update_priorities(indices, losses)
+    memory.flush()
+    p = (losses + 1e-6) ** 0.5
+    N, probs = indices.size, p / p.sum()
+    for beta in (0.4, 0.7, 1.0):
+        max_weight = ((N * probs) ** -beta).max()  # of the smallest priority, over the whole memory
+        batch = memory.sample(16, beta)
+        where = np.searchsorted(indices, batch["indices"])
+        np.testing.assert_allclose(batch["weights"], (N * probs[where]) ** -beta / max_weight, rtol=1e-5)
+        assert batch["weights"].max() <= 1.0
+    # A batch that misses the smallest priority has no weight of 1 (not normalised by the batch maximum).
+    smallest = indices[np.argmin(p)]
+    batch = next(b for b in (memory.sample(4, 1.0) for _ in range(1000)) if smallest not in b["indices"])
+    assert batch["weights"].max() < 1.0
+
+
+def test_sample_returns_the_stored_fields():
+    memory = fill_memory()
+    batch = memory.sample(32, 0.5)
+    envs, slots = np.divmod(batch["indices"], memory.ring)
+    np.testing.assert_array_equal(batch["obs"], memory.frames[envs, slots])
+    np.testing.assert_array_equal(batch["actions"], memory.actions[envs, slots])
+    np.testing.assert_array_equal(batch["returns"], memory.returns[envs, slots])
+    np.testing.assert_array_equal(batch["discounts"], memory.discounts[envs, slots])
+    assert batch["obs"].dtype == np.float32 and batch["weights"].dtype == np.float32
+
+
+# --------------------------------------------------------------------------------------------------
+# Frame stacks rebuilt from single frames equal ale-py's stacks
+# --------------------------------------------------------------------------------------------------
+def test_ale_py_stacks_start_with_zero_frames_after_a_reset():
+    envs = rb.VecEnv("Breakout-v5", 1, seed=3)
+    obs = envs.reset()
+    assert (obs[0, :3] == 0).all() and obs[0, 3].any()
+    envs.close()
+
+
+@pytest.mark.parametrize("n_step", [3])
+def test_frame_stacks_equal_the_env_stacks_across_episode_ends_and_wrap_around(n_step):
+    """Breakout with life losses (terminations that don't reset, the stack goes on) and game overs (resets,
+    the stack restarts from zeros); a ring small enough to wrap several times."""
+    num_envs, ring, steps = 2, 211, 700
+    envs = rb.VecEnv("Breakout-v5", num_envs, seed=11)
+    memory = make_memory(num_envs, ring, n_step=n_step, gamma=0.99, stack=4, frame_shape=(84, 84), dtype=np.uint8)
+    rng = np.random.default_rng(11)
+    obs = envs.reset()
+    stacks = [dict() for _ in range(num_envs)]  # slot -> the env's real stack of the observation written there
+    lives_lost, games = 0, 0
+    for t in range(steps):
+        actions = rng.integers(0, envs.num_actions, num_envs)
+        next_obs, reward, terminated, truncated, final_obs, (ended, _, _) = envs.step(actions)
+        reset = np.zeros(num_envs, dtype=bool)
+        reset[ended] = True
+        for e in range(num_envs):
+            stacks[e][memory.pos[e]] = obs[e]
+            if reset[e]:  # the real last observation goes in the next slot
+                stacks[e][(memory.pos[e] + 1) % ring] = final_obs[e]
+        memory.add(obs, actions, np.sign(reward), terminated, truncated, final_obs, reset)
+        lives_lost += int((terminated & ~reset).sum())
+        games += int(reset.sum())
+        obs = next_obs
+        if t % 50 == 49 or t == steps - 1:
+            envs_idx, slots = sampleable(memory)
+            got = memory.stacks(envs_idx, slots)
+            for i, (e, s) in enumerate(zip(envs_idx, slots)):
+                np.testing.assert_array_equal(got[i], stacks[e][s])
+            # The bootstrap observation (o_{t+m}, or the real last one of a reset game) is the env's one too,
+            # once it is written (after a life loss it is the next step's observation).
+            next_slots = (slots + memory.horizon[envs_idx, slots]) % ring
+            got_next = memory.stacks(envs_idx, next_slots)
+            for i, (e, s) in enumerate(zip(envs_idx, next_slots)):
+                if s != memory.pos[e]:
+                    np.testing.assert_array_equal(got_next[i], stacks[e][s])
+    assert games >= 2 and lives_lost >= 8 and steps > 2 * ring  # resets, life losses, and wrap-around
+    envs.close()
+
+
+def test_batches_from_replay_are_what_the_network_takes():
+    memory = make_memory(2, 50, stack=4, frame_shape=(84, 84), dtype=np.uint8)
+    envs = rb.VecEnv("Pong-v5", 2, seed=0)
+    obs = envs.reset()
+    for _ in range(12):
+        next_obs, reward, terminated, truncated, final_obs, (ended, _, _) = envs.step(np.zeros(2, dtype=np.int64))
+        reset = np.isin(np.arange(2), ended)
+        memory.add(obs, np.zeros(2, dtype=np.int64), np.sign(reward), terminated, truncated, final_obs, reset)
+        obs = next_obs
+    batch = memory.sample(4, 0.4)
+    assert batch["obs"].shape == batch["next_obs"].shape == (4, 4, 84, 84) and batch["obs"].dtype == np.uint8
+    envs.close()
+
+
+def test_replay_refuses_what_does_not_fit_in_memory():
+    with pytest.raises(SystemExit, match=r"needs .* GiB but only .* GiB is available"):
+        rb.check_replay_fits(10**12, (84, 84), np.uint8)
+
+
+# --------------------------------------------------------------------------------------------------
+# The script
+# --------------------------------------------------------------------------------------------------
+def test_defaults_are_cleanrl_rainbow():
+    a = rb.Args()
+    assert (a.total_timesteps, a.buffer_size, a.batch_size, a.gamma, a.learning_starts, a.train_frequency) == \
+        (10_000_000, 1_000_000, 32, 0.99, 80_000, 4)
+    assert (a.n_step, a.prioritized_replay_alpha, a.prioritized_replay_beta, a.prioritized_replay_eps) == (3, 0.5, 0.4, 1e-6)
+    assert (a.learning_rate, a.adam_eps, a.target_network_frequency, a.tau) == (6.25e-5, 1.5e-4, 8000, 1.0)
+    assert (a.n_atoms, a.v_min, a.v_max, a.noisy_sigma0, a.env_id) == (51, -10, 10, 0.5, "Breakout-v5")
+
+
+BAD_INPUT = [
+    (["--env-id", "Pongg-v5"], "Pong-v5"),
+    (["--env-id", "Pendulum-v1"], "Discrete"),
+    (["--num-envs", "0"], "--num-envs must be positive"),
+    (["--batch-size", "-1"], "--batch-size must be positive"),
+    (["--learning-starts", "16", "--batch-size", "32"], "less than --batch-size"),
+    (["--v-min", "5", "--v-max", "-5"], "must be less than --v-max"),
+    (["--n-atoms", "1"], "--n-atoms must be at least 2"),
+    (["--buffer-size", "8", "--num-envs", "4"], "slots"),
+    (["--buffer-size", "1000000000"], "GiB but only"),
+    (["--prioritized-replay-beta", "1.5"], "--prioritized-replay-beta"),
+]
+
+
+@pytest.mark.parametrize("flags, message", BAD_INPUT)
+def test_bad_input_is_refused_in_one_line(tmp_path, flags, message):
+    proc = run_script("rainbow_hadamax.py", "--no-cuda", *flags, cwd=tmp_path, timeout=120, check=False)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_help_documents_every_flag(tmp_path):
+    proc = run_script("rainbow_hadamax.py", "--help", cwd=tmp_path, timeout=120)
+    for field in rb.Args.__dataclass_fields__:
+        assert f"--{field.replace('_', '-')}" in proc.stdout
+    for flag in ["--env-id", "--seed", "--total-timesteps", "--learning-rate", "--num-envs", "--buffer-size", "--gamma",
+                 "--tau", "--target-network-frequency", "--batch-size", "--learning-starts", "--train-frequency",
+                 "--n-step", "--prioritized-replay-alpha", "--prioritized-replay-beta", "--prioritized-replay-eps",
+                 "--n-atoms", "--v-min", "--v-max"]:
+        assert flag in proc.stdout
+
+
+TRAIN_TAGS = {"charts/SPS", "charts/beta", "losses/loss", "losses/q_values"}
+SMOKE = ["--env-id", "Pong-v5", "--no-cuda", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "64",
+         "--learning-starts", "32", "--buffer-size", "1000", "--batch-size", "4"]
+
+
+def test_atari_smoke_run_logs_the_tags(tmp_path):
+    proc = run_script("rainbow_hadamax.py", *SMOKE, cwd=tmp_path)
+    assert "4,489,354 parameters" in proc.stdout  # Hadamax encoder + noisy dueling head over 51 atoms, 6 actions
+    run_dir, scalars = read_run(tmp_path)
+    assert run_dir.name.startswith("Pong-v5__rainbow_hadamax__1__")
+    assert TRAIN_TAGS <= set(scalars)
+    # 2 envs x 32 vector steps; learning after step 32, one gradient step per 4 agent steps: (64 - 32) / 4
+    assert re.search(r"gradient steps 8\b", proc.stdout), proc.stdout
+    # the first gradient step once a whole one is due (agent step 36), beta annealed linearly from 0.4 to 1
+    (step, beta), *_ = scalars["charts/beta"]
+    assert step == 36 and beta == pytest.approx(0.4 + 36 * 0.6 / 64)
+
+
+@pytest.mark.parametrize("num_envs, train_frequency, expected", [(4, 2, 150), (3, 4, 75), (1, 1, 300)])
+def test_gradient_steps_keep_the_update_to_data_ratio(tmp_path, num_envs, train_frequency, expected):
+    proc = run_script("rainbow_hadamax.py", "--env-id", "CartPole-v1", "--no-cuda", "--num-envs", str(num_envs),
+                      "--num-eval-envs", "0", "--train-frequency", str(train_frequency), "--total-timesteps", "400",
+                      "--learning-starts", "100", "--buffer-size", "1000", "--batch-size", "8", cwd=tmp_path)
+    steps = int(re.findall(r"gradient steps ([\d,]+)", proc.stdout)[-1].replace(",", ""))
+    # Training starts after agent step 100: (400 - 100) / train_frequency gradient steps, within one vector step.
+    assert abs(steps - expected) <= num_envs / train_frequency
+
+
+@pytest.mark.slow
+def test_script_runs_alone_in_an_empty_folder(tmp_path):
+    shutil.copy(rb.__file__, tmp_path / "rainbow_hadamax.py")
+    proc = run_script("rainbow_hadamax.py", *SMOKE, "--save-model", "--eval-episodes", "1", cwd=tmp_path, timeout=900)
+    run_dir, scalars = read_run(tmp_path)
+    assert TRAIN_TAGS <= set(scalars) and "eval/final_episodic_return" in scalars
+    assert (run_dir / "rainbow_hadamax.pt").exists() and (run_dir / "eval.json").exists()
+    checkpoint = torch.load(run_dir / "rainbow_hadamax.pt", weights_only=False)
+    assert checkpoint["args"]["env_id"] == "Pong-v5" and checkpoint["num_actions"] == 6
+    assert "greedy evaluation over 1 games" in proc.stdout
+
+
+# CartPole-v1 on the Hadamard MLP. Discounted returns reach 1 / (1 - 0.99) = 100, hence the support [0, 100];
+# the rest is scaled down from Atari's defaults to a 30k-step task.
+CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--seed", "1", "--no-cuda", "--total-timesteps", "30000",
+                  "--learning-starts", "1000", "--train-frequency", "2", "--target-network-frequency", "500",
+                  "--learning-rate", "1e-3", "--v-min", "0", "--v-max", "100", "--buffer-size", "30000"]
+
+
+@pytest.mark.slow
+def test_rainbow_learns_cartpole(tmp_path):
+    run_script("rainbow_hadamax.py", *CARTPOLE_FLAGS, cwd=tmp_path, timeout=900)
+    _, scalars = read_run(tmp_path)
+    train = [v for _, v in scalars["charts/episodic_return"]]
+    greedy = [v for _, v in scalars["eval/episodic_return"]]
+    print(f"Rainbow CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
+          f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
+    assert np.mean(train[-20:]) >= 300
