@@ -14,6 +14,7 @@ import difflib
 import json
 import math
 import os
+import pickle
 import random
 import re
 import sys
@@ -76,6 +77,14 @@ class Args:
     """Hadamax conv layers: 5 or 7 duplicate blocks 2 and 3 (without pooling the duplicates)"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """the compute precision: bf16 runs the network under autocast (weights and optimizer stay fp32)"""
+    checkpoint_every: int = 0
+    """agent steps between checkpoints to runs/{run_name}/checkpoint.pt, written atomically (0: none)"""
+    resume: str | None = None
+    """continue the run of this checkpoint (its args, run folder and step count; other flags are ignored)"""
+    track_representation: bool = False
+    """if toggled, log the srank of each hidden layer and the dead-unit fraction (representation/*)"""
+    representation_every: int = 100_000
+    """agent steps between two representation measurements of --track-representation"""
 
     # PQN
     learning_rate: float = 2.5e-4
@@ -221,6 +230,18 @@ class VecEnv:
         self.game_return[ended] = 0
         self.game_length[ended] = 0
         return obs, reward, terminated, truncated, final_obs, (ended, scores, lengths)
+
+    def get_state(self) -> bytes | None:
+        """The envs mid-game, for checkpoints; None where they cannot be saved (ale-py's C++ envs)."""
+        if self.is_atari:
+            return None
+        try:
+            return pickle.dumps((self.envs.envs, self.game_return, self.game_length))
+        except Exception:
+            return None
+
+    def set_state(self, state: bytes):
+        self.envs.envs, self.game_return, self.game_length = pickle.loads(state)
 
     def close(self):
         self.envs.close()
@@ -624,8 +645,10 @@ def check_args(args: Args):
     for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "eval_episodes"):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
-    if args.num_eval_envs < 0:
-        raise SystemExit(f"error: --num-eval-envs must be 0 or more, got {args.num_eval_envs}.")
+    if args.num_eval_envs < 0 or args.checkpoint_every < 0:
+        raise SystemExit("error: --num-eval-envs and --checkpoint-every must be 0 or more.")
+    if args.representation_every <= 0:
+        raise SystemExit(f"error: --representation-every must be positive, got {args.representation_every}.")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches:
         raise SystemExit(
@@ -660,6 +683,10 @@ def evaluate(model: nn.Module, env_id: str, episodes: int, seed: int, device: to
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    checkpoint = None
+    if args.resume:
+        checkpoint = load_checkpoint(args.resume, os.path.basename(__file__))
+        args = Args(**(checkpoint["args"] | {"resume": args.resume}))
     check_args(args)
     if args.capture_video:
         try:
@@ -669,7 +696,11 @@ if __name__ == "__main__":
     tune_malloc()
     device = pick_device(args.cuda)
     num_updates = args.total_timesteps // (args.num_envs * args.num_steps)
+    batch_size = args.num_envs * args.num_steps
     run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if checkpoint:
+        run_name = checkpoint["run_name"]
+    checkpoint_path = f"runs/{run_name}/checkpoint.pt"
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -682,6 +713,9 @@ if __name__ == "__main__":
     encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
     q_network = QNetwork(encoder, envs.num_actions).to(device, memory_format=torch.channels_last)
     optimizer = make_optimizer(q_network, args.learning_rate)
+    if checkpoint:
+        q_network.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
     # --compile: separate compiled networks for acting and training (sharing q_network's parameters).
     acting_network, training_network = compile_networks(q_network, device) if args.compile else (q_network,) * 2
     num_params = sum(p.numel() for p in q_network.parameters())
@@ -693,10 +727,12 @@ if __name__ == "__main__":
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=vars(args), name=run_name, save_code=True)
-    writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    with open(f"runs/{run_name}/args.json", "w") as f:
-        json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
+    # On resume, events the killed run logged after its checkpoint are dropped (purge_step).
+    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] if checkpoint else None)
+    if not checkpoint:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+        with open(f"runs/{run_name}/args.json", "w") as f:
+            json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
 
     n, eval_slice = args.num_envs, slice(args.num_envs, None)
     obs_dtype = torch.uint8 if envs.is_atari else torch.float32
@@ -707,10 +743,20 @@ if __name__ == "__main__":
     rollout_q_max = torch.zeros((args.num_steps, n), device=device)
     use_bf16 = args.precision == "bf16"
 
-    global_step, start_time, last_print = 0, time.time(), 0.0
-    recent_returns = []
-    next_obs = torch.as_tensor(envs.reset(), device=device)
-    for update in range(1, num_updates + 1):
+    global_step, first_update, recent_returns = 0, 1, []
+    if checkpoint:
+        global_step, first_update, recent_returns = checkpoint["global_step"], checkpoint["update"] + 1, checkpoint["recent_returns"]
+        set_rng_states(checkpoint["rng"])
+    if checkpoint and checkpoint["envs"] is not None:
+        # gymnasium envs were saved mid-game and continue exactly; ale-py's cannot be, so Atari
+        # resumes with fresh games (seeded by the step), losing only the games in flight.
+        envs.set_state(checkpoint["envs"])
+        next_obs = checkpoint["next_obs"].to(device)
+    else:
+        envs.seed = args.seed + global_step
+        next_obs = torch.as_tensor(envs.reset(), device=device)
+    start_step, start_time, last_print = global_step, time.time(), 0.0
+    for update in range(first_update, num_updates + 1):
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (update - 1.0) / num_updates)
         for step in range(args.num_steps):
@@ -742,8 +788,26 @@ if __name__ == "__main__":
         td_loss, q_taken = train_on_rollout(training_network, optimizer, b_obs, b_actions, b_returns,
                                             args.update_epochs, args.num_minibatches, args.max_grad_norm, use_bf16)
 
-        sps = int(global_step / (time.time() - start_time))
-        writer.add_scalar("losses/td_loss", td_loss.item(), global_step)  # one host sync per update
+        td_loss = td_loss.item()  # one host sync per update
+        if not math.isfinite(td_loss):
+            kept = f"the last good checkpoint, {checkpoint_path}, is intact" if os.path.exists(checkpoint_path) else \
+                "no checkpoint was written (see --checkpoint-every)"
+            raise SystemExit(f"error: the TD loss became {td_loss} at step {global_step:,}: training diverged; {kept}.")
+        if args.track_representation and global_step // args.representation_every != (global_step - batch_size) // args.representation_every:
+            for tag, value in representation_metrics(q_network.encoder, b_obs[:: max(1, batch_size // 256)][:256]).items():
+                writer.add_scalar(tag, value, global_step)
+        if args.checkpoint_every and (global_step // args.checkpoint_every != (global_step - batch_size) // args.checkpoint_every
+                                      or update == num_updates):
+            save_atomically({
+                "script": os.path.basename(__file__), "args": asdict(args), "run_name": run_name,
+                "global_step": global_step, "update": update, "model": q_network.state_dict(),
+                "optimizer": optimizer.state_dict(), "rng": rng_states(), "envs": envs.get_state(),
+                "next_obs": next_obs.cpu(), "recent_returns": recent_returns,
+            }, checkpoint_path)
+            print(f"checkpoint saved to {checkpoint_path} at step {global_step:,}", flush=True)
+
+        sps = int((global_step - start_step) / (time.time() - start_time))
+        writer.add_scalar("losses/td_loss", td_loss, global_step)
         writer.add_scalar("losses/q_values", q_taken.item(), global_step)
         writer.add_scalar("charts/epsilon", epsilon, global_step)
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)

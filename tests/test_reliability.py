@@ -67,3 +67,106 @@ def test_rng_states_round_trip():
     first = (random.random(), np.random.rand(), torch.rand(1).item())
     pqn.set_rng_states(pickle.loads(pickle.dumps(states)))
     assert (random.random(), np.random.rand(), torch.rand(1).item()) == first
+
+
+# Per-script runs for the kill-and-resume test: small CartPole runs with several checkpoints.
+RESUMABLE = {
+    "pqn_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "4", "--num-steps", "16", "--num-minibatches", "4",
+                       "--total-timesteps", "1280", "--checkpoint-every", "320", "--exploration-fraction", "0.5"],
+}
+
+
+def kill_after_first_checkpoint(script, flags, cwd):
+    """Starts a run and SIGKILLs it as soon as it reports its first checkpoint; returns that checkpoint."""
+    import signal
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    proc = subprocess.Popen([sys.executable, str(ROOT / script), *flags], cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    path = None
+    for line in proc.stdout:
+        if line.startswith("checkpoint saved to"):
+            path = line.split()[3]
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait(timeout=60)
+    assert path is not None and proc.returncode == -signal.SIGKILL
+    return cwd / path
+
+
+@pytest.mark.parametrize("script", sorted(RESUMABLE))
+def test_a_killed_run_resumes_to_the_same_weights(tmp_path, script):
+    from conftest import read_run, run_script
+
+    flags = RESUMABLE[script] + ["--no-cuda", "--torch-deterministic", "--seed", "3"]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    whole.mkdir(), killed.mkdir()
+    run_script(script, *flags, cwd=whole)
+    checkpoint = kill_after_first_checkpoint(script, flags, killed)
+    first = torch.load(checkpoint, weights_only=False)
+    run_script(script, "--resume", str(checkpoint.relative_to(killed)), cwd=killed)
+
+    (whole_dir,) = (whole / "runs").iterdir()
+    a = torch.load(whole_dir / "checkpoint.pt", weights_only=False)
+    b = torch.load(checkpoint, weights_only=False)
+    assert b["global_step"] == a["global_step"] > first["global_step"]
+    assert a["model"].keys() == b["model"].keys()
+    for name in a["model"]:
+        assert torch.equal(a["model"][name], b["model"][name]), name
+    # The resumed run kept logging into the same run folder, with its steps continuing.
+    run_dir, scalars = read_run(killed)
+    assert run_dir == checkpoint.parent
+    steps = [step for step, _ in scalars["charts/SPS"]]
+    assert steps == sorted(set(steps)) and steps[-1] == a["global_step"]
+
+
+def test_a_diverged_run_stops_and_keeps_the_last_good_checkpoint(tmp_path):
+    """A NaN weight (as a diverged update leaves) makes the next loss NaN: the run stops with one line
+    and the checkpoint of the run is left as it was."""
+    import hashlib
+
+    from conftest import run_script
+
+    flags = ["--env-id", "CartPole-v1", "--num-envs", "4", "--num-steps", "16", "--num-minibatches", "4",
+             "--checkpoint-every", "640", "--total-timesteps", "640", "--no-cuda"]
+    run_script("pqn_hadamax.py", *flags, cwd=tmp_path)
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    good = run_dir / "checkpoint.pt"
+    digest = hashlib.sha256(good.read_bytes()).hexdigest()
+    poisoned = torch.load(good, weights_only=False)
+    first_weight = next(iter(poisoned["model"]))
+    poisoned["model"][first_weight][0, 0] = float("nan")
+    poisoned["args"]["total_timesteps"] = 1280
+    torch.save(poisoned, tmp_path / "poisoned.pt")
+    proc = run_script("pqn_hadamax.py", "--resume", "poisoned.pt", cwd=tmp_path, check=False)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("warning")]
+    assert len(lines) == 1 and "training diverged" in lines[0] and "is intact" in lines[0], proc.stderr
+    assert hashlib.sha256(good.read_bytes()).hexdigest() == digest
+
+
+@pytest.mark.parametrize("script", sorted(RESUMABLE))
+def test_the_same_seed_gives_the_same_losses(tmp_path, script):
+    from conftest import read_run, run_script
+
+    losses = []
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        run_script(script, *RESUMABLE[script], "--no-cuda", "--torch-deterministic", "--seed", "7", cwd=tmp_path / name)
+        _, scalars = read_run(tmp_path / name)
+        loss_tag = next(tag for tag in ("losses/td_loss", "losses/loss") if tag in scalars)
+        losses.append(scalars[loss_tag])
+    assert len(losses[0]) >= 3 and losses[0] == losses[1]
+
+
+@pytest.mark.parametrize("script", sorted(RESUMABLE))
+def test_cuda_without_a_gpu_warns_and_runs_on_the_cpu(tmp_path, script):
+    from conftest import run_script
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is visible")  # the warning path needs a machine without one (CI's)
+    proc = run_script(script, *RESUMABLE[script], "--cuda", "--total-timesteps", "320", cwd=tmp_path)
+    assert "warning: --cuda is set but no GPU is visible" in proc.stderr and "on cpu" in proc.stdout
