@@ -4,6 +4,8 @@ All six Rainbow components on top of the Hadamax encoder's 512 features (CleanRL
 factorised-Gaussian noisy linear layers (the only exploration), dueling value/advantage streams over a
 51-atom distribution on [-10, 10] (C51), double-Q action selection for the distributional target,
 3-step returns, prioritized replay (sum tree, alpha 0.5, beta 0.4 -> 1.0), and a target network.
+CleanRL's Nature-CNN Rainbow has a noisy 512-unit layer in each stream; here the encoder's own 512 layer
+(Linear, LayerNorm, GELU) is that hidden layer, and the noisy value and advantage layers sit on it.
 
 The replay memory stores one frame per transition (uint8 84x84 on Atari) and rebuilds the 4-frame
 stacks at sample time exactly as ale-py's vector env builds them; n-step returns never cross an
@@ -11,7 +13,8 @@ episode end and the last transitions of an episode are kept with their shorter r
 
     python rainbow_hadamax.py --env-id Breakout-v5
     python rainbow_hadamax.py --env-id CartPole-v1 --total-timesteps 30000 --learning-starts 1000 \
-        --train-frequency 1 --target-network-frequency 500 --learning-rate 1e-3 --v-min 0 --v-max 100
+        --train-frequency 2 --target-network-frequency 500 --learning-rate 1e-3 --v-min 0 --v-max 100 \
+        --buffer-size 30000
 """
 
 import ctypes
@@ -19,6 +22,7 @@ import difflib
 import json
 import math
 import os
+import pickle
 import random
 import re
 import sys
@@ -234,6 +238,18 @@ class VecEnv:
         self.game_return[ended] = 0
         self.game_length[ended] = 0
         return obs, reward, terminated, truncated, final_obs, (ended, scores, lengths)
+
+    def get_state(self) -> bytes | None:
+        """The envs mid-game, for checkpoints; None where they cannot be saved (ale-py's C++ envs)."""
+        if self.is_atari:
+            return None
+        try:
+            return pickle.dumps((self.envs.envs, self.game_return, self.game_length))
+        except Exception:
+            return None
+
+    def set_state(self, state: bytes):
+        self.envs.envs, self.game_return, self.game_length = pickle.loads(state)
 
     def close(self):
         self.envs.close()
@@ -651,15 +667,23 @@ def double_q_target(next_q_online: torch.Tensor, next_probs_target: torch.Tensor
 
 
 def available_memory() -> int | None:
-    """MemAvailable of /proc/meminfo in bytes (None where there is none)."""
+    """Bytes this process may still allocate: MemAvailable, lowered to a cgroup limit; None when unknown."""
     try:
         with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
+            available = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration, ValueError):
+        return None
+    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        try:
+            with open(limit_file) as f, open(usage_file) as g:
+                limit, usage = f.read().strip(), int(g.read())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) < 1 << 60:
+            available = min(available, int(limit) - usage)
+        break
+    return available
 
 
 def replay_bytes(capacity: int, frame_shape, frame_dtype) -> int:
@@ -668,11 +692,13 @@ def replay_bytes(capacity: int, frame_shape, frame_dtype) -> int:
     return capacity * per_slot + 2 * 2 * SumTree.leaves_for(capacity) * 8
 
 
-def check_replay_fits(capacity: int, frame_shape, frame_dtype):
+def check_replay_fits(capacity: int, frame_shape, frame_dtype, reserve: int = 1 << 30):
+    """Exit with needed vs available memory when the replay memory (plus `reserve` for the rest) does not fit."""
     needed, available = replay_bytes(capacity, frame_shape, frame_dtype), available_memory()
-    if available is not None and needed > available:
+    if available is not None and needed + reserve > available:
         raise SystemExit(f"error: a replay memory of {capacity:,} frames of shape {tuple(frame_shape)} needs "
-                         f"{needed / 2**30:.1f} GiB but only {available / 2**30:.1f} GiB is available; lower --buffer-size.")
+                         f"{needed / 2**30:.1f} GiB plus {reserve / 2**30:.0f} GiB to spare, but only "
+                         f"{available / 2**30:.1f} GiB is available; lower --buffer-size.")
 
 
 class SumTree:
@@ -959,6 +985,11 @@ def evaluate(model: nn.Module, env_id: str, episodes: int, seed: int, device: to
     return scores[:episodes], frames
 
 
+def format_duration(seconds: float) -> str:
+    days, rest = divmod(int(seconds), 86400)
+    return (f"{days}d " if days else "") + time.strftime("%H:%M:%S", time.gmtime(rest))
+
+
 def make_network(obs_shape, num_actions: int, args: Args) -> RainbowNetwork:
     encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
     return RainbowNetwork(encoder, num_actions, args.n_atoms, args.v_min, args.v_max, args.noisy_sigma0)
@@ -1073,7 +1104,7 @@ if __name__ == "__main__":
             if global_step // args.target_network_frequency > (global_step - n) // args.target_network_frequency:
                 with torch.no_grad():
                     for target_param, param in zip(target_network.parameters(), q_network.parameters()):
-                        target_param.lerp_(param, args.tau)
+                        target_param.copy_(param) if args.tau == 1.0 else target_param.lerp_(param, args.tau)
 
         if time.time() - last_print > 10 or global_step >= args.total_timesteps:
             last_print = time.time()
@@ -1081,8 +1112,7 @@ if __name__ == "__main__":
             recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
             eta = (args.total_timesteps - global_step) / max(sps, 1)
             print(f"step {global_step:>10,}/{args.total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  "
-                  f"beta {beta:.3f}  gradient steps {gradient_steps:,}  ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}",
-                  flush=True)
+                  f"beta {beta:.3f}  gradient steps {gradient_steps:,}  ETA {format_duration(eta)}", flush=True)
 
     memory.flush()
     envs.close()

@@ -481,7 +481,7 @@ def test_batches_from_replay_are_what_the_network_takes():
 
 
 def test_replay_refuses_what_does_not_fit_in_memory():
-    with pytest.raises(SystemExit, match=r"needs .* GiB but only .* GiB is available"):
+    with pytest.raises(SystemExit, match=r"needs .* GiB plus 1 GiB to spare, but only .* GiB is available"):
         rb.check_replay_fits(10**12, (84, 84), np.uint8)
 
 
@@ -506,7 +506,7 @@ BAD_INPUT = [
     (["--v-min", "5", "--v-max", "-5"], "must be less than --v-max"),
     (["--n-atoms", "1"], "--n-atoms must be at least 2"),
     (["--buffer-size", "8", "--num-envs", "4"], "slots"),
-    (["--buffer-size", "1000000000"], "GiB but only"),
+    (["--buffer-size", "1000000000"], "GiB to spare, but only"),
     (["--prioritized-replay-beta", "1.5"], "--prioritized-replay-beta"),
 ]
 
@@ -563,7 +563,10 @@ def test_gradient_steps_keep_the_update_to_data_ratio(tmp_path, num_envs, train_
 @pytest.mark.slow
 def test_script_runs_alone_in_an_empty_folder(tmp_path):
     shutil.copy(rb.__file__, tmp_path / "rainbow_hadamax.py")
-    proc = run_script("rainbow_hadamax.py", *SMOKE, "--save-model", "--eval-episodes", "1", cwd=tmp_path, timeout=900)
+    # The Nature encoder keeps the greedy game cheap: an untrained greedy agent plays a whole Pong game
+    # (800+ steps), minutes for Hadamax at batch 1 on 2 busy cores; the smoke test above runs Hadamax.
+    proc = run_script("rainbow_hadamax.py", *SMOKE, "--encoder", "nature", "--save-model", "--eval-episodes", "1",
+                      cwd=tmp_path, timeout=900)
     run_dir, scalars = read_run(tmp_path)
     assert TRAIN_TAGS <= set(scalars) and "eval/final_episodic_return" in scalars
     assert (run_dir / "rainbow_hadamax.pt").exists() and (run_dir / "eval.json").exists()
