@@ -8,10 +8,37 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from scipy import stats
-
 import rainbow_hadamax as rb
 from conftest import read_run, run_script
+
+
+def chi_square_pvalue(counts, expected) -> float:
+    """Pearson's chi-square test of counts against expected counts; the p-value by Wilson and Hilferty's
+    cube-root normal approximation (good for the tens of degrees of freedom here, and no scipy needed)."""
+    counts, expected = np.asarray(counts, dtype=float), np.asarray(expected, dtype=float)
+    expected = expected * counts.sum() / expected.sum()
+    stat, dof = ((counts - expected) ** 2 / expected).sum(), counts.size - 1
+    z = ((stat / dof) ** (1 / 3) - (1 - 2 / (9 * dof))) / math.sqrt(2 / (9 * dof))
+    return 0.5 * math.erfc(z / math.sqrt(2))
+
+
+def normal_ks_pvalue(samples) -> float:
+    """Kolmogorov-Smirnov test of samples against the unit normal, with the asymptotic p-value."""
+    x = np.sort(np.asarray(samples, dtype=float).ravel())
+    n = x.size
+    cdf = 0.5 * (1 + np.vectorize(math.erf)(x / math.sqrt(2)))
+    d = max((np.arange(1, n + 1) / n - cdf).max(), (cdf - np.arange(n) / n).max())
+    t = math.sqrt(n) * d
+    return float(min(1.0, 2 * sum((-1) ** (k - 1) * math.exp(-2 * k * k * t * t) for k in range(1, 101))))
+
+
+def test_the_statistical_helpers_accept_right_and_reject_wrong_distributions():
+    rng = np.random.default_rng(0)
+    p = rng.dirichlet(np.ones(40))
+    assert chi_square_pvalue(rng.multinomial(20000, p), p) > 1e-3
+    assert chi_square_pvalue(rng.multinomial(20000, p), p ** 0.8) < 1e-6
+    assert normal_ks_pvalue(rng.normal(size=5000)) > 1e-3
+    assert normal_ks_pvalue(rng.normal(size=5000) * 1.1) < 1e-3
 
 
 # --------------------------------------------------------------------------------------------------
@@ -67,7 +94,7 @@ def test_noisy_linear_noise_is_factorised_gaussian_with_the_right_statistics():
     eps_in, eps_out = torch.stack(eps_in).numpy(), torch.stack(eps_out).numpy()
     # f(e) = sign(e) sqrt(|e|) of a unit normal e: sign(f) f^2 is a unit normal again.
     for eps in (eps_in, eps_out):
-        assert stats.kstest((np.sign(eps) * eps**2).ravel(), "norm").pvalue > 1e-3
+        assert normal_ks_pvalue(np.sign(eps) * eps**2) > 1e-3
     # E f = 0, E f^2 = E|e| = sqrt(2/pi); a weight entry f_i f_j has variance 2/pi.
     weight_noise, bias_noise = torch.stack(weight_noise).numpy(), torch.stack(bias_noise).numpy()
     assert abs(weight_noise.mean()) < 0.02 and abs(weight_noise.var() - 2 / np.pi) < 0.03
@@ -334,7 +361,7 @@ def test_sum_tree_sampling_frequencies_match_priorities(size):
     assert counts[priorities == 0].sum() == 0
     positive = priorities > 0
     expected = batches * batch_size * priorities[positive] / priorities.sum()
-    assert stats.chisquare(counts[positive], expected).pvalue > 1e-3
+    assert chi_square_pvalue(counts[positive], expected) > 1e-3
     large = expected > 1000
     np.testing.assert_allclose(counts[positive][large] / expected[large], 1.0, atol=0.12)
 
@@ -373,7 +400,7 @@ def test_new_transitions_enter_at_the_maximum_priority_and_updates_take_effect()
     expected = 3000 * 8 * memory.tree.get(np.arange(memory.tree.size)) / memory.tree.total()
     positive = expected > 0
     assert counts[~positive].sum() == 0
-    assert stats.chisquare(counts[positive], expected[positive]).pvalue > 1e-3
+    assert chi_square_pvalue(counts[positive], expected[positive]) > 1e-3
     # New transitions enter at the new maximum.
     before = set(np.flatnonzero(memory.tree.get(np.arange(memory.tree.size))))
     rng = np.random.default_rng(8)
