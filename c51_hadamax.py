@@ -1,0 +1,952 @@
+"""C51 with the Hadamax encoder, in one file, with a replay memory that stores every frame once.
+
+C51 (Bellemare et al., 2017) as in CleanRL's c51_atari.py, with the Nature CNN swapped for Hadamax
+(Kooi et al., 2025): three blocks of Hadamard products of two GELU-activated conv branches,
+down-sampled by max-pooling. The defaults are CleanRL's Atari values. The replay memory keeps each
+84x84 frame once (about 7.1 GB for 1M transitions, against 28-56 GB for stored frame stacks),
+`--num-envs` above 1 keeps the update-to-data ratio (one gradient step per `--train-frequency` agent
+steps), and the projection of the target distribution onto the support is vectorised.
+
+    python c51_hadamax.py --env-id NameThisGame-v5
+    python c51_hadamax.py --env-id CartPole-v1 --num-envs 4 --total-timesteps 60000 --buffer-size 60000 \
+        --learning-starts 1000 --train-frequency 2 --target-network-frequency 256 --batch-size 64 \
+        --learning-rate 1e-3 --anneal-lr --exploration-fraction 0.16 --end-e 0.01 --v-min 0 --v-max 100
+"""
+
+import ctypes
+import difflib
+import json
+import math
+import os
+import pickle
+import random
+import re
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (part of the run folder's name)"""
+    seed: int = 1
+    """seed of the experiment (envs, exploration and weights)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic algorithms where available"""
+    cuda: bool = True
+    """if toggled, use the GPU when one is visible (a warning, then the CPU, when none is)"""
+    track: bool = False
+    """if toggled, log the run to Weights and Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "hadamax"
+    """the Weights and Biases project name"""
+    wandb_entity: str | None = None
+    """the Weights and Biases entity (team)"""
+    capture_video: bool = False
+    """if toggled, save videos of the final greedy evaluation to `videos/{run_name}` (needs `pip install moviepy`)"""
+    save_model: bool = False
+    """if toggled, save the weights and args to `runs/{run_name}` and evaluate them greedily"""
+    eval_episodes: int = 10
+    """number of greedy games played by the evaluation after `--save-model`"""
+
+    # Environment
+    env_id: str = "Breakout-v5"
+    """the environment id: an Atari game as `Pong-v5` or `ALE/Pong-v5`, or any gymnasium id with discrete actions"""
+    total_timesteps: int = 10_000_000
+    """total agent steps over all training envs (Atari frames = 4 x agent steps)"""
+    num_envs: int = 1
+    """the number of parallel training environments"""
+    num_eval_envs: int = 4
+    """the number of extra environments played greedily alongside training (logged as eval/episodic_return)"""
+
+    # Encoder
+    encoder: Literal["hadamax", "nature", "impala"] = "hadamax"
+    """the encoder: Hadamax, the Nature CNN baseline, or Impala ResNet-15 (MLP counterparts on vector observations)"""
+    hadamard: bool = True
+    """ablation switch: with --no-hadamard every Hadamax block keeps one branch (no Hadamard product)"""
+    maxpool: bool = True
+    """ablation switch: with --no-maxpool the Hadamax blocks drop max-pooling and take the Nature strides back"""
+    activation: Literal["gelu", "relu"] = "gelu"
+    """ablation switch: the Hadamax activation (tanh-approximated GELU, or ReLU)"""
+    depth: Literal[3, 5, 7] = 3
+    """Hadamax conv layers: 5 or 7 duplicate blocks 2 and 3 (without pooling the duplicates)"""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """the compute precision: bf16 runs the network under autocast (weights and optimizer stay fp32)"""
+
+    # C51
+    learning_rate: float = 2.5e-4
+    """the learning rate of the Adam optimizer"""
+    adam_eps: float = 0.01 / 32
+    """the epsilon of the Adam optimizer"""
+    n_atoms: int = 51
+    """the number of atoms of the return distribution"""
+    v_min: float = -10.0
+    """the return of the lowest atom"""
+    v_max: float = 10.0
+    """the return of the highest atom"""
+    anneal_lr: bool = False
+    """if toggled, the learning rate decays linearly to 0 over training"""
+    buffer_size: int = 1_000_000
+    """the replay memory size in transitions (about 7.1 KB each on Atari)"""
+    gamma: float = 0.99
+    """the discount factor"""
+    tau: float = 1.0
+    """the target network update rate (1.0: a hard copy)"""
+    target_network_frequency: int = 10_000
+    """the number of agent steps between target network updates"""
+    batch_size: int = 32
+    """the number of transitions sampled from the replay memory per gradient step"""
+    start_e: float = 1.0
+    """the starting epsilon of the epsilon-greedy exploration"""
+    end_e: float = 0.01
+    """the final epsilon"""
+    exploration_fraction: float = 0.10
+    """the fraction of `total_timesteps` over which epsilon decays linearly from start-e to end-e"""
+    learning_starts: int = 80_000
+    """the agent step at which learning starts"""
+    train_frequency: int = 4
+    """the number of agent steps (over all training envs) per gradient step"""
+    reward_scale: float = 1.0
+    """training rewards are multiplied by this (after sign-clipping on Atari); logged returns are raw"""
+
+
+# --------------------------------------------------------------------------------------------------
+# Environments: ale-py's C++ vector env for Atari, gymnasium's vector API for everything else.
+# --------------------------------------------------------------------------------------------------
+ATARI_SETTINGS = dict(
+    frameskip=4,
+    maxpool=True,  # max over the last two frames of each skip
+    grayscale=True,
+    img_height=84,
+    img_width=84,
+    stack_num=4,
+    noop_max=30,
+    use_fire_reset=True,
+    repeat_action_probability=0.0,
+    full_action_space=False,
+    max_num_frames_per_episode=108_000,  # 27,000 agent steps
+    reward_clipping=False,  # raw rewards, so whole-game scores can be logged; training clips them
+    episodic_life=False,  # ale-py's episodic_life restarts the whole game at a life loss
+)
+
+
+def atari_rom(env_id: str) -> str | None:
+    """The ale-py ROM name for `Pong-v5` / `ALE/Pong-v5` (`pong`), or None when env_id names no Atari game."""
+    from ale_py import roms
+
+    match = re.fullmatch(r"(?:ALE/)?([A-Za-z]+)-v5", env_id)
+    if match is None:
+        return None
+    rom = re.sub(r"(?<!^)(?=[A-Z])", "_", match.group(1)).lower()
+    return rom if rom in roms.get_all_rom_ids() else None
+
+
+def check_env_id(env_id: str) -> str | None:
+    """Returns the Atari ROM name (None for a gymnasium id); exits with close matches for an unknown id."""
+    rom = atari_rom(env_id)
+    if rom is not None or env_id in gym.registry:
+        return rom
+    from ale_py import roms
+
+    atari_ids = ["".join(part.title() for part in r.split("_")) + "-v5" for r in roms.get_all_rom_ids()]
+    close = difflib.get_close_matches(env_id.removeprefix("ALE/"), atari_ids + list(gym.registry), n=3, cutoff=0.6)
+    hint = f" Did you mean {', '.join(close)}?" if close else " Use an Atari game as `Pong-v5` or a gymnasium id."
+    raise SystemExit(f"error: unknown env id {env_id!r}.{hint}")
+
+
+class VecEnv:
+    """Vectorised envs with one interface over ale-py's AtariVectorEnv and gymnasium's vector envs.
+
+    Envs reset in the same step in which they end (so `obs` after a done is the first of the next
+    episode, and the real last observation is returned separately). On Atari, a life loss ends the
+    training episode when `life_loss` is set, while scores and lengths are counted over whole games.
+    """
+
+    def __init__(self, env_id: str, num_envs: int, seed: int, life_loss: bool = True):
+        rom = check_env_id(env_id)
+        self.is_atari = rom is not None
+        self.seed = seed
+        if self.is_atari:
+            from ale_py.vector_env import AtariVectorEnv
+
+            self.envs = AtariVectorEnv(
+                rom, num_envs, life_loss_info=life_loss, autoreset_mode="SameStep", **ATARI_SETTINGS
+            )
+        else:
+            self.envs = gym.make_vec(
+                env_id,
+                num_envs,
+                vectorization_mode="sync",
+                vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
+            )
+        if not isinstance(self.envs.single_action_space, gym.spaces.Discrete):
+            space = self.envs.single_action_space
+            self.envs.close()
+            raise SystemExit(f"error: {env_id} has a {type(space).__name__} action space; Q-learning needs Discrete actions.")
+        self.num_envs = num_envs
+        self.single_observation_space = self.envs.single_observation_space
+        self.num_actions = int(self.envs.single_action_space.n)
+        self.game_return = np.zeros(num_envs, dtype=np.float64)
+        self.game_length = np.zeros(num_envs, dtype=np.int64)
+
+    def reset(self) -> np.ndarray:
+        obs, info = self.envs.reset(seed=self.seed)
+        self.lives = info.get("lives")
+        self.game_return[:] = 0
+        self.game_length[:] = 0
+        return obs
+
+    def step(self, actions: np.ndarray):
+        """Returns obs, raw reward, terminated, truncated, final_obs and the games that ended.
+
+        final_obs is the real observation after this step (obs, with the last observations of the envs
+        whose game ended put back in place of their reset frames), for algorithms that bootstrap from it; `ended` is (env indices, scores, lengths).
+        """
+        obs, reward, terminated, truncated, info = self.envs.step(actions)
+        self.game_return += reward
+        self.game_length += 1
+        if self.is_atari:
+            # A life loss counts the game's lives down; a new game starts again from the top.
+            game_over = truncated | (terminated & (info["lives"] >= self.lives))
+            self.lives = info["lives"]
+        else:
+            game_over = terminated | truncated
+        final_obs = obs
+        if game_over.any():
+            # Only envs that reset hold their last observation apart: after a life loss the game goes on
+            # in obs (and ale-py's final_obs for such an env is stale).
+            final_obs = obs.copy()
+            if self.is_atari:
+                final_obs[game_over] = info["final_obs"][game_over]
+            else:
+                final_obs[game_over] = np.stack(info["final_obs"][game_over])
+        ended = np.flatnonzero(game_over)
+        scores, lengths = self.game_return[ended].copy(), self.game_length[ended].copy()
+        self.game_return[ended] = 0
+        self.game_length[ended] = 0
+        return obs, reward, terminated, truncated, final_obs, (ended, scores, lengths)
+
+    def get_state(self) -> bytes | None:
+        """The envs mid-game, for checkpoints; None where they cannot be saved (ale-py's C++ envs)."""
+        if self.is_atari:
+            return None
+        try:
+            return pickle.dumps((self.envs.envs, self.game_return, self.game_length))
+        except Exception:
+            return None
+
+    def set_state(self, state: bytes):
+        self.envs.envs, self.game_return, self.game_length = pickle.loads(state)
+
+    def close(self):
+        self.envs.close()
+
+
+# --------------------------------------------------------------------------------------------------
+# Encoders. Hadamax follows the authors' JAX reference: SAME padding with the extra row at the end,
+# LayerNorm over channels at every pixel, tanh GELU, -inf pool padding, JAX's truncated-normal inits.
+# --------------------------------------------------------------------------------------------------
+def variance_scaling_(weight: torch.Tensor, scale: float, mode: str) -> torch.Tensor:
+    """JAX's variance_scaling(scale, mode, "truncated_normal"): glorot=(1, fan_avg), he=(2, fan_in), lecun=(1, fan_in)."""
+    receptive = weight[0][0].numel() if weight.dim() > 2 else 1
+    fan_in, fan_out = weight.shape[1] * receptive, weight.shape[0] * receptive
+    fan = {"fan_in": fan_in, "fan_out": fan_out, "fan_avg": (fan_in + fan_out) / 2}[mode]
+    std = math.sqrt(scale / fan) / 0.87962566103423978  # the std of a unit normal truncated to [-2, 2]
+    with torch.no_grad():
+        return nn.init.trunc_normal_(weight, std=std, a=-2 * std, b=2 * std)
+
+
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """TensorFlow/JAX SAME padding of one axis: output ceil(size / stride), the odd pixel padded at the end."""
+    total = max((math.ceil(size / stride) - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+def pad_same(x: torch.Tensor, kernel: int, stride: int, value: float = 0.0) -> torch.Tensor:
+    """Pads an NCHW map for a SAME conv (value 0) or a SAME max-pool (value -inf)."""
+    top, bottom = same_padding(x.shape[2], kernel, stride)
+    left, right = same_padding(x.shape[3], kernel, stride)
+    return F.pad(x, (left, right, top, bottom), value=value)
+
+
+class ChannelLayerNorm(nn.Module):
+    """LayerNorm over the channels of an NCHW map, separately at every pixel (flax LayerNorm on NHWC)."""
+
+    def __init__(self, channels: int, eps: float = 1e-6):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # In channels_last memory both permutes are free views.
+        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps).permute(0, 3, 1, 2)
+
+
+class HadamaxBlock(nn.Module):
+    """MaxPool(act(LN(conv1(x))) * act(LN(conv2(x)))): two SAME conv branches multiplied element-wise."""
+
+    def __init__(self, in_channels, out_channels, kernel, stride=1, pool=0, pool_stride=1, pool_same=True,
+                 hadamard=True, activation="gelu"):
+        super().__init__()
+        self.kernel, self.stride = kernel, stride
+        self.pool, self.pool_stride, self.pool_same = pool, pool_stride, pool_same
+        self.convs = nn.ModuleList(nn.Conv2d(in_channels, out_channels, kernel, stride) for _ in range(2 if hadamard else 1))
+        self.norms = nn.ModuleList(ChannelLayerNorm(out_channels) for _ in self.convs)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        for conv in self.convs:
+            variance_scaling_(conv.weight, 1.0, "fan_avg")
+            nn.init.zeros_(conv.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = pad_same(x, self.kernel, self.stride)
+        out = None
+        for conv, norm in zip(self.convs, self.norms):
+            branch = self.act(norm(conv(x)))
+            out = branch if out is None else out * branch
+        if self.pool:
+            if self.pool_same:
+                out = pad_same(out, self.pool, self.pool_stride, float("-inf"))
+            out = F.max_pool2d(out, self.pool, self.pool_stride)
+        return out
+
+
+class Hadamax(nn.Module):
+    """The Hadamax encoder: uint8 (B, 4, 84, 84) -> 512 features (3 Hadamax blocks, Linear 512, LN, GELU)."""
+
+    def __init__(self, obs_shape, hadamard=True, maxpool=True, activation="gelu", depth=3):
+        super().__init__()
+        common = dict(hadamard=hadamard, activation=activation)
+        if maxpool:
+            first, second, third = (dict(stride=1, pool=4, pool_stride=4, pool_same=False),
+                                    dict(stride=1, pool=2, pool_stride=2), dict(stride=1, pool=3, pool_stride=1))
+        else:  # the Nature strides do the down-sampling
+            first, second, third = dict(stride=4), dict(stride=2), dict(stride=1)
+        repeats = (depth - 3) // 2
+        blocks = [HadamaxBlock(obs_shape[0], 32, 8, **first, **common), HadamaxBlock(32, 64, 4, **second, **common)]
+        blocks += [HadamaxBlock(64, 64, 4, **common) for _ in range(repeats)]
+        blocks += [HadamaxBlock(64, 64, 3, **third, **common)]
+        blocks += [HadamaxBlock(64, 64, 3, **common) for _ in range(repeats)]
+        self.blocks = nn.Sequential(*blocks, nn.Flatten())
+        with torch.no_grad():
+            flat = self.blocks(torch.zeros(1, *obs_shape)).shape[1]
+        self.fc = nn.Linear(flat, 512)
+        variance_scaling_(self.fc.weight, 2.0, "fan_in")
+        nn.init.zeros_(self.fc.bias)
+        self.norm = nn.LayerNorm(512, eps=1e-6)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        self.out_features = 512
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        return self.act(self.norm(self.fc(self.blocks(x))))
+
+
+class NatureEncoder(nn.Module):
+    """PQN's Nature CNN: 3 VALID convs (8/4, 4/2, 3/1), each LN(channels) + ReLU, then Linear 512, LN, ReLU."""
+
+    def __init__(self, obs_shape):
+        super().__init__()
+        layers = []
+        for in_channels, out_channels, kernel, stride in ((obs_shape[0], 32, 8, 4), (32, 64, 4, 2), (64, 64, 3, 1)):
+            layers += [nn.Conv2d(in_channels, out_channels, kernel, stride), ChannelLayerNorm(out_channels), nn.ReLU()]
+        self.convs = nn.Sequential(*layers, nn.Flatten())
+        with torch.no_grad():
+            flat = self.convs(torch.zeros(1, *obs_shape)).shape[1]
+        self.head = nn.Sequential(nn.Linear(flat, 512), nn.LayerNorm(512, eps=1e-6), nn.ReLU())
+        for module in self.modules():
+            if isinstance(module, (nn.Conv2d, nn.Linear)):
+                variance_scaling_(module.weight, 2.0, "fan_in")
+                nn.init.zeros_(module.bias)
+        self.out_features = 512
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        return self.head(self.convs(x))
+
+
+class ImpalaEncoder(nn.Module):
+    """Impala ResNet-15: 5 stages of conv 3x3, max-pool 3x3/2 SAME and two residual blocks; Linear 256, ReLU."""
+
+    def __init__(self, obs_shape, channels=(16, 32, 32, 64, 64)):
+        super().__init__()
+        self.stages = nn.ModuleList()
+        in_channels = obs_shape[0]
+        for out_channels in channels:
+            self.stages.append(nn.ModuleDict(dict(
+                conv=nn.Conv2d(in_channels, out_channels, 3, padding=1),
+                res=nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in range(4)),
+            )))
+            in_channels = out_channels
+        with torch.no_grad():
+            flat = self._torso(torch.zeros(1, *obs_shape)).shape[1]
+        self.fc = nn.Linear(flat, 256)
+        for module in self.modules():
+            if isinstance(module, (nn.Conv2d, nn.Linear)):
+                variance_scaling_(module.weight, 2.0, "fan_in")
+                nn.init.zeros_(module.bias)
+        self.out_features = 256
+
+    def _torso(self, x: torch.Tensor) -> torch.Tensor:
+        for stage in self.stages:
+            x = stage["conv"](x)
+            x = F.max_pool2d(pad_same(x, 3, 2, float("-inf")), 3, 2)
+            for first, second in zip(stage["res"][0::2], stage["res"][1::2]):
+                x = x + second(F.relu(first(F.relu(x))))
+        return torch.flatten(F.relu(x), 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        return F.relu(self.fc(self._torso(x)))
+
+
+class MLPEncoder(nn.Module):
+    """For vector observations: 2 x 256 layers, each GELU(LN(x W1)) * GELU(LN(x W2)) (a Hadamax block
+    without conv and pooling) or, with hadamard=False, act(LN(x W)) as in PQN's MLP."""
+
+    def __init__(self, obs_dim, hadamard=True, activation="gelu", hidden=256, layers=2):
+        super().__init__()
+        branches = 2 if hadamard else 1
+        self.layers = nn.ModuleList()
+        for i in range(layers):
+            self.layers.append(nn.ModuleList(
+                nn.Sequential(nn.Linear(obs_dim if i == 0 else hidden, hidden), nn.LayerNorm(hidden, eps=1e-6))
+                for _ in range(branches)
+            ))
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                variance_scaling_(module.weight, 2.0, "fan_in")
+                nn.init.zeros_(module.bias)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        self.out_features = hidden
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.float()
+        for branches in self.layers:
+            out = None
+            for branch in branches:
+                h = self.act(branch(x))
+                out = h if out is None else out * h
+            x = out
+        return x
+
+
+def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, activation="gelu", depth=3) -> nn.Module:
+    """The encoder named by the args: images (C, H, W) get a CNN, flat vectors the MLP counterpart."""
+    if len(obs_shape) == 3:
+        if encoder == "hadamax":
+            return Hadamax(obs_shape, hadamard=hadamard, maxpool=maxpool, activation=activation, depth=depth)
+        return NatureEncoder(obs_shape) if encoder == "nature" else ImpalaEncoder(obs_shape)
+    if len(obs_shape) != 1:
+        raise SystemExit(f"error: observations of shape {tuple(obs_shape)} are neither images (C, H, W) nor vectors.")
+    if encoder == "impala":
+        raise SystemExit("error: --encoder impala needs image observations; use hadamax or nature.")
+    if encoder == "nature":  # PQN's LayerNorm + ReLU MLP
+        return MLPEncoder(obs_shape[0], hadamard=False, activation="relu")
+    return MLPEncoder(obs_shape[0], hadamard=hadamard, activation=activation)
+
+
+def tune_malloc():
+    """Stop glibc from returning large blocks to the OS: the eager network allocates and frees
+    tens of MB per layer, and page faults on fresh memory dominate the CPU profile otherwise."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL("libc.so.6")
+        except OSError:
+            return
+        M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+        libc.mallopt(M_MMAP_MAX, 0)
+        libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+
+
+def pick_device(cuda: bool) -> torch.device:
+    if cuda and not torch.cuda.is_available():
+        print("warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)", file=sys.stderr)
+    return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+
+
+def save_atomically(obj, path: str):
+    """torch.save to a temporary file, fsync, then rename: a kill or a full disk mid-write leaves the
+    previous file at `path` intact (and no temporary file behind)."""
+    tmp = f"{path}.tmp"
+    try:
+        torch.save(obj, tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def load_checkpoint(path: str, script: str) -> dict:
+    """A checkpoint written by `script`; a missing, corrupt or foreign file exits with one line."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise SystemExit(f"error: --resume {path}: no such file.")
+    except Exception as e:
+        raise SystemExit(f"error: --resume {path} is not a readable checkpoint ({type(e).__name__}); pick an intact one.")
+    if not isinstance(checkpoint, dict) or "script" not in checkpoint:
+        raise SystemExit(f"error: --resume {path} is not a checkpoint of these scripts.")
+    if checkpoint["script"] != script:
+        raise SystemExit(f"error: --resume {path} was written by {checkpoint['script']}, not {script}.")
+    return checkpoint
+
+
+def rng_states() -> dict:
+    """Every random generator a run draws from, for checkpoints that resume bit for bit."""
+    states = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def set_rng_states(states: dict):
+    random.setstate(states["python"])
+    np.random.set_state(states["numpy"])
+    torch.set_rng_state(states["torch"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+def srank(features: torch.Tensor, delta: float = 0.01) -> int:
+    """Effective rank: the fewest singular values whose sum reaches a (1 - delta) share of the total."""
+    singular_values = torch.linalg.svdvals(features.double())
+    cumulative = torch.cumsum(singular_values, 0)
+    return int((cumulative < (1.0 - delta) * cumulative[-1]).sum().item()) + 1
+
+
+def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, float]:
+    """The paper's representation analysis on one batch: srank of each Hadamax block's (or Nature conv
+    layer's) output and of the penultimate features, and the fraction of penultimate units whose
+    variance over the batch is below 1e-4 (dead units)."""
+    captured = []
+    hooked = [m for m in encoder.modules() if isinstance(m, HadamaxBlock)]
+    if isinstance(encoder, NatureEncoder):
+        hooked = [m for m in encoder.convs if isinstance(m, nn.ReLU)]
+    hooks = [m.register_forward_hook(lambda module, inputs, output: captured.append(output)) for m in hooked]
+    try:
+        with torch.no_grad():
+            penultimate = encoder(obs).float()
+    finally:
+        for hook in hooks:
+            hook.remove()
+    metrics = {f"representation/srank_layer{i + 1}": srank(h.float().flatten(1)) for i, h in enumerate(captured)}
+    metrics["representation/srank_penultimate"] = srank(penultimate)
+    metrics["representation/dead_fraction"] = (penultimate.var(0) < 1e-4).float().mean().item()
+    return metrics
+
+
+# --------------------------------------------------------------------------------------------------
+# Replay memory that stores every frame once.
+# --------------------------------------------------------------------------------------------------
+def available_memory() -> int | None:
+    """Bytes this process may still allocate: MemAvailable, lowered to a cgroup limit; None when unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            available = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration, ValueError):
+        return None
+    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        try:
+            with open(limit_file) as f, open(usage_file) as g:
+                limit, usage = f.read().strip(), int(g.read())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) < 1 << 60:
+            available = min(available, int(limit) - usage)
+        break
+    return available
+
+
+class ReplayBuffer:
+    """Uniform replay over `buffer_size` transitions that keeps each observation frame once.
+
+    A stacked observation (4, 84, 84) shares 3 frames with the next one, so each env gets a ring of
+    slots holding only the newest frame of its successive observations; a transition at slot j is
+    (stack ending at j, action, reward, terminated, stack ending at j + 1), rebuilt at sample time.
+    Per slot it also keeps `age`: how many older frames of the ring belong to the same env episode
+    (capped at stack - 1). Right after a reset ale-py's stack holds zeros before the first frame, so
+    frames older than `age` are zeroed at sample time and a stack never mixes two episodes. A life
+    loss ends a training episode (terminated) but not the game: the env does not reset and its stack
+    goes on, so the ring does too.
+    When an env resets (game over or time limit), the observation after its last action is the real
+    final one (VecEnv's final_obs), not the new episode's first: its newest frame is kept in the slot
+    after the last transition, a slot that starts no transition (`valid` False), and the new episode
+    starts one slot further. So a truncated transition bootstraps from its real next observation,
+    and a terminated one keeps it too (masked out of the target by `terminated`); each reset costs
+    one slot. Vector observations are stored the same way with a stack of 1 (whole observations).
+    Memory: (84 * 84 + 8) bytes per slot on Atari, against 2 x 4 x 84 x 84 for an (obs, next_obs) pair.
+    """
+
+    def __init__(self, obs_shape, obs_dtype, num_envs: int, buffer_size: int, num_actions: int, seed: int = 0):
+        self.stacked = len(obs_shape) == 3  # (stack, H, W) images; anything else is stored whole
+        self.stack = obs_shape[0] if self.stacked else 1
+        frame_shape = tuple(obs_shape[1:]) if self.stacked else tuple(obs_shape)
+        self.num_envs = num_envs
+        # One slot per env holds the current observation, which starts no transition yet.
+        self.capacity = -(-buffer_size // num_envs) + 1
+        action_dtype = np.uint8 if num_actions <= 256 else np.int64
+        per_slot = (int(np.prod(frame_shape)) * np.dtype(obs_dtype).itemsize + np.dtype(action_dtype).itemsize
+                    + 4 + 1 + 1 + 1)  # reward float32, terminated, valid, age
+        self.nbytes = num_envs * self.capacity * per_slot
+        available = available_memory()
+        reserve = 1 << 30  # for the network, the envs and the process itself
+        if available is not None and self.nbytes + reserve > available:
+            fits = max(0, (available - reserve) // per_slot - num_envs)
+            raise SystemExit(
+                f"error: a replay buffer of {buffer_size:,} transitions needs {self.nbytes / 1e9:.2f} GB "
+                f"({per_slot:,} bytes each) plus {reserve / 1e9:.1f} GB to spare, but only {available / 1e9:.2f} GB "
+                f"of memory is available; lower --buffer-size (about {fits:,} would fit)."
+            )
+        shape = (num_envs, self.capacity)
+        self.frames = np.zeros(shape + frame_shape, dtype=obs_dtype)
+        self.actions = np.zeros(shape, dtype=action_dtype)
+        self.rewards = np.zeros(shape, dtype=np.float32)
+        self.terminated = np.zeros(shape, dtype=bool)
+        self.valid = np.zeros(shape, dtype=bool)  # the slot starts a transition whose next frame is stored
+        self.age = np.zeros(shape, dtype=np.uint8)  # older frames of the same episode, capped at stack - 1
+        self.head = np.zeros(num_envs, dtype=np.int64)  # slots used so far; head % capacity holds the current obs
+        self.pending = np.ones(num_envs, dtype=bool)  # the current obs starts an episode and is not stored yet
+        self.env_index = np.arange(num_envs)
+        self.rng = np.random.default_rng(seed)
+
+    def _newest(self, obs: np.ndarray) -> np.ndarray:
+        return obs[:, -1] if self.stacked else obs
+
+    def add(self, obs, actions, rewards, terminated, next_obs, reset):
+        """One vector step of every env: obs before the actions, the real next obs (VecEnv's final_obs,
+        so a time-limit truncation is no termination) and `reset`, the envs that began a new episode."""
+        e, slot = self.env_index, self.head % self.capacity
+        if self.pending.any():  # the first observation of an episode: zeros before its newest frame
+            p = self.pending
+            self.frames[e[p], slot[p]] = self._newest(obs[p])
+            self.age[e[p], slot[p]] = 0
+        self.actions[e, slot] = actions
+        self.rewards[e, slot] = rewards
+        self.terminated[e, slot] = terminated
+        after = (slot + 1) % self.capacity
+        self.frames[e, after] = self._newest(next_obs)
+        self.age[e, after] = np.minimum(self.age[e, slot] + 1, self.stack - 1)
+        self.valid[e, after] = False
+        self.valid[e, slot] = True
+        reset = np.asarray(reset, dtype=bool)
+        self.head += 1 + reset  # after a reset the final frame keeps its slot; the new episode takes the next
+        if reset.any():
+            self.valid[e[reset], self.head[reset] % self.capacity] = False
+        self.pending = reset.copy()
+
+    def __len__(self) -> int:
+        """The number of transitions that can be sampled."""
+        return int(self.sampleable().sum())
+
+    def _complete(self, env, slot) -> np.ndarray:
+        """Whether (env, slot) starts a transition whose frames are all still in the ring."""
+        ok = self.valid[env, slot]
+        wrapped = self.head[env] >= self.capacity
+        # In a ring that went round, the slots after the current one are the oldest: a slot's older
+        # frames may already be overwritten by the newest ones.
+        older_kept = (slot - self.head[env] - 1) % self.capacity
+        return ok & (~wrapped | (older_kept >= self.age[env, slot]))
+
+    def sampleable(self) -> np.ndarray:
+        """(num_envs, capacity) mask of the slots a sample may return."""
+        env, slot = np.meshgrid(self.env_index, np.arange(self.capacity), indexing="ij")
+        return self._complete(env, slot)
+
+    def sample(self, batch_size: int):
+        """Uniform with replacement: (obs, actions, rewards, terminated, next_obs) as numpy arrays."""
+        return self.gather(*self.sample_slots(batch_size))
+
+    def sample_slots(self, batch_size: int):
+        """(env, slot) of batch_size transitions drawn uniformly, with replacement, among the complete ones."""
+        used = np.minimum(self.head, self.capacity)
+        ends = np.cumsum(used)
+        env, slot = np.zeros(batch_size, dtype=np.int64), np.zeros(batch_size, dtype=np.int64)
+        todo = np.arange(batch_size)
+        for _ in range(1000):  # redraw the few that fall on a slot that starts no complete transition
+            flat = self.rng.integers(0, ends[-1], len(todo))
+            env[todo] = np.searchsorted(ends, flat, side="right")
+            slot[todo] = flat - (ends[env[todo]] - used[env[todo]])
+            todo = todo[~self._complete(env[todo], slot[todo])]
+            if len(todo) == 0:
+                return env, slot
+        raise RuntimeError("the replay buffer holds no complete transition yet")
+
+    def gather(self, env, slot):
+        """The transitions starting at (env, slot): stacks rebuilt from the ring, zeros before an episode's start."""
+        back = np.arange(self.stack - 1, -2, -1)  # stack-1 ... 0 frames back from slot, then -1: the next frame
+        window = self.frames[env[:, None], (slot[:, None] - back) % self.capacity]
+        if self.stacked:
+            window[back[None, :] > self.age[env, slot][:, None]] = 0
+            obs, next_obs = window[:, :-1], window[:, 1:]
+        else:
+            obs, next_obs = window[:, 0], window[:, 1]
+        return obs, self.actions[env, slot].astype(np.int64), self.rewards[env, slot], self.terminated[env, slot], next_obs
+
+
+# --------------------------------------------------------------------------------------------------
+# C51
+# --------------------------------------------------------------------------------------------------
+class QNetwork(nn.Module):
+    """The encoder and a head of n_atoms logits per action; forward gives the expected values (Q-values)."""
+
+    def __init__(self, encoder: nn.Module, num_actions: int, n_atoms: int = 51, v_min: float = -10.0, v_max: float = 10.0):
+        super().__init__()
+        self.encoder = encoder
+        self.num_actions, self.n_atoms = num_actions, n_atoms
+        self.register_buffer("atoms", torch.linspace(v_min, v_max, steps=n_atoms))
+        self.q = nn.Linear(encoder.out_features, num_actions * n_atoms)
+        variance_scaling_(self.q.weight, 1.0, "fan_in")
+        nn.init.zeros_(self.q.bias)
+
+    def logits(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, actions, atoms) logits of the return distributions."""
+        return self.q(self.encoder(x)).view(-1, self.num_actions, self.n_atoms)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (torch.softmax(self.logits(x).float(), dim=2) * self.atoms).sum(2)
+
+
+def project_distribution(next_pmfs: torch.Tensor, rewards: torch.Tensor, terminated: torch.Tensor, gamma: float,
+                         atoms: torch.Tensor) -> torch.Tensor:
+    """C51's projection of r + gamma (1 - terminated) z onto the support `atoms`, for a whole batch at once.
+
+    Each target atom, clipped to [v_min, v_max], lands at b = (Tz - v_min) / delta_z between support
+    points l = floor(b) and u = ceil(b) and splits its probability p as p (u - b) to l and p (b - l)
+    to u; when b falls on a support point (l == u) all of p goes there. One index_add_ over the flat
+    (batch x atoms) target replaces CleanRL's Python loop over the batch.
+    """
+    batch, n_atoms = next_pmfs.shape
+    v_min, v_max = atoms[0], atoms[-1]
+    delta_z = (v_max - v_min) / (n_atoms - 1)
+    next_atoms = rewards[:, None] + gamma * (1.0 - terminated.to(next_pmfs.dtype))[:, None] * atoms[None, :]
+    b = (next_atoms.clamp(v_min, v_max) - v_min) / delta_z
+    lower, upper = b.floor().clamp(0, n_atoms - 1), b.ceil().clamp(0, n_atoms - 1)
+    to_lower = (upper + (lower == upper).to(b.dtype) - b) * next_pmfs
+    to_upper = (b - lower) * next_pmfs
+    offset = (torch.arange(batch, device=next_pmfs.device) * n_atoms)[:, None]
+    target = torch.zeros(batch * n_atoms, dtype=next_pmfs.dtype, device=next_pmfs.device)
+    target.index_add_(0, (lower.long() + offset).view(-1), to_lower.reshape(-1))
+    target.index_add_(0, (upper.long() + offset).view(-1), to_upper.reshape(-1))
+    return target.view(batch, n_atoms)
+
+
+def linear_schedule(start_e: float, end_e: float, duration: float, t: int) -> float:
+    """CleanRL's epsilon schedule: linear from start_e to end_e over `duration` agent steps, then end_e."""
+    if duration <= 0:
+        return end_e
+    return max((end_e - start_e) / duration * t + start_e, end_e)
+
+
+def steps_due(global_step: int, learning_starts: int, every: int) -> int:
+    """How many updates of period `every` agent steps are due by global_step, counting from learning_starts.
+
+    With N envs a vector step adds N agent steps, so N / every updates fall in it on average: the
+    update-to-data ratio does not depend on N (with N = 1 this is CleanRL's `global_step % every == 0`).
+    """
+    return max(0, global_step - learning_starts) // every
+
+
+def check_args(args: Args):
+    """Refuse sizes that cannot work before any env or network is built."""
+    for name in ("total_timesteps", "num_envs", "buffer_size", "batch_size", "train_frequency",
+                 "target_network_frequency", "eval_episodes"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
+    if args.num_eval_envs < 0:
+        raise SystemExit(f"error: --num-eval-envs must be 0 or more, got {args.num_eval_envs}.")
+    if args.learning_starts < args.batch_size:
+        raise SystemExit(f"error: --learning-starts {args.learning_starts} is less than --batch-size {args.batch_size}.")
+    if args.buffer_size < args.batch_size:
+        raise SystemExit(f"error: --buffer-size {args.buffer_size} is less than --batch-size {args.batch_size}.")
+    if args.buffer_size < 8 * args.num_envs:
+        raise SystemExit(f"error: --buffer-size {args.buffer_size} leaves under 8 transitions to each of the {args.num_envs} envs.")
+    if args.total_timesteps < args.num_envs:
+        raise SystemExit(f"error: --total-timesteps {args.total_timesteps} is less than one step of the {args.num_envs} envs.")
+    if not 0.0 <= args.gamma <= 1.0 or not 0.0 < args.tau <= 1.0:
+        raise SystemExit("error: --gamma must lie in [0, 1] and --tau in (0, 1].")
+    if not 0.0 <= args.end_e <= 1.0 or not 0.0 <= args.start_e <= 1.0 or not 0.0 <= args.exploration_fraction <= 1.0:
+        raise SystemExit("error: --start-e, --end-e and --exploration-fraction must lie in [0, 1].")
+    if args.n_atoms < 2:
+        raise SystemExit(f"error: --n-atoms must be 2 or more, got {args.n_atoms}.")
+    if not args.v_min < args.v_max:
+        raise SystemExit(f"error: --v-min {args.v_min} must be less than --v-max {args.v_max}.")
+    if args.learning_rate <= 0:
+        raise SystemExit(f"error: --learning-rate must be positive, got {args.learning_rate}.")
+
+
+def evaluate(model: nn.Module, env_id: str, episodes: int, seed: int, device: torch.device,
+             autocast_dtype=None, capture_frames: bool = False):
+    """Greedy (epsilon 0) whole-game scores of `model`; also the first game's frames when asked."""
+    num_envs = min(episodes, 8)
+    envs = VecEnv(env_id, num_envs, seed, life_loss=False)
+    obs = envs.reset()
+    scores, frames = [], []
+    model.eval()
+    while len(scores) < episodes:
+        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=autocast_dtype is not None):
+            actions = model(torch.as_tensor(obs, device=device)).argmax(1).cpu().numpy()
+        if capture_frames and not scores and envs.is_atari:
+            frames.append(obs[0, -1])
+        obs, _, _, _, _, (ended, game_scores, _) = envs.step(actions)
+        scores += game_scores.tolist()
+    envs.close()
+    model.train()
+    return scores[:episodes], frames
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401
+        except ImportError:
+            raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
+    device = pick_device(args.cuda)
+    num_iterations = args.total_timesteps // args.num_envs
+    run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+
+    # Training and greedy eval envs share one vector (the eval ones are the last num_eval_envs).
+    envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed)
+    obs_shape = envs.single_observation_space.shape
+    obs_dtype = np.uint8 if envs.is_atari else np.float32
+    # The replay memory first: it checks that it fits, and its large arrays are mapped lazily before
+    # tune_malloc stops glibc from using mmap.
+    rb = ReplayBuffer(obs_shape, obs_dtype, args.num_envs, args.buffer_size, envs.num_actions, args.seed)
+    tune_malloc()
+    encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
+    head = dict(n_atoms=args.n_atoms, v_min=args.v_min, v_max=args.v_max)
+    q_network = QNetwork(encoder, envs.num_actions, **head).to(device, memory_format=torch.channels_last)
+    target_network = QNetwork(make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth),
+                              envs.num_actions, **head).to(device, memory_format=torch.channels_last)
+    target_network.load_state_dict(q_network.state_dict())
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+    num_params = sum(p.numel() for p in q_network.parameters())
+    print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
+          f"replay memory {rb.nbytes / 1e9:.2f} GB, {args.total_timesteps:,} agent steps on {device}")
+
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    with open(f"runs/{run_name}/args.json", "w") as f:
+        json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
+
+    n = args.num_envs
+    use_bf16 = args.precision == "bf16"
+    rng = np.random.default_rng(args.seed)
+    global_step, gradient_steps, target_updates = 0, 0, 0
+    start_time, last_print, recent_returns = time.time(), 0.0, []
+    obs = envs.reset()
+    for iteration in range(1, num_iterations + 1):
+        epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_fraction * args.total_timesteps, global_step)
+        actions = rng.integers(0, envs.num_actions, envs.num_envs)
+        greedy = np.ones(envs.num_envs, dtype=bool)  # the eval envs always act greedily
+        greedy[:n] = rng.random(n) >= epsilon
+        if greedy.any():  # only the envs that exploit need the network
+            with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+                q_values = q_network(torch.as_tensor(obs[greedy], device=device))
+            actions[greedy] = q_values.argmax(1).cpu().numpy()
+
+        next_obs, reward, terminated, truncated, final_obs, (ended, scores, lengths) = envs.step(actions)
+        global_step += n
+        reset = np.zeros(envs.num_envs, dtype=bool)
+        reset[ended] = True  # the envs that began a new episode (final_obs holds their real last obs)
+        train_reward = np.sign(reward[:n]) if envs.is_atari else reward[:n]
+        rb.add(obs[:n], actions[:n], train_reward * args.reward_scale, terminated[:n], final_obs[:n], reset[:n])
+        obs = next_obs
+        for env_index, score, length in zip(ended, scores, lengths):
+            tag = "charts" if env_index < n else "eval"
+            writer.add_scalar(f"{tag}/episodic_return", score, global_step)
+            writer.add_scalar(f"{tag}/episodic_length", length, global_step)
+            if env_index < n:
+                recent_returns = (recent_returns + [score])[-100:]
+
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - global_step / args.total_timesteps)
+        # One gradient step per train_frequency agent steps over all envs, after learning_starts.
+        while gradient_steps < steps_due(global_step, args.learning_starts, args.train_frequency):
+            b_obs, b_actions, b_rewards, b_terminated, b_next_obs = (
+                torch.as_tensor(a, device=device) for a in rb.sample(args.batch_size))
+            with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+                next_pmfs = torch.softmax(target_network.logits(b_next_obs).float(), dim=2)
+            with torch.no_grad():
+                # The target network's own greedy action (CleanRL's C51: no double-Q selection).
+                next_actions = (next_pmfs * target_network.atoms).sum(2).argmax(1)
+                next_pmfs = next_pmfs[torch.arange(len(next_actions), device=device), next_actions]
+                target_pmfs = project_distribution(next_pmfs, b_rewards, b_terminated, args.gamma, target_network.atoms)
+            with torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+                logits = q_network.logits(b_obs).float()
+            log_pmfs = torch.log_softmax(logits[torch.arange(len(b_actions), device=device), b_actions], dim=1)
+            # Cross-entropy to the projected target; log_softmax rather than CleanRL's log(p.clamp(1e-5, 1 - 1e-5)):
+            # the same loss wherever 1e-5 < p < 1 - 1e-5, and a gradient where p is outside.
+            loss = -(target_pmfs * log_pmfs).sum(1).mean()
+            old_val = (log_pmfs.detach().exp() * q_network.atoms).sum(1)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            if gradient_steps % 100 == 0:  # the only host syncs of the update
+                writer.add_scalar("losses/loss", loss.item(), global_step)
+                writer.add_scalar("losses/q_values", old_val.mean().item(), global_step)
+            gradient_steps += 1
+        while target_updates < steps_due(global_step, args.learning_starts, args.target_network_frequency):
+            with torch.no_grad():
+                for target_param, param in zip(target_network.parameters(), q_network.parameters()):
+                    target_param.copy_(param) if args.tau == 1.0 else target_param.lerp_(param, args.tau)
+            target_updates += 1
+
+        if iteration % 100 == 0 or iteration == num_iterations:
+            sps = int(global_step / (time.time() - start_time))
+            writer.add_scalar("charts/epsilon", epsilon, global_step)
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            if time.time() - last_print > 10 or iteration == num_iterations:
+                last_print = time.time()
+                recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+                eta = (args.total_timesteps - global_step) / max(sps, 1)
+                print(f"step {global_step:>10,}/{args.total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  "
+                      f"epsilon {epsilon:.3f}  ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}", flush=True)
+
+    envs.close()
+    print(f"{global_step:,} agent steps, {gradient_steps:,} gradient steps, {target_updates:,} target updates "
+          f"in {time.time() - start_time:.0f} s")
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.pt"
+        save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": envs.num_actions,
+                         "script": os.path.basename(__file__)}, model_path)
+        print(f"model saved to {model_path}")
+        scores, frames = evaluate(q_network, args.env_id, args.eval_episodes, args.seed + 10_000, device,
+                                  torch.bfloat16 if use_bf16 else None, capture_frames=args.capture_video)
+        for i, score in enumerate(scores):
+            writer.add_scalar("eval/final_episodic_return", score, i)
+        with open(f"runs/{run_name}/eval.json", "w") as f:
+            json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
+        print(f"greedy evaluation over {len(scores)} games: mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
+        if args.capture_video and frames:
+            from gymnasium.utils.save_video import save_video
+
+            save_video([np.repeat(f[..., None], 3, axis=2) for f in frames], f"videos/{run_name}", fps=15,
+                       name_prefix="eval")
+    writer.close()
