@@ -80,6 +80,14 @@ class Args:
     """Hadamax conv layers: 5 or 7 duplicate blocks 2 and 3 (without pooling the duplicates)"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """the compute precision: bf16 runs the network under autocast (weights and optimizer stay fp32)"""
+    checkpoint_every: int = 0
+    """agent steps between checkpoints to runs/{run_name}/checkpoint.pt, written atomically (0: none)"""
+    resume: str | None = None
+    """continue the run of this checkpoint (its args, run folder and step count; other flags are ignored)"""
+    track_representation: bool = False
+    """if toggled, log the srank of each hidden layer and the dead-unit fraction (representation/*)"""
+    representation_every: int = 100_000
+    """agent steps between two representation measurements of --track-representation"""
 
     # DQN
     learning_rate: float = 1e-4

@@ -13,7 +13,8 @@ SHARED = ["ATARI_SETTINGS", "atari_rom", "check_env_id", "VecEnv", "variance_sca
           "representation_metrics"]
 SHARED_ARGS = ["exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
                "capture_video", "save_model", "eval_episodes", "env_id", "num_eval_envs", "encoder", "hadamard",
-               "maxpool", "activation", "depth", "precision"]
+               "maxpool", "activation", "depth", "precision", "checkpoint_every", "resume", "track_representation",
+               "representation_every"]
 
 
 def definitions(path: pathlib.Path) -> dict[str, str]:
