@@ -1,0 +1,79 @@
+"""The speed switches of pqn_hadamax.py: the default fast path keeps the math, and the opt-in ones
+(--precision bf16, --compile) still learn CartPole to the thresholds of tests/test_pqn.py."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+import pqn_hadamax as pqn
+from conftest import read_run, run_script
+from test_pqn import CARTPOLE_FLAGS
+
+
+def small_q_network(seed=0, obs_dim=4, num_actions=3):
+    torch.manual_seed(seed)
+    return pqn.QNetwork(pqn.make_encoder((obs_dim,), "hadamax"), num_actions)
+
+
+def test_foreach_radam_and_clipping_match_the_per_tensor_loop():
+    """make_optimizer's multi-tensor RAdam is the same update as the default loop (up to rounding)."""
+    nets = [small_q_network(), small_q_network()]
+    optimizers = [pqn.make_optimizer(nets[0], 1e-3), torch.optim.RAdam(nets[1].parameters(), lr=1e-3)]
+    rng = torch.Generator().manual_seed(1)
+    for _ in range(30):
+        obs, returns = torch.randn(64, 4, generator=rng), torch.randn(64, generator=rng)
+        actions = torch.randint(0, 3, (64,), generator=rng)
+        pqn.train_step(nets[0], optimizers[0], obs, actions, returns, 0.5, bf16=False)
+        # The loop the script ran before: per-tensor RAdam and clipping.
+        q = nets[1](obs).gather(1, actions[:, None]).squeeze(1)
+        loss = 0.5 * nn.functional.mse_loss(q, returns)
+        optimizers[1].zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(nets[1].parameters(), 0.5, foreach=False)
+        optimizers[1].step()
+    for a, b in zip(nets[0].parameters(), nets[1].parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_act_is_epsilon_greedy_for_training_envs_and_greedy_for_eval_envs():
+    net = small_q_network()
+    obs = torch.randn(40, 4)
+    with torch.no_grad():
+        q = net(obs)
+    actions, q_max = pqn.act(net, obs, 0.0, 32, 3, bf16=False)
+    assert torch.equal(actions, q.argmax(1)) and torch.allclose(q_max, q.max(1).values[:32])
+    assert torch.allclose(pqn.max_q(net, obs, bf16=False), q.max(1).values)
+    torch.manual_seed(0)
+    actions, _ = pqn.act(net, obs, 1.0, 32, 3, bf16=False)
+    assert torch.equal(actions[32:], q.argmax(1)[32:])  # the eval envs never explore
+    assert (actions[:32] != q.argmax(1)[:32]).any()
+
+
+def test_compiled_acting_matches_eager():
+    net = small_q_network()
+    acting, training = pqn.compile_networks(net, torch.device("cpu"))
+    assert training is net  # on the CPU only acting is compiled
+    obs = torch.randn(40, 4)
+    torch.testing.assert_close(pqn.max_q(acting, obs, bf16=False), pqn.max_q(net, obs, bf16=False), rtol=1e-5, atol=1e-5)
+
+
+def learns_cartpole(tmp_path, *flags):
+    run_script("pqn_hadamax.py", *CARTPOLE_FLAGS, *flags, cwd=tmp_path, timeout=1800)
+    _, scalars = read_run(tmp_path)
+    train = [v for _, v in scalars["charts/episodic_return"]]
+    greedy = [v for _, v in scalars["eval/episodic_return"]]
+    print(f"PQN CartPole {' '.join(flags)}: mean of the last 50 training games {np.mean(train[-50:]):.1f}, "
+          f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
+    assert np.mean(train[-50:]) >= 300  # the thresholds of tests/test_pqn.py::test_pqn_learns_cartpole
+    assert np.mean(greedy[-10:]) >= 300
+
+
+@pytest.mark.slow
+def test_pqn_learns_cartpole_in_bf16(tmp_path):
+    learns_cartpole(tmp_path, "--precision", "bf16")
+
+
+@pytest.mark.slow
+def test_pqn_learns_cartpole_compiled(tmp_path):
+    learns_cartpole(tmp_path, "--compile")
