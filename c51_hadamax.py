@@ -599,6 +599,9 @@ class ReplayBuffer:
     Memory: (84 * 84 + 8) bytes per slot on Atari, against 2 x 4 x 84 x 84 for an (obs, next_obs) pair.
     """
 
+    # The arrays and ring positions a checkpoint keeps (with the sampling generator's state).
+    STATE = ("frames", "actions", "rewards", "terminated", "valid", "age", "head", "pending")
+
     def __init__(self, obs_shape, obs_dtype, num_envs: int, buffer_size: int, num_actions: int, seed: int = 0):
         self.stacked = len(obs_shape) == 3  # (stack, H, W) images; anything else is stored whole
         self.stack = obs_shape[0] if self.stacked else 1
@@ -678,14 +681,16 @@ class ReplayBuffer:
         """Uniform with replacement: (obs, actions, rewards, terminated, next_obs) as numpy arrays."""
         return self.gather(*self.sample_slots(batch_size))
 
-    def sample_slots(self, batch_size: int):
-        """(env, slot) of batch_size transitions drawn uniformly, with replacement, among the complete ones."""
+    def sample_slots(self, batch_size: int, rng: np.random.Generator | None = None):
+        """(env, slot) of batch_size transitions drawn uniformly, with replacement, among the complete ones
+        (drawn with `rng` where given, leaving the buffer's own generator untouched)."""
+        rng = self.rng if rng is None else rng
         used = np.minimum(self.head, self.capacity)
         ends = np.cumsum(used)
         env, slot = np.zeros(batch_size, dtype=np.int64), np.zeros(batch_size, dtype=np.int64)
         todo = np.arange(batch_size)
         for _ in range(1000):  # redraw the few that fall on a slot that starts no complete transition
-            flat = self.rng.integers(0, ends[-1], len(todo))
+            flat = rng.integers(0, ends[-1], len(todo))
             env[todo] = np.searchsorted(ends, flat, side="right")
             slot[todo] = flat - (ends[env[todo]] - used[env[todo]])
             todo = todo[~self._complete(env[todo], slot[todo])]
@@ -774,8 +779,10 @@ def check_args(args: Args):
                  "target_network_frequency", "eval_episodes"):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
-    if args.num_eval_envs < 0:
-        raise SystemExit(f"error: --num-eval-envs must be 0 or more, got {args.num_eval_envs}.")
+    if args.num_eval_envs < 0 or args.checkpoint_every < 0:
+        raise SystemExit("error: --num-eval-envs and --checkpoint-every must be 0 or more.")
+    if args.representation_every <= 0:
+        raise SystemExit(f"error: --representation-every must be positive, got {args.representation_every}.")
     if args.learning_starts < args.batch_size:
         raise SystemExit(f"error: --learning-starts {args.learning_starts} is less than --batch-size {args.batch_size}.")
     if args.buffer_size < args.batch_size:
@@ -818,6 +825,10 @@ def evaluate(model: nn.Module, env_id: str, episodes: int, seed: int, device: to
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    checkpoint = None
+    if args.resume:
+        checkpoint = load_checkpoint(args.resume, os.path.basename(__file__))
+        args = Args(**(checkpoint["args"] | {"resume": args.resume}))
     check_args(args)
     if args.capture_video:
         try:
@@ -827,6 +838,9 @@ if __name__ == "__main__":
     device = pick_device(args.cuda)
     num_iterations = args.total_timesteps // args.num_envs
     run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if checkpoint:
+        run_name = checkpoint["run_name"]
+    checkpoint_path = f"runs/{run_name}/checkpoint.pt"
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -848,6 +862,10 @@ if __name__ == "__main__":
                               envs.num_actions, **head).to(device, memory_format=torch.channels_last)
     target_network.load_state_dict(q_network.state_dict())
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+    if checkpoint:
+        q_network.load_state_dict(checkpoint["model"])
+        target_network.load_state_dict(checkpoint["target_network"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
     num_params = sum(p.numel() for p in q_network.parameters())
     print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
           f"replay memory {rb.nbytes / 1e9:.2f} GB, {args.total_timesteps:,} agent steps on {device}")
@@ -857,18 +875,57 @@ if __name__ == "__main__":
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=vars(args), name=run_name, save_code=True)
-    writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    with open(f"runs/{run_name}/args.json", "w") as f:
-        json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
+    # On resume, events the killed run logged after its checkpoint are dropped (purge_step).
+    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] if checkpoint else None)
+    if not checkpoint:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+        with open(f"runs/{run_name}/args.json", "w") as f:
+            json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
 
     n = args.num_envs
     use_bf16 = args.precision == "bf16"
     rng = np.random.default_rng(args.seed)
-    global_step, gradient_steps, target_updates = 0, 0, 0
-    start_time, last_print, recent_returns = time.time(), 0.0, []
-    obs = envs.reset()
-    for iteration in range(1, num_iterations + 1):
+    # --track-representation samples its batches with a generator of its own, so that turning it on
+    # draws nothing from the streams training uses (the replay memory's, rng, numpy's, torch's).
+    representation_rng = np.random.default_rng([args.seed, 1])
+    # The first non-finite loss, kept on the device (no host sync per step); checked at the logging
+    # sync every 100 gradient steps and before every checkpoint, so none is written after a NaN.
+    nonfinite_loss = torch.zeros((), device=device)
+
+    def stop_if_diverged():
+        value = nonfinite_loss.item()
+        if not math.isfinite(value):
+            kept = f"the last good checkpoint, {checkpoint_path}, is intact" if os.path.exists(checkpoint_path) else \
+                "no checkpoint was written (see --checkpoint-every)"
+            raise SystemExit(f"error: the TD loss became {value} at step {global_step:,}: training diverged; {kept}.")
+
+    global_step, gradient_steps, target_updates, first_iteration, recent_returns = 0, 0, 0, 1, []
+    if checkpoint:
+        global_step, first_iteration = checkpoint["global_step"], checkpoint["iteration"] + 1
+        # The train and target-update credits: steps_due(global_step) less these is what is still owed.
+        gradient_steps, target_updates = checkpoint["gradient_steps"], checkpoint["target_updates"]
+        recent_returns = checkpoint["recent_returns"]
+        set_rng_states(checkpoint["rng"])
+        rng.bit_generator.state = checkpoint["action_rng"]
+        representation_rng.bit_generator.state = checkpoint["representation_rng"]
+        replay = checkpoint["replay"]
+        for name in rb.STATE:
+            getattr(rb, name)[...] = replay[name]
+        rb.rng.bit_generator.state = replay["rng"]
+    if checkpoint and checkpoint["envs"] is not None:
+        # gymnasium envs were saved mid-game and continue exactly; ale-py's cannot be, so Atari
+        # resumes with fresh games (seeded by the step), losing only the games in flight.
+        envs.set_state(checkpoint["envs"])
+        obs = checkpoint["next_obs"]
+    else:
+        envs.seed = args.seed + global_step
+        obs = envs.reset()
+        if checkpoint:  # every env starts a new episode, as after a reset in rb.add
+            rb.head += 1
+            rb.valid[rb.env_index, rb.head % rb.capacity] = False
+            rb.pending[:] = True
+    start_step, start_time, last_print = global_step, time.time(), 0.0
+    for iteration in range(first_iteration, num_iterations + 1):
         epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_fraction * args.total_timesteps, global_step)
         actions = rng.integers(0, envs.num_actions, envs.num_envs)
         greedy = np.ones(envs.num_envs, dtype=bool)  # the eval envs always act greedily
@@ -915,7 +972,9 @@ if __name__ == "__main__":
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+            nonfinite_loss = torch.where(torch.isfinite(loss.detach()), nonfinite_loss, loss.detach())
             if gradient_steps % 100 == 0:  # the only host syncs of the update
+                stop_if_diverged()
                 writer.add_scalar("losses/loss", loss.item(), global_step)
                 writer.add_scalar("losses/q_values", old_val.mean().item(), global_step)
             gradient_steps += 1
@@ -925,8 +984,30 @@ if __name__ == "__main__":
                     target_param.copy_(param) if args.tau == 1.0 else target_param.lerp_(param, args.tau)
             target_updates += 1
 
+        if args.track_representation and global_step // args.representation_every != (global_step - n) // args.representation_every:
+            env_index, slot = rb.sample_slots(256, representation_rng)
+            sample = torch.as_tensor(rb.gather(env_index, slot)[0], device=device)
+            for tag, value in representation_metrics(q_network.encoder, sample).items():
+                writer.add_scalar(tag, value, global_step)
+        if args.checkpoint_every and (global_step // args.checkpoint_every != (global_step - n) // args.checkpoint_every
+                                      or iteration == num_iterations):
+            stop_if_diverged()
+            # The replay memory goes in whole, for an exact resume: on Atari that is about 7.1 KB per
+            # transition, so ~7 GB per checkpoint with the default 1M-transition buffer.
+            save_atomically({
+                "script": os.path.basename(__file__), "args": asdict(args), "run_name": run_name,
+                "global_step": global_step, "iteration": iteration, "model": q_network.state_dict(),
+                "target_network": target_network.state_dict(), "optimizer": optimizer.state_dict(),
+                "rng": rng_states(), "action_rng": rng.bit_generator.state,
+                "representation_rng": representation_rng.bit_generator.state,
+                "envs": envs.get_state(), "next_obs": obs,
+                "replay": {name: getattr(rb, name) for name in rb.STATE} | {"rng": rb.rng.bit_generator.state},
+                "gradient_steps": gradient_steps, "target_updates": target_updates, "recent_returns": recent_returns,
+            }, checkpoint_path)
+            print(f"checkpoint saved to {checkpoint_path} at step {global_step:,}", flush=True)
+
         if iteration % 100 == 0 or iteration == num_iterations:
-            sps = int(global_step / (time.time() - start_time))
+            sps = int((global_step - start_step) / (time.time() - start_time))
             writer.add_scalar("charts/epsilon", epsilon, global_step)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
@@ -937,6 +1018,7 @@ if __name__ == "__main__":
                 print(f"step {global_step:>10,}/{args.total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  "
                       f"epsilon {epsilon:.3f}  ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}", flush=True)
 
+    stop_if_diverged()
     envs.close()
     print(f"{global_step:,} agent steps, {gradient_steps:,} gradient steps, {target_updates:,} target updates "
           f"in {time.time() - start_time:.0f} s")

@@ -106,11 +106,18 @@ def test_defaults_are_cleanrl_atari_values():
     assert (args.gamma, args.start_e, args.end_e, args.exploration_fraction, args.total_timesteps) == (0.99, 1.0, 0.01, 0.1, 10_000_000)
 
 
+SCRIPT = "c51_hadamax.py"
 BAD_INPUT = [
+    (["--checkpoint-every", "-1"], "--checkpoint-every must be 0 or more"),
+    (["--representation-every", "0"], "--representation-every must be positive"),
     (["--n-atoms", "1"], "--n-atoms must be 2 or more"),
     (["--v-min", "10", "--v-max", "-10"], "--v-min 10.0 must be less than --v-max -10.0"),
     (["--learning-starts", "10", "--batch-size", "32"], "--learning-starts 10 is less than --batch-size 32"),
     (["--num-envs", "-1"], "--num-envs must be positive"),
+    (["--buffer-size", "0"], "--buffer-size must be positive"),
+    (["--env-id", "Breakot-v5"], "Breakout-v5"),
+    (["--env-id", "Pendulum-v1"], "Discrete"),
+    (["--buffer-size", str(10**10)], "lower --buffer-size"),
 ]
 
 
@@ -121,6 +128,21 @@ def test_bad_input_is_refused_in_one_line(tmp_path, flags, message):
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
     assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("kind", ["foreign", "corrupt"])
+def test_a_bad_resume_file_is_refused_in_one_line(tmp_path, kind):
+    import pqn_hadamax
+
+    path = tmp_path / "checkpoint.pt"
+    pqn_hadamax.save_atomically({"script": "pqn_hadamax.py", "weights": torch.zeros(1000)}, str(path))
+    if kind == "corrupt":
+        path.write_bytes(path.read_bytes()[:100])
+    proc = run_script(SCRIPT, "--resume", "checkpoint.pt", cwd=tmp_path, timeout=120, check=False)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    expected = "written by pqn_hadamax.py" if kind == "foreign" else "not a readable checkpoint"
+    assert len(lines) == 1 and lines[0].startswith("error:") and expected in lines[0], proc.stderr
 
 
 def test_help_documents_cleanrls_flags(tmp_path):

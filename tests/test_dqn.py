@@ -59,7 +59,10 @@ def test_several_envs_give_the_same_number_of_updates(tmp_path):
     assert counts[0] == counts[1] == ("2,000", "250", "10")
 
 
+SCRIPT = "dqn_hadamax.py"
 BAD_INPUT = [
+    (["--checkpoint-every", "-1"], "--checkpoint-every must be 0 or more"),
+    (["--representation-every", "0"], "--representation-every must be positive"),
     (["--num-envs", "0"], "--num-envs must be positive"),
     (["--train-frequency", "0"], "--train-frequency must be positive"),
     (["--learning-starts", "10", "--batch-size", "32"], "--learning-starts 10 is less than --batch-size 32"),
@@ -79,6 +82,21 @@ def test_bad_input_is_refused_in_one_line(tmp_path, flags, message):
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
     assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("kind", ["foreign", "corrupt"])
+def test_a_bad_resume_file_is_refused_in_one_line(tmp_path, kind):
+    import pqn_hadamax
+
+    path = tmp_path / "checkpoint.pt"
+    pqn_hadamax.save_atomically({"script": "pqn_hadamax.py", "weights": torch.zeros(1000)}, str(path))
+    if kind == "corrupt":
+        path.write_bytes(path.read_bytes()[:100])
+    proc = run_script(SCRIPT, "--resume", "checkpoint.pt", cwd=tmp_path, timeout=120, check=False)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    expected = "written by pqn_hadamax.py" if kind == "foreign" else "not a readable checkpoint"
+    assert len(lines) == 1 and lines[0].startswith("error:") and expected in lines[0], proc.stderr
 
 
 def test_help_documents_cleanrls_flags(tmp_path):

@@ -73,6 +73,12 @@ def test_rng_states_round_trip():
 RESUMABLE = {
     "pqn_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "4", "--num-steps", "16", "--num-minibatches", "4",
                        "--total-timesteps", "1280", "--checkpoint-every", "320", "--exploration-fraction", "0.5"],
+    "dqn_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "2000",
+                       "--learning-starts", "200", "--buffer-size", "1000", "--batch-size", "16",
+                       "--target-network-frequency", "100", "--checkpoint-every", "500", "--exploration-fraction", "0.2"],
+    "c51_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "2000",
+                       "--learning-starts", "200", "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11",
+                       "--target-network-frequency", "100", "--checkpoint-every", "500", "--exploration-fraction", "0.2"],
 }
 
 
@@ -123,29 +129,42 @@ def test_a_killed_run_resumes_to_the_same_weights(tmp_path, script):
     assert steps == sorted(set(steps)) and steps[-1] == a["global_step"]
 
 
-def test_a_diverged_run_stops_and_keeps_the_last_good_checkpoint(tmp_path):
+# Per-script runs for the divergence test: one checkpoint, at the end (total steps = --checkpoint-every).
+DIVERGING = {
+    "pqn_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "4", "--num-steps", "16", "--num-minibatches", "4",
+                       "--checkpoint-every", "640", "--total-timesteps", "640", "--no-cuda"],
+    "dqn_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--learning-starts", "200",
+                       "--buffer-size", "1000", "--batch-size", "16", "--checkpoint-every", "640",
+                       "--total-timesteps", "640", "--no-cuda"],
+    "c51_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--learning-starts", "200",
+                       "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11", "--checkpoint-every", "640",
+                       "--total-timesteps", "640", "--no-cuda"],
+}
+
+
+@pytest.mark.parametrize("script", sorted(DIVERGING))
+def test_a_diverged_run_stops_and_keeps_the_last_good_checkpoint(tmp_path, script):
     """A NaN weight (as a diverged update leaves) makes the next loss NaN: the run stops with one line
     and the checkpoint of the run is left as it was."""
     import hashlib
 
     from conftest import run_script
 
-    flags = ["--env-id", "CartPole-v1", "--num-envs", "4", "--num-steps", "16", "--num-minibatches", "4",
-             "--checkpoint-every", "640", "--total-timesteps", "640", "--no-cuda"]
-    run_script("pqn_hadamax.py", *flags, cwd=tmp_path)
+    run_script(script, *DIVERGING[script], cwd=tmp_path)
     (run_dir,) = (tmp_path / "runs").iterdir()
     good = run_dir / "checkpoint.pt"
     digest = hashlib.sha256(good.read_bytes()).hexdigest()
     poisoned = torch.load(good, weights_only=False)
-    first_weight = next(iter(poisoned["model"]))
+    first_weight = next(name for name, value in poisoned["model"].items() if value.ndim >= 2)  # not C51's atoms
     poisoned["model"][first_weight][0, 0] = float("nan")
     poisoned["args"]["total_timesteps"] = 1280
     torch.save(poisoned, tmp_path / "poisoned.pt")
-    proc = run_script("pqn_hadamax.py", "--resume", "poisoned.pt", cwd=tmp_path, check=False)
+    proc = run_script(script, "--resume", "poisoned.pt", cwd=tmp_path, check=False)
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("warning")]
     assert len(lines) == 1 and "training diverged" in lines[0] and "is intact" in lines[0], proc.stderr
     assert hashlib.sha256(good.read_bytes()).hexdigest() == digest
+    assert "checkpoint saved" not in proc.stdout
 
 
 @pytest.mark.parametrize("script", sorted(RESUMABLE))
@@ -170,3 +189,20 @@ def test_cuda_without_a_gpu_warns_and_runs_on_the_cpu(tmp_path, script):
         pytest.skip("a GPU is visible")  # the warning path needs a machine without one (CI's)
     proc = run_script(script, *RESUMABLE[script], "--cuda", "--total-timesteps", "320", cwd=tmp_path)
     assert "warning: --cuda is set but no GPU is visible" in proc.stderr and "on cpu" in proc.stdout
+
+
+@pytest.mark.parametrize("script", ["dqn_hadamax.py", "c51_hadamax.py"])
+def test_tracking_the_representation_logs_it_and_leaves_training_as_it_was(tmp_path, script):
+    from conftest import read_run, run_script
+
+    runs = {}
+    for name, extra in (("plain", []), ("tracked", ["--track-representation", "--representation-every", "500"])):
+        (tmp_path / name).mkdir()
+        run_script(script, *RESUMABLE[script], "--no-cuda", "--seed", "5", *extra, cwd=tmp_path / name)
+        runs[name] = read_run(tmp_path / name)[1]
+    loss_tag = next(tag for tag in ("losses/td_loss", "losses/loss") if tag in runs["plain"])
+    assert len(runs["plain"][loss_tag]) >= 3 and runs["plain"][loss_tag] == runs["tracked"][loss_tag]
+    assert not any(tag.startswith("representation/") for tag in runs["plain"])
+    tracked = {tag: values for tag, values in runs["tracked"].items() if tag.startswith("representation/")}
+    assert {"representation/srank_penultimate", "representation/dead_fraction"} <= set(tracked)
+    assert [step for step, _ in tracked["representation/srank_penultimate"]] == [500, 1000, 1500, 2000]
