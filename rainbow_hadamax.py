@@ -85,6 +85,14 @@ class Args:
     """Hadamax conv layers: 5 or 7 duplicate blocks 2 and 3 (without pooling the duplicates)"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """the compute precision: bf16 runs the network under autocast (weights and optimizer stay fp32)"""
+    checkpoint_every: int = 0
+    """agent steps between checkpoints to runs/{run_name}/checkpoint.pt, written atomically (0: none)"""
+    resume: str | None = None
+    """continue the run of this checkpoint (its args, run folder and step count; other flags are ignored)"""
+    track_representation: bool = False
+    """if toggled, log the srank of each hidden layer and the dead-unit fraction (representation/*)"""
+    representation_every: int = 100_000
+    """agent steps between two representation measurements of --track-representation"""
 
     # Rainbow (CleanRL's rainbow_atari.py defaults)
     learning_rate: float = 6.25e-5
@@ -812,6 +820,33 @@ class PrioritizedReplay:
         self._envs = np.arange(num_envs)
         self._pending_update = None
 
+    # Everything a checkpoint needs for an exact resume (with the trees' arrays, max_priority and rng).
+    STATE = ("frames", "actions", "rewards", "terminated", "done", "history", "returns", "discounts", "horizon",
+             "pos", "next_history", "pending")
+
+    def state(self) -> dict:
+        self.flush()
+        return ({name: getattr(self, name) for name in self.STATE}
+                | {"tree_sum": self.tree.sum, "tree_min": self.tree.min, "max_priority": self.max_priority,
+                   "rng": self.rng.bit_generator.state})
+
+    def load_state(self, state: dict):
+        for name in self.STATE:
+            getattr(self, name)[...] = state[name]
+        self.tree.sum[...], self.tree.min[...] = state["tree_sum"], state["tree_min"]
+        self.max_priority = state["max_priority"]
+        self.rng.bit_generator.state = state["rng"]
+
+    def start_new_episodes(self):
+        """Every env starts a new game (fresh Atari games after a resume): the running episodes' last
+        transitions, whose windows can no longer complete, stay out of the tree."""
+        self.pending[:] = 0
+        self.next_history[:] = 0
+
+    def sampleable(self) -> np.ndarray:
+        """The tree indices (env * ring + slot) of every transition a sample can draw."""
+        return np.flatnonzero(self.tree.get(np.arange(self.tree.size)) > 0)
+
     def __len__(self) -> int:
         """The number of sampleable transitions."""
         return int(np.count_nonzero(self.tree.sum[self.tree.leaves:self.tree.leaves + self.tree.size]))
@@ -929,8 +964,10 @@ class PrioritizedReplay:
             event.synchronize()
         losses = losses.numpy() if isinstance(losses, torch.Tensor) else np.asarray(losses)
         priorities = np.abs(losses.astype(np.float64)) + self.eps
-        self.max_priority = max(self.max_priority, float(priorities.max()))
-        self.tree.update(indices, priorities ** self.alpha)
+        finite = np.isfinite(priorities)  # a diverged loss must not break the tree before the run stops
+        if finite.any():
+            self.max_priority = max(self.max_priority, float(priorities[finite].max()))
+            self.tree.update(np.asarray(indices)[finite], priorities[finite] ** self.alpha)
 
 
 def check_args(args: Args):
@@ -939,8 +976,10 @@ def check_args(args: Args):
                  "target_network_frequency", "n_step", "eval_episodes"):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
-    if args.num_eval_envs < 0:
-        raise SystemExit(f"error: --num-eval-envs must be 0 or more, got {args.num_eval_envs}.")
+    if args.num_eval_envs < 0 or args.checkpoint_every < 0:
+        raise SystemExit("error: --num-eval-envs and --checkpoint-every must be 0 or more.")
+    if args.representation_every <= 0:
+        raise SystemExit(f"error: --representation-every must be positive, got {args.representation_every}.")
     if args.n_atoms < 2:
         raise SystemExit(f"error: --n-atoms must be at least 2, got {args.n_atoms}.")
     if not args.v_min < args.v_max:
@@ -997,15 +1036,21 @@ def make_network(obs_shape, num_actions: int, args: Args) -> RainbowNetwork:
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    checkpoint = None
+    if args.resume:
+        checkpoint = load_checkpoint(args.resume, os.path.basename(__file__))
+        args = Args(**(checkpoint["args"] | {"resume": args.resume}))
     check_args(args)
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
         except ImportError:
             raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
-    tune_malloc()
     device = pick_device(args.cuda)
     run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if checkpoint:
+        run_name = checkpoint["run_name"]
+    checkpoint_path = f"runs/{run_name}/checkpoint.pt"
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -1020,45 +1065,87 @@ if __name__ == "__main__":
         # The MLP's layers at batch 32 are too small to split across threads: one thread is several times
         # faster (10x on a busy 2-core machine), and leaves the other cores to the envs.
         torch.set_num_threads(1)
+    # The replay memory first: it checks that it fits, and its large arrays are mapped lazily before
+    # tune_malloc stops glibc from using mmap.
     stacked = envs.is_atari and len(obs_shape) == 3
     memory = PrioritizedReplay(n, args.buffer_size, obs_shape[1:] if stacked else obs_shape,
                                np.uint8 if envs.is_atari else np.float32, obs_shape[0] if stacked else 1, args.n_step,
                                args.gamma, args.prioritized_replay_alpha, args.prioritized_replay_eps, args.seed)
+    tune_malloc()
     q_network = make_network(obs_shape, envs.num_actions, args).to(device, memory_format=torch.channels_last)
     target_network = make_network(obs_shape, envs.num_actions, args).to(device, memory_format=torch.channels_last)
     target_network.load_state_dict(q_network.state_dict())
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+    if checkpoint:
+        q_network.load_state_dict(checkpoint["model"])
+        target_network.load_state_dict(checkpoint["target_network"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
     num_params = sum(p.numel() for p in q_network.parameters())
-    print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
-          f"{args.total_timesteps:,} steps on {device}")
+    print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, replay memory "
+          f"{replay_bytes(n * memory.ring, memory.frame_shape, memory.frames.dtype) / 1e9:.2f} GB, "
+          f"{args.total_timesteps:,} agent steps on {device}")
 
     if args.track:
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=vars(args), name=run_name, save_code=True)
-    writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    with open(f"runs/{run_name}/args.json", "w") as f:
-        json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
+    # On resume, events the killed run logged after its checkpoint are dropped (purge_step).
+    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] if checkpoint else None)
+    if not checkpoint:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+        with open(f"runs/{run_name}/args.json", "w") as f:
+            json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
 
     use_bf16 = args.precision == "bf16"
-    gamma_n = args.gamma ** args.n_step
     batch_rows = torch.arange(args.batch_size, device=device)
-    global_step, gradient_steps, train_credit, beta = 0, 0, 0.0, args.prioritized_replay_beta
-    start_time, last_print = time.time(), 0.0
-    recent_returns, loss = [], None
-    obs = envs.reset()
+    # --track-representation samples with a generator of its own, so that turning it on draws nothing
+    # from the streams training uses (the replay memory's, numpy's, torch's).
+    representation_rng = np.random.default_rng([args.seed, 1])
+    # The first non-finite loss, kept on the device (no host sync per step); checked at the logging
+    # sync every 100 gradient steps and before every checkpoint, so none is written after a NaN.
+    nonfinite_loss = torch.zeros((), device=device)
+
+    def stop_if_diverged():
+        value = nonfinite_loss.item()
+        if not math.isfinite(value):
+            kept = f"the last good checkpoint, {checkpoint_path}, is intact" if os.path.exists(checkpoint_path) else \
+                "no checkpoint was written (see --checkpoint-every)"
+            raise SystemExit(f"error: the loss became {value} at step {global_step:,}: training diverged; {kept}.")
+
+    global_step, iteration, gradient_steps, target_updates, train_credit = 0, 0, 0, 0, 0.0
+    recent_returns, beta = [], args.prioritized_replay_beta
+    if checkpoint:
+        global_step, iteration = checkpoint["global_step"], checkpoint["iteration"]
+        gradient_steps, target_updates, train_credit = (checkpoint["gradient_steps"], checkpoint["target_updates"],
+                                                        checkpoint["train_credit"])
+        recent_returns = checkpoint["recent_returns"]
+        set_rng_states(checkpoint["rng"])
+        representation_rng.bit_generator.state = checkpoint["representation_rng"]
+        memory.load_state(checkpoint["replay"])
+    if checkpoint and checkpoint["envs"] is not None:
+        # gymnasium envs were saved mid-game and continue exactly; ale-py's cannot be, so Atari
+        # resumes with fresh games (seeded by the step), losing only the games in flight.
+        envs.set_state(checkpoint["envs"])
+        obs = checkpoint["next_obs"]
+    else:
+        envs.seed = args.seed + global_step
+        obs = envs.reset()
+        if checkpoint:
+            memory.start_new_episodes()
+    start_step, start_time, last_print = global_step, time.time(), 0.0
     while global_step < args.total_timesteps:
+        iteration += 1
         with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
             actions = q_network.act(torch.as_tensor(obs, device=device), n).argmax(1).cpu().numpy()
         next_obs, reward, terminated, truncated, final_obs, (ended, scores, lengths) = envs.step(actions)
         reset = np.zeros(n, dtype=bool)
-        reset[ended[ended < n]] = True
+        reset[ended[ended < n]] = True  # the envs that began a new game (final_obs holds their real last obs)
         train_reward = np.sign(reward[:n]) if envs.is_atari else reward[:n]
         memory.add(obs[:n], actions[:n], train_reward, terminated[:n], truncated[:n], final_obs[:n], reset)
         obs = next_obs
         global_step += n
+        last_iteration = global_step >= args.total_timesteps
         for env_index, score, length in zip(ended, scores, lengths):
             tag = "charts" if env_index < n else "eval"
             writer.add_scalar(f"{tag}/episodic_return", score, global_step)
@@ -1069,56 +1156,86 @@ if __name__ == "__main__":
         if global_step > args.learning_starts and memory.tree.total() > 0:
             beta = min(1.0, args.prioritized_replay_beta + global_step * (1.0 - args.prioritized_replay_beta)
                        / args.total_timesteps)
+            # num_envs / train_frequency gradient steps per vector step (the fraction carried over), so the
+            # update-to-data ratio does not depend on num_envs (with 1 env: CleanRL's every 4th step).
             train_credit += n / args.train_frequency
             while train_credit >= 1.0:
                 train_credit -= 1.0
-                q_network.reset_noise()
+                q_network.reset_noise()  # new noise for every gradient step, in both networks
                 target_network.reset_noise()
                 batch = memory.sample(args.batch_size, beta)
-                b_obs = torch.as_tensor(batch["obs"], device=device)
-                b_next_obs = torch.as_tensor(batch["next_obs"], device=device)
-                b_actions = torch.as_tensor(batch["actions"], device=device)
-                b_returns = torch.as_tensor(batch["returns"], device=device)
-                b_discounts = torch.as_tensor(batch["discounts"], device=device)
-                b_weights = torch.as_tensor(batch["weights"], device=device)
+                b_obs, b_next_obs, b_actions, b_returns, b_discounts, b_weights = (
+                    torch.as_tensor(batch[k], device=device)
+                    for k in ("obs", "next_obs", "actions", "returns", "discounts", "weights"))
                 with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
                     next_probs = target_network(b_next_obs).exp()
                     next_q_online = q_network.q_values(b_next_obs)
                     target = double_q_target(next_q_online, next_probs, b_returns, b_discounts, args.v_min, args.v_max)
                 with torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
                     log_probs = q_network(b_obs)[batch_rows, b_actions]  # (B, atoms)
-                loss_per_sample = -(target * log_probs).sum(1)
+                loss_per_sample = -(target * log_probs).sum(1)  # cross-entropy to the projected target
                 loss = (loss_per_sample * b_weights).mean()
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
                 memory.update_priorities(batch["indices"], loss_per_sample)
-                if gradient_steps % 100 == 0:
+                nonfinite_loss = torch.where(torch.isfinite(loss.detach()), nonfinite_loss, loss.detach())
+                if gradient_steps % 100 == 0:  # the only host syncs of the update
+                    stop_if_diverged()
                     q_taken = (log_probs.detach().exp() * q_network.support).sum(1).mean()
                     writer.add_scalar("losses/loss", loss.item(), global_step)
                     writer.add_scalar("losses/q_values", q_taken.item(), global_step)
                     writer.add_scalar("charts/beta", beta, global_step)
-                    writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
                 gradient_steps += 1
             # Target updates by agent steps: every time global_step passes a multiple of the frequency.
             if global_step // args.target_network_frequency > (global_step - n) // args.target_network_frequency:
                 with torch.no_grad():
                     for target_param, param in zip(target_network.parameters(), q_network.parameters()):
                         target_param.copy_(param) if args.tau == 1.0 else target_param.lerp_(param, args.tau)
+                target_updates += 1
 
-        if time.time() - last_print > 10 or global_step >= args.total_timesteps:
-            last_print = time.time()
-            sps = int(global_step / (time.time() - start_time))
-            recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-            eta = (args.total_timesteps - global_step) / max(sps, 1)
-            print(f"step {global_step:>10,}/{args.total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  "
-                  f"beta {beta:.3f}  gradient steps {gradient_steps:,}  ETA {format_duration(eta)}", flush=True)
+        if args.track_representation and global_step // args.representation_every != (global_step - n) // args.representation_every:
+            indices = memory.sampleable()
+            if indices.size:
+                env_index, slot = np.divmod(representation_rng.choice(indices, 256), memory.ring)
+                sample = torch.as_tensor(memory.stacks(env_index, slot), device=device)
+                for tag, value in representation_metrics(q_network.encoder, sample).items():
+                    writer.add_scalar(tag, value, global_step)
+        if args.checkpoint_every and (global_step // args.checkpoint_every != (global_step - n) // args.checkpoint_every
+                                      or last_iteration):
+            stop_if_diverged()
+            # The replay memory goes in whole, for an exact resume: on Atari that is about 7.1 KB per
+            # frame, so ~7 GB per checkpoint with the default 1M-frame memory.
+            save_atomically({
+                "script": os.path.basename(__file__), "args": asdict(args), "run_name": run_name,
+                "global_step": global_step, "iteration": iteration, "model": q_network.state_dict(),
+                "target_network": target_network.state_dict(), "optimizer": optimizer.state_dict(),
+                "rng": rng_states(), "representation_rng": representation_rng.bit_generator.state,
+                "envs": envs.get_state(), "next_obs": obs, "replay": memory.state(),
+                "gradient_steps": gradient_steps, "target_updates": target_updates, "train_credit": train_credit,
+                "recent_returns": recent_returns,
+            }, checkpoint_path)
+            print(f"checkpoint saved to {checkpoint_path} at step {global_step:,}", flush=True)
 
+        if iteration % 100 == 0 or last_iteration:
+            sps = int((global_step - start_step) / (time.time() - start_time))
+            writer.add_scalar("charts/SPS", sps, global_step)
+            if time.time() - last_print > 10 or last_iteration:
+                last_print = time.time()
+                recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+                eta = (args.total_timesteps - global_step) / max(sps, 1)
+                print(f"step {global_step:>10,}/{args.total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  "
+                      f"beta {beta:.3f}  gradient steps {gradient_steps:,}  ETA {format_duration(eta)}", flush=True)
+
+    stop_if_diverged()
     memory.flush()
     envs.close()
+    print(f"{global_step:,} agent steps, {gradient_steps:,} gradient steps, {target_updates:,} target updates "
+          f"in {time.time() - start_time:.0f} s")
     if args.save_model:
         model_path = f"runs/{run_name}/{args.exp_name}.pt"
-        save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": envs.num_actions}, model_path)
+        save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": envs.num_actions,
+                         "script": os.path.basename(__file__)}, model_path)
         print(f"model saved to {model_path}")
         scores, frames = evaluate(q_network, args.env_id, args.eval_episodes, args.seed + 10_000, device,
                                   torch.bfloat16 if use_bf16 else None, capture_frames=args.capture_video)

@@ -535,6 +535,9 @@ BAD_INPUT = [
     (["--buffer-size", "8", "--num-envs", "4"], "slots"),
     (["--buffer-size", "1000000000"], "GiB to spare, but only"),
     (["--prioritized-replay-beta", "1.5"], "--prioritized-replay-beta"),
+    (["--checkpoint-every", "-1"], "--checkpoint-every must be 0 or more"),
+    (["--representation-every", "0"], "--representation-every must be positive"),
+    (["--resume", "missing.pt"], "no such file"),
 ]
 
 
@@ -618,3 +621,117 @@ def test_rainbow_learns_cartpole(tmp_path):
     print(f"Rainbow CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
           f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
     assert np.mean(train[-20:]) >= 300
+
+
+# --------------------------------------------------------------------------------------------------
+# Checkpoints, resume, divergence, determinism, representation tracking (as the other scripts)
+# --------------------------------------------------------------------------------------------------
+RESUMABLE = ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "2000",
+             "--learning-starts", "200", "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11",
+             "--v-min", "0", "--v-max", "100", "--target-network-frequency", "100", "--checkpoint-every", "500",
+             "--no-cuda", "--torch-deterministic"]
+
+
+def kill_after_first_checkpoint(flags, cwd):
+    """Starts a run and SIGKILLs it as soon as it reports its first checkpoint; returns that checkpoint."""
+    import signal
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    proc = subprocess.Popen([sys.executable, str(ROOT / "rainbow_hadamax.py"), *flags], cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    path = None
+    for line in proc.stdout:
+        if line.startswith("checkpoint saved to"):
+            path = line.split()[3]
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait(timeout=60)
+    assert path is not None and proc.returncode == -signal.SIGKILL
+    return cwd / path
+
+
+def test_a_killed_run_resumes_to_the_same_weights_and_replay_memory(tmp_path):
+    flags = RESUMABLE + ["--seed", "3"]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    whole.mkdir(), killed.mkdir()
+    run_script("rainbow_hadamax.py", *flags, cwd=whole)
+    checkpoint = kill_after_first_checkpoint(flags, killed)
+    first = torch.load(checkpoint, weights_only=False)
+    run_script("rainbow_hadamax.py", "--resume", str(checkpoint.relative_to(killed)), cwd=killed)
+    (whole_dir,) = (whole / "runs").iterdir()
+    a = torch.load(whole_dir / "checkpoint.pt", weights_only=False)
+    b = torch.load(checkpoint, weights_only=False)
+    assert b["global_step"] == a["global_step"] == 2000 > first["global_step"]
+    for part in ("model", "target_network"):  # noise buffers included
+        assert a[part].keys() == b[part].keys()
+        for name in a[part]:
+            assert torch.equal(a[part][name], b[part][name]), (part, name)
+    for name, value in a["replay"].items():  # frames, returns, priorities, ...
+        if isinstance(value, np.ndarray):
+            np.testing.assert_array_equal(value, b["replay"][name], err_msg=name)
+    assert a["replay"]["max_priority"] == b["replay"]["max_priority"] and a["gradient_steps"] == b["gradient_steps"]
+    run_dir, scalars = read_run(killed)
+    assert run_dir == checkpoint.parent
+    steps = [step for step, _ in scalars["charts/SPS"]]
+    assert steps == sorted(set(steps)) and steps[-1] == 2000
+
+
+def test_the_same_seed_gives_the_same_losses(tmp_path):
+    losses = []
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        run_script("rainbow_hadamax.py", *RESUMABLE, "--seed", "7", cwd=tmp_path / name)
+        losses.append(read_run(tmp_path / name)[1]["losses/loss"])
+    assert len(losses[0]) >= 3 and losses[0] == losses[1]
+
+
+def test_a_diverged_run_stops_and_keeps_the_last_good_checkpoint(tmp_path):
+    import hashlib
+
+    flags = ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--learning-starts", "200",
+             "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11", "--checkpoint-every", "640",
+             "--total-timesteps", "640", "--no-cuda"]
+    run_script("rainbow_hadamax.py", *flags, cwd=tmp_path)
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    good = run_dir / "checkpoint.pt"
+    digest = hashlib.sha256(good.read_bytes()).hexdigest()
+    poisoned = torch.load(good, weights_only=False)
+    first_weight = next(name for name, value in poisoned["model"].items() if value.ndim >= 2)
+    poisoned["model"][first_weight][0, 0] = float("nan")
+    poisoned["args"]["total_timesteps"] = 1280
+    torch.save(poisoned, tmp_path / "poisoned.pt")
+    proc = run_script("rainbow_hadamax.py", "--resume", "poisoned.pt", cwd=tmp_path, check=False)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("warning")]
+    assert len(lines) == 1 and "training diverged" in lines[0] and "is intact" in lines[0], proc.stderr
+    assert hashlib.sha256(good.read_bytes()).hexdigest() == digest
+    assert "checkpoint saved" not in proc.stdout
+
+
+def test_tracking_the_representation_logs_it_and_leaves_training_as_it_was(tmp_path):
+    runs = {}
+    for name, extra in (("plain", []), ("tracked", ["--track-representation", "--representation-every", "500"])):
+        (tmp_path / name).mkdir()
+        run_script("rainbow_hadamax.py", *RESUMABLE, "--seed", "5", *extra, cwd=tmp_path / name)
+        runs[name] = read_run(tmp_path / name)[1]
+    assert len(runs["plain"]["losses/loss"]) >= 3 and runs["plain"]["losses/loss"] == runs["tracked"]["losses/loss"]
+    assert not any(tag.startswith("representation/") for tag in runs["plain"])
+    tracked = {tag: values for tag, values in runs["tracked"].items() if tag.startswith("representation/")}
+    assert {"representation/srank_penultimate", "representation/dead_fraction"} <= set(tracked)
+    assert [step for step, _ in tracked["representation/srank_penultimate"]] == [500, 1000, 1500, 2000]
+
+
+def test_a_fresh_atari_game_after_a_resume_starts_new_episodes_in_the_memory():
+    memory = make_memory(2, 50, stack=4, frame_shape=(84, 84), dtype=np.uint8)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        memory.add(rng.integers(0, 255, (2, 4, 84, 84), dtype=np.uint8), np.zeros(2), np.ones(2), np.zeros(2, bool),
+                   np.zeros(2, bool), None, np.zeros(2, bool))
+    before = set(memory.sampleable())
+    memory.start_new_episodes()  # the last n transitions per env can no longer complete: they stay out
+    memory.add(rng.integers(0, 255, (2, 4, 84, 84), dtype=np.uint8), np.zeros(2), np.ones(2), np.zeros(2, bool),
+               np.zeros(2, bool), None, np.zeros(2, bool))
+    assert set(memory.sampleable()) == before and (memory.history[:, 10] == 0).all()
