@@ -864,8 +864,9 @@ if __name__ == "__main__":
         representation_rng.bit_generator.state = checkpoint["representation_rng"]
         replay = checkpoint["replay"]
         for name in rb.STATE:
-            getattr(rb, name)[...] = replay[name]
+            getattr(rb, name)[...] = replay[name].numpy()
         rb.rng.bit_generator.state = replay["rng"]
+        checkpoint["replay"] = replay = None  # its copy of the memory is no longer needed
     if checkpoint and checkpoint["envs"] is not None:
         # gymnasium envs were saved mid-game and continue exactly; ale-py's cannot be, so Atari
         # resumes with fresh games (seeded by the step), losing only the games in flight.
@@ -875,7 +876,7 @@ if __name__ == "__main__":
         envs.seed = args.seed + global_step
         obs = envs.reset()
         if checkpoint:  # every env starts a new episode, as after a reset in rb.add
-            rb.head += 1
+            rb.head += ~rb.pending  # (an env that reset in the checkpoint's last step already moved on)
             rb.valid[rb.env_index, rb.head % rb.capacity] = False
             rb.pending[:] = True
     start_step, start_time, last_print = global_step, time.time(), 0.0
@@ -939,7 +940,8 @@ if __name__ == "__main__":
                                       or iteration == num_iterations):
             stop_if_diverged()
             # The replay memory goes in whole, for an exact resume: on Atari that is about 7.1 KB per
-            # transition, so ~7 GB per checkpoint with the default 1M-transition buffer.
+            # transition, so ~7 GB per checkpoint with the default 1M-transition buffer. As tensors sharing
+            # the arrays' memory, torch.save writes them without the copy that pickling numpy arrays makes.
             save_atomically({
                 "script": os.path.basename(__file__), "args": asdict(args), "run_name": run_name,
                 "global_step": global_step, "iteration": iteration, "model": q_network.state_dict(),
@@ -947,7 +949,7 @@ if __name__ == "__main__":
                 "rng": rng_states(), "action_rng": rng.bit_generator.state,
                 "representation_rng": representation_rng.bit_generator.state,
                 "envs": envs.get_state(), "next_obs": obs,
-                "replay": {name: getattr(rb, name) for name in rb.STATE} | {"rng": rb.rng.bit_generator.state},
+                "replay": {name: torch.from_numpy(getattr(rb, name)) for name in rb.STATE} | {"rng": rb.rng.bit_generator.state},
                 "gradient_steps": gradient_steps, "target_updates": target_updates, "recent_returns": recent_returns,
             }, checkpoint_path)
             print(f"checkpoint saved to {checkpoint_path} at step {global_step:,}", flush=True)
