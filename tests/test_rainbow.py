@@ -679,51 +679,6 @@ def test_a_killed_run_resumes_to_the_same_weights_and_replay_memory(tmp_path):
     assert steps == sorted(set(steps)) and steps[-1] == 2000
 
 
-def test_the_same_seed_gives_the_same_losses(tmp_path):
-    losses = []
-    for name in ("a", "b"):
-        (tmp_path / name).mkdir()
-        run_script("rainbow_hadamax.py", *RESUMABLE, "--seed", "7", cwd=tmp_path / name)
-        losses.append(read_run(tmp_path / name)[1]["losses/loss"])
-    assert len(losses[0]) >= 3 and losses[0] == losses[1]
-
-
-def test_a_diverged_run_stops_and_keeps_the_last_good_checkpoint(tmp_path):
-    import hashlib
-
-    flags = ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--learning-starts", "200",
-             "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11", "--checkpoint-every", "640",
-             "--total-timesteps", "640", "--no-cuda"]
-    run_script("rainbow_hadamax.py", *flags, cwd=tmp_path)
-    (run_dir,) = (tmp_path / "runs").iterdir()
-    good = run_dir / "checkpoint.pt"
-    digest = hashlib.sha256(good.read_bytes()).hexdigest()
-    poisoned = torch.load(good, weights_only=False)
-    first_weight = next(name for name, value in poisoned["model"].items() if value.ndim >= 2)
-    poisoned["model"][first_weight][0, 0] = float("nan")
-    poisoned["args"]["total_timesteps"] = 1280
-    torch.save(poisoned, tmp_path / "poisoned.pt")
-    proc = run_script("rainbow_hadamax.py", "--resume", "poisoned.pt", cwd=tmp_path, check=False)
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("warning")]
-    assert len(lines) == 1 and "training diverged" in lines[0] and "is intact" in lines[0], proc.stderr
-    assert hashlib.sha256(good.read_bytes()).hexdigest() == digest
-    assert "checkpoint saved" not in proc.stdout
-
-
-def test_tracking_the_representation_logs_it_and_leaves_training_as_it_was(tmp_path):
-    runs = {}
-    for name, extra in (("plain", []), ("tracked", ["--track-representation", "--representation-every", "500"])):
-        (tmp_path / name).mkdir()
-        run_script("rainbow_hadamax.py", *RESUMABLE, "--seed", "5", *extra, cwd=tmp_path / name)
-        runs[name] = read_run(tmp_path / name)[1]
-    assert len(runs["plain"]["losses/loss"]) >= 3 and runs["plain"]["losses/loss"] == runs["tracked"]["losses/loss"]
-    assert not any(tag.startswith("representation/") for tag in runs["plain"])
-    tracked = {tag: values for tag, values in runs["tracked"].items() if tag.startswith("representation/")}
-    assert {"representation/srank_penultimate", "representation/dead_fraction"} <= set(tracked)
-    assert [step for step, _ in tracked["representation/srank_penultimate"]] == [500, 1000, 1500, 2000]
-
-
 def test_a_fresh_atari_game_after_a_resume_starts_new_episodes_in_the_memory():
     memory = make_memory(2, 50, stack=4, frame_shape=(84, 84), dtype=np.uint8)
     rng = np.random.default_rng(0)

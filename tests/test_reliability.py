@@ -79,6 +79,9 @@ RESUMABLE = {
     "c51_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "2000",
                        "--learning-starts", "200", "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11",
                        "--target-network-frequency", "100", "--checkpoint-every", "500", "--exploration-fraction", "0.2"],
+    "rainbow_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "2000",
+                           "--learning-starts", "200", "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11",
+                           "--v-min", "0", "--v-max", "100", "--target-network-frequency", "100", "--checkpoint-every", "500"],
 }
 
 
@@ -139,6 +142,9 @@ DIVERGING = {
     "c51_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--learning-starts", "200",
                        "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11", "--checkpoint-every", "640",
                        "--total-timesteps", "640", "--no-cuda"],
+    "rainbow_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--learning-starts", "200",
+                           "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11", "--checkpoint-every", "640",
+                           "--total-timesteps", "640", "--no-cuda"],
 }
 
 
@@ -191,7 +197,7 @@ def test_cuda_without_a_gpu_warns_and_runs_on_the_cpu(tmp_path, script):
     assert "warning: --cuda is set but no GPU is visible" in proc.stderr and "on cpu" in proc.stdout
 
 
-@pytest.mark.parametrize("script", ["dqn_hadamax.py", "c51_hadamax.py"])
+@pytest.mark.parametrize("script", sorted(RESUMABLE))
 def test_tracking_the_representation_logs_it_and_leaves_training_as_it_was(tmp_path, script):
     from conftest import read_run, run_script
 
@@ -205,4 +211,6 @@ def test_tracking_the_representation_logs_it_and_leaves_training_as_it_was(tmp_p
     assert not any(tag.startswith("representation/") for tag in runs["plain"])
     tracked = {tag: values for tag, values in runs["tracked"].items() if tag.startswith("representation/")}
     assert {"representation/srank_penultimate", "representation/dead_fraction"} <= set(tracked)
-    assert [step for step, _ in tracked["representation/srank_penultimate"]] == [500, 1000, 1500, 2000]
+    # PQN measures after the update (64 steps each) in which a multiple of 500 falls.
+    expected = [512, 1024] if script == "pqn_hadamax.py" else [500, 1000, 1500, 2000]
+    assert [step for step, _ in tracked["representation/srank_penultimate"]] == expected
