@@ -964,7 +964,7 @@ if __name__ == "__main__":
                 recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
                 eta = (args.total_timesteps - global_step) / max(sps, 1)
                 print(f"step {global_step:>10,}/{args.total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  "
-                      f"epsilon {epsilon:.3f}  ETA {time.strftime('%H:%M:%S', time.gmtime(eta))}", flush=True)
+                      f"epsilon {epsilon:.3f}  ETA {int(eta // 86400)}d {time.strftime('%H:%M:%S', time.gmtime(eta))}", flush=True)
 
     stop_if_diverged()
     envs.close()
