@@ -50,8 +50,9 @@ FULL_ROWS = ["pqn:hadamax:fp32", "pqn:hadamax:bf16", "pqn:hadamax:fp32+compile",
              "pqn:nature:fp32", "pqn:nature:bf16",
              "dqn:hadamax:fp32", "dqn:nature:fp32", "c51:hadamax:fp32", "c51:nature:fp32",
              "rainbow:hadamax:fp32", "rainbow:nature:fp32"]
+# Hadamax rows of the DQN family act at batch 1 + 4 eval envs: slow per step, so full runs only.
 QUICK_ROWS = ["pqn:hadamax:fp32", "pqn:hadamax:bf16", "pqn:nature:fp32",
-              "dqn:hadamax:fp32", "dqn:nature:fp32", "c51:nature:fp32", "rainbow:nature:fp32"]
+              "dqn:nature:fp32", "c51:nature:fp32", "rainbow:nature:fp32"]
 
 
 @dataclasses.dataclass
@@ -69,7 +70,7 @@ class Sizes:
 
 
 QUICK = Sizes(pqn_num_steps=4, pqn_updates_timed=2, pqn_updates_e2e=3, dqn_learning_starts=100,
-              dqn_steps_after_start=300, rainbow_steps_after_start=900, dqn_train_steps_timed=4, env_steps_timed=20)
+              dqn_steps_after_start=200, rainbow_steps_after_start=900, dqn_train_steps_timed=4, env_steps_timed=20)
 
 
 def parse_row(row: str) -> dict:

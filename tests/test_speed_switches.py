@@ -55,7 +55,8 @@ def test_compiled_acting_matches_eager():
     acting, training = pqn.compile_networks(net, torch.device("cpu"))
     assert training is net  # on the CPU only acting is compiled
     obs = torch.randn(40, 4)
-    torch.testing.assert_close(pqn.max_q(acting, obs, bf16=False), pqn.max_q(net, obs, bf16=False), rtol=1e-5, atol=1e-5)
+    compiled, eager = pqn.max_q(acting, obs, bf16=False), pqn.max_q(net, obs, bf16=False)
+    torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
 
 
 def learns_cartpole(tmp_path, *flags):
@@ -77,3 +78,26 @@ def test_pqn_learns_cartpole_in_bf16(tmp_path):
 @pytest.mark.slow
 def test_pqn_learns_cartpole_compiled(tmp_path):
     learns_cartpole(tmp_path, "--compile")
+
+
+def test_benchmark_rows_and_table():
+    """benchmarks/speed.py: rows parse, and a script that is not there gets a 'not present' line."""
+    import importlib.util
+
+    from conftest import ROOT
+
+    spec = importlib.util.spec_from_file_location("speed", ROOT / "benchmarks" / "speed.py")
+    speed = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(speed)
+    row = speed.parse_row("pqn:hadamax:bf16+compile")
+    assert (row["module"], row["encoder"], row["precision"], row["compile"]) == ("pqn_hadamax", "hadamax", "bf16", True)
+    meta = dict(machine="test machine", peak={"fp32": 100.0, "bf16": 500.0}, load_start="1", load_end="1",
+                mode="quick", env_id="Breakout-v5", date="today")
+    measured = dict(row, switches="bf16+compile", env_sps=3000.0, learner_sps=100.0, bound_sps=96.8, e2e_sps=90.0,
+                    efficiency=0.93, flops_per_step=2.2e9, gflops=198.0, peak_share=0.4, peak_rss_mb=1500.0)
+    missing = dict(speed.parse_row("dqn:nature:fp32"), switches="fp32", status="not present")
+    table = speed.markdown(meta, [measured, missing])
+    assert ("| pqn_hadamax.py | hadamax | bf16+compile | 3,000 | 100 | 97 | 90 | 93% | 2.200 | 198.0 | 40% "
+            "| 1,500 |") in table
+    assert "| dqn_hadamax.py | nature | fp32 | not present |" in table
+    assert "test machine" in table
