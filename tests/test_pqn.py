@@ -161,3 +161,16 @@ def test_pqn_learns_cartpole(tmp_path):
           f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
     assert np.mean(train[-50:]) >= 300  # with epsilon 0.2 still exploring
     assert np.mean(greedy[-10:]) >= 300
+
+
+@pytest.mark.parametrize("content", ["foreign", "corrupt"])
+def test_a_bad_resume_file_is_refused_in_one_line(tmp_path, content):
+    path = tmp_path / "checkpoint.pt"
+    pqn.save_atomically({"script": "dqn_hadamax.py", "weights": torch.zeros(100)}, str(path))
+    if content == "corrupt":
+        path.write_bytes(path.read_bytes()[:50])
+    proc = run_script("pqn_hadamax.py", "--resume", str(path), cwd=tmp_path, timeout=120, check=False)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: --resume"), proc.stderr
+    assert ("written by dqn_hadamax.py" if content == "foreign" else "not a readable checkpoint") in lines[0]
