@@ -9,6 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 import rainbow_hadamax as rb
+from test_reliability import kill_after_first_checkpoint
 from conftest import read_run, run_script
 
 
@@ -632,33 +633,12 @@ RESUMABLE = ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1
              "--no-cuda", "--torch-deterministic"]
 
 
-def kill_after_first_checkpoint(flags, cwd):
-    """Starts a run and SIGKILLs it as soon as it reports its first checkpoint; returns that checkpoint."""
-    import signal
-    import subprocess
-    import sys
-
-    from conftest import ROOT
-
-    proc = subprocess.Popen([sys.executable, str(ROOT / "rainbow_hadamax.py"), *flags], cwd=cwd,
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    path = None
-    for line in proc.stdout:
-        if line.startswith("checkpoint saved to"):
-            path = line.split()[3]
-            proc.send_signal(signal.SIGKILL)
-            break
-    proc.wait(timeout=60)
-    assert path is not None and proc.returncode == -signal.SIGKILL
-    return cwd / path
-
-
 def test_a_killed_run_resumes_to_the_same_weights_and_replay_memory(tmp_path):
     flags = RESUMABLE + ["--seed", "3"]
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     whole.mkdir(), killed.mkdir()
     run_script("rainbow_hadamax.py", *flags, cwd=whole)
-    checkpoint = kill_after_first_checkpoint(flags, killed)
+    checkpoint = kill_after_first_checkpoint("rainbow_hadamax.py", flags, killed)
     first = torch.load(checkpoint, weights_only=False)
     run_script("rainbow_hadamax.py", "--resume", str(checkpoint.relative_to(killed)), cwd=killed)
     (whole_dir,) = (whole / "runs").iterdir()
