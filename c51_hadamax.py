@@ -125,6 +125,8 @@ class Args:
     """the number of agent steps (over all training envs) per gradient step"""
     reward_scale: float = 1.0
     """training rewards are multiplied by this (after sign-clipping on Atari); logged returns are raw"""
+    compile: bool = False
+    """if toggled, torch.compile the acting and target passes (on a GPU also training, with CUDA graphs); slower to start"""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -803,6 +805,16 @@ def check_args(args: Args):
         raise SystemExit(f"error: --learning-rate must be positive, got {args.learning_rate}.")
 
 
+def compile_networks(q_network: nn.Module, target_network: nn.Module, device: torch.device):
+    """The (acting, training logits, target logits) passes under --compile, sharing the eager networks'
+    parameters. On a GPU all three are compiled with CUDA graphs ("reduce-overhead"). On the CPU only
+    the no-grad passes are: as in pqn_hadamax.py, Inductor's backward of the Hadamax encoder ran slower
+    than eager. Acting batches vary (only exploiting envs need the network), so their shapes are left dynamic."""
+    mode = "reduce-overhead" if device.type == "cuda" else None
+    acting, target = torch.compile(q_network, mode=mode), torch.compile(target_network.logits, mode=mode)
+    return acting, torch.compile(q_network.logits, mode=mode) if device.type == "cuda" else q_network.logits, target
+
+
 def evaluate(model: nn.Module, env_id: str, episodes: int, seed: int, device: torch.device,
              autocast_dtype=None, capture_frames: bool = False):
     """Greedy (epsilon 0) whole-game scores of `model`; also the first game's frames when asked."""
@@ -866,6 +878,9 @@ if __name__ == "__main__":
         q_network.load_state_dict(checkpoint["model"])
         target_network.load_state_dict(checkpoint["target_network"])
         optimizer.load_state_dict(checkpoint["optimizer"])
+    # The networks' passes: compiled ones share the eager networks' parameters (state_dict keeps its keys).
+    acting_network, training_logits, target_logits = (compile_networks(q_network, target_network, device) if args.compile
+                                                      else (q_network, q_network.logits, target_network.logits))
     num_params = sum(p.numel() for p in q_network.parameters())
     print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
           f"replay memory {rb.nbytes / 1e9:.2f} GB, {args.total_timesteps:,} agent steps on {device}")
@@ -897,7 +912,7 @@ if __name__ == "__main__":
         if not math.isfinite(value):
             kept = f"the last good checkpoint, {checkpoint_path}, is intact" if os.path.exists(checkpoint_path) else \
                 "no checkpoint was written (see --checkpoint-every)"
-            raise SystemExit(f"error: the TD loss became {value} at step {global_step:,}: training diverged; {kept}.")
+            raise SystemExit(f"error: the loss became {value} at step {global_step:,}: training diverged; {kept}.")
 
     global_step, gradient_steps, target_updates, first_iteration, recent_returns = 0, 0, 0, 1, []
     if checkpoint:
@@ -933,7 +948,7 @@ if __name__ == "__main__":
         greedy[:n] = rng.random(n) >= epsilon
         if greedy.any():  # only the envs that exploit need the network
             with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                q_values = q_network(torch.as_tensor(obs[greedy], device=device))
+                q_values = acting_network(torch.as_tensor(obs[greedy], device=device))
             actions[greedy] = q_values.argmax(1).cpu().numpy()
 
         next_obs, reward, terminated, truncated, final_obs, (ended, scores, lengths) = envs.step(actions)
@@ -957,14 +972,14 @@ if __name__ == "__main__":
             b_obs, b_actions, b_rewards, b_terminated, b_next_obs = (
                 torch.as_tensor(a, device=device) for a in rb.sample(args.batch_size))
             with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                next_pmfs = torch.softmax(target_network.logits(b_next_obs).float(), dim=2)
+                next_pmfs = torch.softmax(target_logits(b_next_obs).float(), dim=2)
             with torch.no_grad():
                 # The target network's own greedy action (CleanRL's C51: no double-Q selection).
                 next_actions = (next_pmfs * target_network.atoms).sum(2).argmax(1)
                 next_pmfs = next_pmfs[torch.arange(len(next_actions), device=device), next_actions]
                 target_pmfs = project_distribution(next_pmfs, b_rewards, b_terminated, args.gamma, target_network.atoms)
             with torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                logits = q_network.logits(b_obs).float()
+                logits = training_logits(b_obs).float()
             log_pmfs = torch.log_softmax(logits[torch.arange(len(b_actions), device=device), b_actions], dim=1)
             # Cross-entropy to the projected target; log_softmax rather than CleanRL's log(p.clamp(1e-5, 1 - 1e-5)):
             # the same loss wherever 1e-5 < p < 1 - 1e-5, and a gradient where p is outside.

@@ -116,6 +116,8 @@ class Args:
     """the number of agent steps (over all training envs) per gradient step"""
     reward_scale: float = 1.0
     """training rewards are multiplied by this (after sign-clipping on Atari); logged returns are raw"""
+    compile: bool = False
+    """if toggled, torch.compile the acting and target passes (on a GPU also training, with CUDA graphs); slower to start"""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -758,6 +760,16 @@ def check_args(args: Args):
         raise SystemExit(f"error: --learning-rate must be positive, got {args.learning_rate}.")
 
 
+def compile_networks(q_network: nn.Module, target_network: nn.Module, device: torch.device):
+    """The (acting, training, target) networks under --compile, sharing the eager networks' parameters.
+    On a GPU all three are compiled with CUDA graphs ("reduce-overhead"). On the CPU only the no-grad
+    passes are: as in pqn_hadamax.py, Inductor's backward of the Hadamax encoder ran slower than eager.
+    Acting batches vary (only exploiting envs need the network), so their shapes are left dynamic."""
+    mode = "reduce-overhead" if device.type == "cuda" else None
+    acting, target = torch.compile(q_network, mode=mode), torch.compile(target_network, mode=mode)
+    return acting, acting if device.type == "cuda" else q_network, target
+
+
 def evaluate(model: nn.Module, env_id: str, episodes: int, seed: int, device: torch.device,
              autocast_dtype=None, capture_frames: bool = False):
     """Greedy (epsilon 0) whole-game scores of `model`; also the first game's frames when asked."""
@@ -820,6 +832,9 @@ if __name__ == "__main__":
         q_network.load_state_dict(checkpoint["model"])
         target_network.load_state_dict(checkpoint["target_network"])
         optimizer.load_state_dict(checkpoint["optimizer"])
+    # The networks' passes: compiled ones share the eager networks' parameters (state_dict keeps its keys).
+    acting_network, training_network, target_pass = (compile_networks(q_network, target_network, device) if args.compile
+                                                      else (q_network, q_network, target_network))
     num_params = sum(p.numel() for p in q_network.parameters())
     print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
           f"replay memory {rb.nbytes / 1e9:.2f} GB, {args.total_timesteps:,} agent steps on {device}")
@@ -887,7 +902,7 @@ if __name__ == "__main__":
         greedy[:n] = rng.random(n) >= epsilon
         if greedy.any():  # only the envs that exploit need the network
             with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                q_values = q_network(torch.as_tensor(obs[greedy], device=device))
+                q_values = acting_network(torch.as_tensor(obs[greedy], device=device))
             actions[greedy] = q_values.argmax(1).cpu().numpy()
 
         next_obs, reward, terminated, truncated, final_obs, (ended, scores, lengths) = envs.step(actions)
@@ -911,10 +926,10 @@ if __name__ == "__main__":
             b_obs, b_actions, b_rewards, b_terminated, b_next_obs = (
                 torch.as_tensor(a, device=device) for a in rb.sample(args.batch_size))
             with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                target_max = target_network(b_next_obs).float().max(1).values
+                target_max = target_pass(b_next_obs).float().max(1).values
             td_target = b_rewards + args.gamma * target_max * (1.0 - b_terminated.float())
             with torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                old_val = q_network(b_obs).float().gather(1, b_actions[:, None]).squeeze(1)
+                old_val = training_network(b_obs).float().gather(1, b_actions[:, None]).squeeze(1)
             loss = F.mse_loss(td_target, old_val)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -129,6 +129,8 @@ class Args:
     """the return upper bound (the last atom)"""
     noisy_sigma0: float = 0.5
     """the initial noise scale sigma0 of the factorised Gaussian noisy layers"""
+    compile: bool = False
+    """if toggled, torch.compile the acting and target passes (on a GPU also training, with CUDA graphs); slower to start"""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1004,6 +1006,16 @@ def check_args(args: Args):
         check_replay_fits(args.num_envs * ring, (84, 84), np.uint8)
 
 
+def compile_networks(q_network: RainbowNetwork, target_network: RainbowNetwork, device: torch.device):
+    """The (acting, training, target, online next-Q) passes under --compile, sharing the eager networks'
+    parameters. On a GPU all four are compiled with CUDA graphs ("reduce-overhead"). On the CPU only the
+    no-grad passes are: as in pqn_hadamax.py, Inductor's backward of the Hadamax encoder ran slower than eager."""
+    mode = "reduce-overhead" if device.type == "cuda" else None
+    training = torch.compile(q_network, mode=mode) if device.type == "cuda" else q_network
+    return (torch.compile(q_network.act, mode=mode), training, torch.compile(target_network, mode=mode),
+            torch.compile(q_network.q_values, mode=mode))
+
+
 def evaluate(model: nn.Module, env_id: str, episodes: int, seed: int, device: torch.device,
              autocast_dtype=None, capture_frames: bool = False):
     """Greedy whole-game scores of `model` with the noise off; also the first game's frames when asked."""
@@ -1080,6 +1092,10 @@ if __name__ == "__main__":
         q_network.load_state_dict(checkpoint["model"])
         target_network.load_state_dict(checkpoint["target_network"])
         optimizer.load_state_dict(checkpoint["optimizer"])
+    # The networks' passes: compiled ones share the eager networks' parameters (state_dict keeps its keys).
+    acting_pass, training_network, target_pass, online_q_values = (
+        compile_networks(q_network, target_network, device) if args.compile
+        else (q_network.act, q_network, target_network, q_network.q_values))
     num_params = sum(p.numel() for p in q_network.parameters())
     print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, replay memory "
           f"{replay_bytes(n * memory.ring, memory.frame_shape, memory.frames.dtype) / 1e9:.2f} GB, "
@@ -1137,7 +1153,7 @@ if __name__ == "__main__":
     while global_step < args.total_timesteps:
         iteration += 1
         with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-            actions = q_network.act(torch.as_tensor(obs, device=device), n).argmax(1).cpu().numpy()
+            actions = acting_pass(torch.as_tensor(obs, device=device), n).argmax(1).cpu().numpy()
         next_obs, reward, terminated, truncated, final_obs, (ended, scores, lengths) = envs.step(actions)
         reset = np.zeros(n, dtype=bool)
         reset[ended[ended < n]] = True  # the envs that began a new game (final_obs holds their real last obs)
@@ -1168,11 +1184,11 @@ if __name__ == "__main__":
                     torch.as_tensor(batch[k], device=device)
                     for k in ("obs", "next_obs", "actions", "returns", "discounts", "weights"))
                 with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                    next_probs = target_network(b_next_obs).exp()
-                    next_q_online = q_network.q_values(b_next_obs)
+                    next_probs = target_pass(b_next_obs).exp()
+                    next_q_online = online_q_values(b_next_obs)
                     target = double_q_target(next_q_online, next_probs, b_returns, b_discounts, args.v_min, args.v_max)
                 with torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                    log_probs = q_network(b_obs)[batch_rows, b_actions]  # (B, atoms)
+                    log_probs = training_network(b_obs)[batch_rows, b_actions]  # (B, atoms)
                 loss_per_sample = -(target * log_probs).sum(1)  # cross-entropy to the projected target
                 loss = (loss_per_sample * b_weights).mean()
                 optimizer.zero_grad(set_to_none=True)

@@ -49,7 +49,8 @@ SCRIPTS = {"pqn": "pqn_hadamax", "dqn": "dqn_hadamax", "c51": "c51_hadamax", "ra
 FULL_ROWS = ["pqn:hadamax:fp32", "pqn:hadamax:bf16", "pqn:hadamax:fp32+compile", "pqn:hadamax:bf16+compile",
              "pqn:nature:fp32", "pqn:nature:bf16",
              "dqn:hadamax:fp32", "dqn:nature:fp32", "c51:hadamax:fp32", "c51:nature:fp32",
-             "rainbow:hadamax:fp32", "rainbow:nature:fp32"]
+             "rainbow:hadamax:fp32", "rainbow:nature:fp32",
+             "dqn:nature:fp32+compile", "c51:nature:fp32+compile", "rainbow:nature:fp32+compile"]
 # Hadamax rows of the DQN family act at batch 1 + 4 eval envs: slow per step, so full runs only.
 QUICK_ROWS = ["pqn:hadamax:fp32", "pqn:hadamax:bf16", "pqn:nature:fp32",
               "dqn:nature:fp32", "c51:nature:fp32", "rainbow:nature:fp32"]
@@ -149,20 +150,28 @@ def count_flops(fn) -> int:
     return counter.get_total_flops()
 
 
-def worker_learner_pqn(spec, env_id, sizes) -> dict:
+def learner_setup(spec, env_id, sizes):
+    """The script module, its Args for the row, the CPU, and the env's frame shape and action count,
+    with the script's allocator setting applied as the script applies it."""
     import torch
 
     mod = import_script(spec["module"])
-    for name in ("act", "max_q", "train_step", "train_on_rollout", "make_optimizer", "compile_networks"):
-        if not hasattr(mod, name):
-            raise SystemExit(f"{spec['module']} lacks {name}(): the benchmark measures the script's own functions")
     args = script_args(mod, spec, env_id, sizes)
     mod.tune_malloc()
     torch.manual_seed(0)
-    device = torch.device("cpu")
     envs = mod.VecEnv(env_id, 1, 0)
     obs_shape, num_actions = envs.single_observation_space.shape, envs.num_actions
     envs.close()
+    return mod, args, torch.device("cpu"), obs_shape, num_actions
+
+
+def worker_learner_pqn(spec, env_id, sizes) -> dict:
+    import torch
+
+    mod, args, device, obs_shape, num_actions = learner_setup(spec, env_id, sizes)
+    for name in ("act", "max_q", "train_step", "train_on_rollout", "make_optimizer", "compile_networks"):
+        if not hasattr(mod, name):
+            raise SystemExit(f"{spec['module']} lacks {name}(): the benchmark measures the script's own functions")
     n, T = args.num_envs, args.num_steps
     total = n + args.num_eval_envs
     bf16 = args.precision == "bf16"
@@ -233,35 +242,42 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
     import torch
     import torch.nn as nn
 
-    mod = import_script(spec["module"])
-    args = script_args(mod, spec, env_id, sizes)
-    mod.tune_malloc()
-    torch.manual_seed(0)
-    device = torch.device("cpu")
-    envs = mod.VecEnv(env_id, 1, 0)
-    obs_shape, num_actions = envs.single_observation_space.shape, envs.num_actions
-    envs.close()
+    mod, args, device, obs_shape, num_actions = learner_setup(spec, env_id, sizes)
     bf16 = args.precision == "bf16"
     net = build_dqn_family_network(mod, args, obs_shape, num_actions).to(device, memory_format=torch.channels_last)
     target = copy.deepcopy(net)
     optimizer = torch.optim.Adam(net.parameters(), lr=args.learning_rate, eps=getattr(args, "adam_eps", 1e-8))
-    target_passes = 2 if spec["script"] == "rainbow" else 1  # Rainbow: online and target nets on next obs
     total = args.num_envs + args.num_eval_envs
     acting_obs = torch.randint(0, 256, (total,) + obs_shape, dtype=torch.uint8)
     obs = torch.randint(0, 256, (args.batch_size,) + obs_shape, dtype=torch.uint8)
     next_obs = torch.randint(0, 256, (args.batch_size,) + obs_shape, dtype=torch.uint8)
 
-    def act():
+    def network_passes(online, tgt):
+        """(acting, training, no-grad passes on next obs) as the script calls them, compiled under --compile."""
+        if spec["script"] == "rainbow":  # acting: noisy rows then greedy ones; next obs: target and online nets
+            acting, training, target_pass, online_q = (mod.compile_networks(online, tgt, device) if args.compile
+                                                       else (online.act, online, tgt, online.q_values))
+            return (lambda x: acting(x, args.num_envs)), training, [target_pass, online_q]
+        if spec["script"] == "c51":
+            acting, training, target_pass = (mod.compile_networks(online, tgt, device) if args.compile
+                                             else (online, online.logits, tgt.logits))
+            return acting, training, [target_pass]
+        acting, training, target_pass = mod.compile_networks(online, tgt, device) if args.compile else (online, online, tgt)
+        return acting, training, [target_pass]
+
+    acting, training, next_obs_passes = network_passes(net, target)
+
+    def act(acting=acting):
         with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=bf16):
-            out = net(acting_obs).float()
+            out = acting(acting_obs).float()
         out.reshape(total, -1).argmax(1).cpu().numpy()
 
-    def train(model=net, tgt=target, opt=optimizer):
+    def train(model=net, forward=training, passes=next_obs_passes, opt=optimizer):
         with torch.no_grad(), torch.autocast("cpu", torch.bfloat16, enabled=bf16):
-            for i in range(target_passes):
-                (tgt if i == 0 else model)(next_obs).float()
+            for next_pass in passes:
+                next_pass(next_obs).float()
         with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
-            loss = model(obs).float().square().mean()
+            loss = forward(obs).float().square().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if hasattr(args, "max_grad_norm"):
@@ -279,9 +295,11 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
     t_act = timed(act, 4 * sizes.dqn_train_steps_timed)
     t_train = timed(train, sizes.dqn_train_steps_timed)
     per_step = t_act / args.num_envs + t_train / args.train_frequency
-    act_flops = count_flops(act)
-    scratch = copy.deepcopy(net)
-    train_flops = count_flops(lambda: train(scratch, copy.deepcopy(target), torch.optim.Adam(scratch.parameters())))
+    scratch, scratch_target = copy.deepcopy(net), copy.deepcopy(target)
+    args.compile = False  # FLOPs of the eager passes (FlopCounterMode does not see into compiled graphs)
+    scratch_acting, scratch_forward, scratch_passes = network_passes(scratch, scratch_target)
+    act_flops = count_flops(lambda: act(scratch_acting))
+    train_flops = count_flops(lambda: train(scratch, scratch_forward, scratch_passes, torch.optim.Adam(scratch.parameters())))
     return dict(learner_sps=1.0 / per_step, act_share=t_act / args.num_envs / per_step,
                 act_samples_per_s=total / t_act, train_samples_per_s=args.batch_size / t_train,
                 flops_per_step=act_flops / args.num_envs + train_flops / args.train_frequency,

@@ -38,3 +38,27 @@ def load_args(run_dir: pathlib.Path) -> dict:
 @pytest.fixture
 def root() -> pathlib.Path:
     return ROOT
+
+
+def refusal(proc: subprocess.CompletedProcess, skip_warnings: bool = False) -> str:
+    """The one line a refused run prints: asserts a non-zero exit, no traceback and a single `error:` line."""
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip() and not (skip_warnings and line.startswith("warning"))]
+    assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
+    return lines[0]
+
+
+def write_bad_checkpoint(path: pathlib.Path, kind: str, writer: str = "pqn_hadamax.py"):
+    """A checkpoint of another script (kind "foreign"), or one cut short mid-file ("corrupt")."""
+    import torch
+
+    torch.save({"script": writer, "weights": torch.zeros(1000)}, path)
+    if kind == "corrupt":
+        path.write_bytes(path.read_bytes()[:100])
+
+
+def cartpole_returns(script: str, flags: list[str], cwd: pathlib.Path, timeout: float = 900):
+    """Trains script with flags; the whole-game returns of the training envs and of the greedy eval envs."""
+    run_script(script, *flags, cwd=cwd, timeout=timeout)
+    _, scalars = read_run(cwd)
+    return [v for _, v in scalars["charts/episodic_return"]], [v for _, v in scalars["eval/episodic_return"]]

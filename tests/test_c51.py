@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import c51_hadamax as c51
-from conftest import read_run, run_script
+from conftest import cartpole_returns, read_run, refusal, run_script, write_bad_checkpoint
 
 
 @pytest.fixture(autouse=True)
@@ -124,25 +124,15 @@ BAD_INPUT = [
 @pytest.mark.parametrize("flags, message", BAD_INPUT)
 def test_bad_input_is_refused_in_one_line(tmp_path, flags, message):
     proc = run_script("c51_hadamax.py", "--no-cuda", *flags, cwd=tmp_path, timeout=120, check=False)
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
+    assert message in refusal(proc)
     assert not (tmp_path / "runs").exists()
 
 
 @pytest.mark.parametrize("kind", ["foreign", "corrupt"])
 def test_a_bad_resume_file_is_refused_in_one_line(tmp_path, kind):
-    import pqn_hadamax
-
-    path = tmp_path / "checkpoint.pt"
-    pqn_hadamax.save_atomically({"script": "pqn_hadamax.py", "weights": torch.zeros(1000)}, str(path))
-    if kind == "corrupt":
-        path.write_bytes(path.read_bytes()[:100])
+    write_bad_checkpoint(tmp_path / "checkpoint.pt", kind)
     proc = run_script(SCRIPT, "--resume", "checkpoint.pt", cwd=tmp_path, timeout=120, check=False)
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    expected = "written by pqn_hadamax.py" if kind == "foreign" else "not a readable checkpoint"
-    assert len(lines) == 1 and lines[0].startswith("error:") and expected in lines[0], proc.stderr
+    assert ("written by pqn_hadamax.py" if kind == "foreign" else "not a readable checkpoint") in refusal(proc)
 
 
 def test_help_documents_cleanrls_flags(tmp_path):
@@ -191,10 +181,7 @@ CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--num-envs", "4", "--total-timeste
 
 @pytest.mark.slow
 def test_c51_learns_cartpole(tmp_path):
-    run_script("c51_hadamax.py", *CARTPOLE_FLAGS, cwd=tmp_path, timeout=900)
-    _, scalars = read_run(tmp_path)
-    train = [v for _, v in scalars["charts/episodic_return"]]
-    greedy = [v for _, v in scalars["eval/episodic_return"]]
+    train, greedy = cartpole_returns("c51_hadamax.py", CARTPOLE_FLAGS, tmp_path)
     print(f"C51 CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
           f"last 20 greedy games {np.mean(greedy[-20:]):.1f}")
     assert np.mean(train[-20:]) >= 300

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import pqn_hadamax as pqn
-from conftest import read_run, run_script
+from conftest import cartpole_returns, read_run, refusal, run_script, write_bad_checkpoint
 
 
 def brute_force_lambda_returns(rewards, dones, q_max, last_q_max, gamma, lam):
@@ -86,10 +86,7 @@ BAD_INPUT = [
 @pytest.mark.parametrize("flags, message", BAD_INPUT)
 def test_bad_input_is_refused_in_one_line(tmp_path, flags, message):
     proc = run_script("pqn_hadamax.py", "--no-cuda", *flags, cwd=tmp_path, timeout=120, check=False)
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
+    assert message in refusal(proc)
     assert not (tmp_path / "runs").exists()  # refused before anything was built
 
 
@@ -153,10 +150,7 @@ CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--num-envs", "32", "--num-steps", 
 
 @pytest.mark.slow
 def test_pqn_learns_cartpole(tmp_path):
-    run_script("pqn_hadamax.py", *CARTPOLE_FLAGS, cwd=tmp_path, timeout=900)
-    _, scalars = read_run(tmp_path)
-    train = [v for _, v in scalars["charts/episodic_return"]]
-    greedy = [v for _, v in scalars["eval/episodic_return"]]
+    train, greedy = cartpole_returns("pqn_hadamax.py", CARTPOLE_FLAGS, tmp_path)
     print(f"PQN CartPole: mean of the last 50 training games {np.mean(train[-50:]):.1f}, "
           f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
     assert np.mean(train[-50:]) >= 300  # with epsilon 0.2 still exploring
@@ -166,11 +160,8 @@ def test_pqn_learns_cartpole(tmp_path):
 @pytest.mark.parametrize("content", ["foreign", "corrupt"])
 def test_a_bad_resume_file_is_refused_in_one_line(tmp_path, content):
     path = tmp_path / "checkpoint.pt"
-    pqn.save_atomically({"script": "dqn_hadamax.py", "weights": torch.zeros(100)}, str(path))
-    if content == "corrupt":
-        path.write_bytes(path.read_bytes()[:50])
+    write_bad_checkpoint(path, content, writer="dqn_hadamax.py")
     proc = run_script("pqn_hadamax.py", "--resume", str(path), cwd=tmp_path, timeout=120, check=False)
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    assert len(lines) == 1 and lines[0].startswith("error: --resume"), proc.stderr
-    assert ("written by dqn_hadamax.py" if content == "foreign" else "not a readable checkpoint") in lines[0]
+    line = refusal(proc)
+    assert line.startswith("error: --resume")
+    assert ("written by dqn_hadamax.py" if content == "foreign" else "not a readable checkpoint") in line

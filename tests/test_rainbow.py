@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 import rainbow_hadamax as rb
 from test_reliability import kill_after_first_checkpoint
-from conftest import read_run, run_script
+from conftest import cartpole_returns, read_run, refusal, run_script
 
 
 def chi_square_pvalue(counts, expected) -> float:
@@ -545,10 +545,7 @@ BAD_INPUT = [
 @pytest.mark.parametrize("flags, message", BAD_INPUT)
 def test_bad_input_is_refused_in_one_line(tmp_path, flags, message):
     proc = run_script("rainbow_hadamax.py", "--no-cuda", *flags, cwd=tmp_path, timeout=120, check=False)
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
+    assert message in refusal(proc)
     assert not (tmp_path / "runs").exists()
 
 
@@ -615,10 +612,7 @@ CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--seed", "1", "--no-cuda", "--tota
 
 @pytest.mark.slow
 def test_rainbow_learns_cartpole(tmp_path):
-    run_script("rainbow_hadamax.py", *CARTPOLE_FLAGS, cwd=tmp_path, timeout=900)
-    _, scalars = read_run(tmp_path)
-    train = [v for _, v in scalars["charts/episodic_return"]]
-    greedy = [v for _, v in scalars["eval/episodic_return"]]
+    train, greedy = cartpole_returns("rainbow_hadamax.py", CARTPOLE_FLAGS, tmp_path)
     print(f"Rainbow CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
           f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
     assert np.mean(train[-20:]) >= 300

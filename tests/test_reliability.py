@@ -154,7 +154,7 @@ def test_a_diverged_run_stops_and_keeps_the_last_good_checkpoint(tmp_path, scrip
     and the checkpoint of the run is left as it was."""
     import hashlib
 
-    from conftest import run_script
+    from conftest import refusal, run_script
 
     run_script(script, *DIVERGING[script], cwd=tmp_path)
     (run_dir,) = (tmp_path / "runs").iterdir()
@@ -166,9 +166,8 @@ def test_a_diverged_run_stops_and_keeps_the_last_good_checkpoint(tmp_path, scrip
     poisoned["args"]["total_timesteps"] = 1280
     torch.save(poisoned, tmp_path / "poisoned.pt")
     proc = run_script(script, "--resume", "poisoned.pt", cwd=tmp_path, check=False)
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("warning")]
-    assert len(lines) == 1 and "training diverged" in lines[0] and "is intact" in lines[0], proc.stderr
+    line = refusal(proc, skip_warnings=True)
+    assert "training diverged" in line and "is intact" in line
     assert hashlib.sha256(good.read_bytes()).hexdigest() == digest
     assert "checkpoint saved" not in proc.stdout
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import dqn_hadamax as dqn
-from conftest import ROOT, run_script
+from conftest import ROOT, refusal, run_script
 
 
 def play(env_id, num_envs, steps, buffer_size, seed=0):
@@ -188,9 +188,7 @@ def test_a_buffer_larger_than_free_memory_is_refused_before_allocating():
 def test_the_scripts_refuse_a_buffer_larger_than_free_memory(tmp_path, script):
     proc = run_script(script, "--env-id", "Pong-v5", "--no-cuda", "--buffer-size", str(10**10), cwd=tmp_path, timeout=120,
                       check=False)
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: a replay buffer of 10,000,000,000 transitions"), proc.stderr
+    assert refusal(proc).startswith("error: a replay buffer of 10,000,000,000 transitions")
     assert not (tmp_path / "runs").exists()
 
 

@@ -7,7 +7,7 @@ import torch
 import torch.nn as nn
 
 import pqn_hadamax as pqn
-from conftest import read_run, run_script
+from conftest import cartpole_returns
 from test_pqn import CARTPOLE_FLAGS
 
 
@@ -60,10 +60,7 @@ def test_compiled_acting_matches_eager():
 
 
 def learns_cartpole(tmp_path, *flags):
-    run_script("pqn_hadamax.py", *CARTPOLE_FLAGS, *flags, cwd=tmp_path, timeout=1800)
-    _, scalars = read_run(tmp_path)
-    train = [v for _, v in scalars["charts/episodic_return"]]
-    greedy = [v for _, v in scalars["eval/episodic_return"]]
+    train, greedy = cartpole_returns("pqn_hadamax.py", CARTPOLE_FLAGS + list(flags), tmp_path, timeout=1800)
     print(f"PQN CartPole {' '.join(flags)}: mean of the last 50 training games {np.mean(train[-50:]):.1f}, "
           f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
     assert np.mean(train[-50:]) >= 300  # the thresholds of tests/test_pqn.py::test_pqn_learns_cartpole
@@ -101,3 +98,60 @@ def test_benchmark_rows_and_table():
             "| 1,500 |") in table
     assert "| dqn_hadamax.py | nature | fp32 | not present |" in table
     assert "test machine" in table
+
+
+# --------------------------------------------------------------------------------------------------
+# The DQN family: --compile compiles the no-grad passes on the CPU; compiled passes equal eager ones,
+# and with either opt-in switch each script still learns CartPole (long runs: python -m pytest -m long).
+# --------------------------------------------------------------------------------------------------
+import c51_hadamax as c51  # noqa: E402
+import dqn_hadamax as dqn  # noqa: E402
+import rainbow_hadamax as rainbow  # noqa: E402
+import test_c51  # noqa: E402
+import test_dqn  # noqa: E402
+import test_rainbow  # noqa: E402
+
+
+def replay_agent_networks(module):
+    torch.manual_seed(0)
+    if module is rainbow:
+        args = rainbow.Args(env_id="CartPole-v1", v_min=0, v_max=100)
+        return [rainbow.make_network((4,), 2, args) for _ in range(2)]
+    return [module.QNetwork(module.make_encoder((4,), "hadamax"), 2) for _ in range(2)]
+
+
+@pytest.mark.parametrize("module", [dqn, c51, rainbow], ids=["dqn", "c51", "rainbow"])
+def test_dqn_family_compiled_passes_match_eager(module):
+    online, target = replay_agent_networks(module)
+    passes = module.compile_networks(online, target, torch.device("cpu"))
+    eager = {dqn: lambda: (online, online, target), c51: lambda: (online, online.logits, target.logits),
+             rainbow: lambda: (online.act, online, target, online.q_values)}[module]()
+    assert passes[1] == eager[1]  # on the CPU training stays eager (bound methods compare equal)
+    if module is rainbow:
+        online.reset_noise()
+        target.reset_noise()
+    for batch in (5, 3, 32):  # acting batches vary with the number of exploiting envs
+        obs = torch.randn(batch, 4)
+        with torch.no_grad():
+            if module is rainbow:
+                torch.testing.assert_close(passes[0](obs, 2), eager[0](obs, 2), rtol=1e-5, atol=1e-5)
+                torch.testing.assert_close(passes[3](obs), eager[3](obs), rtol=1e-5, atol=1e-5)
+            else:
+                torch.testing.assert_close(passes[0](obs), eager[0](obs), rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(passes[2](obs), eager[2](obs), rtol=1e-5, atol=1e-5)
+
+
+REPLAY_CARTPOLE = {"dqn_hadamax.py": (test_dqn.CARTPOLE_FLAGS, 20), "c51_hadamax.py": (test_c51.CARTPOLE_FLAGS, 20),
+                   "rainbow_hadamax.py": (test_rainbow.CARTPOLE_FLAGS, 10)}
+
+
+@pytest.mark.long
+@pytest.mark.parametrize("switch", [("--precision", "bf16"), ("--compile",)], ids=["bf16", "compile"])
+@pytest.mark.parametrize("script", list(REPLAY_CARTPOLE))
+def test_dqn_family_learns_cartpole_with_the_opt_in_switches(tmp_path, script, switch):
+    """The thresholds of each script's own CartPole learning test, with the switch on."""
+    flags, greedy_games = REPLAY_CARTPOLE[script]
+    train, greedy = cartpole_returns(script, flags + list(switch), tmp_path, timeout=1800)
+    print(f"{script} CartPole {' '.join(switch)}: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
+          f"last {greedy_games} greedy games {np.mean(greedy[-greedy_games:]):.1f}")
+    assert np.mean(train[-20:]) >= 300
