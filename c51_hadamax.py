@@ -357,7 +357,7 @@ class Hadamax(nn.Module):
         self.out_features = 512
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last).float().div_(255.0)  # reorder while still 1-byte uint8
         return self.act(self.norm(self.fc(self.blocks(x))))
 
 
@@ -380,7 +380,7 @@ class NatureEncoder(nn.Module):
         self.out_features = 512
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last).float().div_(255.0)  # reorder while still 1-byte uint8
         return self.head(self.convs(x))
 
 
@@ -415,7 +415,7 @@ class ImpalaEncoder(nn.Module):
         return torch.flatten(F.relu(x), 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last).float().div_(255.0)  # reorder while still 1-byte uint8
         return F.relu(self.fc(self._torso(x)))
 
 
@@ -805,6 +805,12 @@ def check_args(args: Args):
         raise SystemExit(f"error: --learning-rate must be positive, got {args.learning_rate}.")
 
 
+def make_optimizer(q_network: nn.Module, learning_rate: float, eps: float = 1e-8) -> torch.optim.Optimizer:
+    """Adam with the fused update: the same rule as the default per-tensor loop in one pass over each
+    tensor's memory (about 3x faster on the CPU); it differs from that loop only by rounding."""
+    return torch.optim.Adam(q_network.parameters(), lr=learning_rate, eps=eps, fused=True)
+
+
 def compile_networks(q_network: nn.Module, target_network: nn.Module, device: torch.device):
     """The (acting, training logits, target logits) passes under --compile, sharing the eager networks'
     parameters. On a GPU all three are compiled with CUDA graphs ("reduce-overhead"). On the CPU only
@@ -873,7 +879,7 @@ if __name__ == "__main__":
     target_network = QNetwork(make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth),
                               envs.num_actions, **head).to(device, memory_format=torch.channels_last)
     target_network.load_state_dict(q_network.state_dict())
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+    optimizer = make_optimizer(q_network, args.learning_rate, args.adam_eps)
     if checkpoint:
         q_network.load_state_dict(checkpoint["model"])
         target_network.load_state_dict(checkpoint["target_network"])

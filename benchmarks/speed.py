@@ -51,9 +51,9 @@ FULL_ROWS = ["pqn:hadamax:fp32", "pqn:hadamax:bf16", "pqn:hadamax:fp32+compile",
              "dqn:hadamax:fp32", "dqn:nature:fp32", "c51:hadamax:fp32", "c51:nature:fp32",
              "rainbow:hadamax:fp32", "rainbow:nature:fp32",
              "dqn:nature:fp32+compile", "c51:nature:fp32+compile", "rainbow:nature:fp32+compile"]
-# Hadamax rows of the DQN family act at batch 1 + 4 eval envs: slow per step, so full runs only.
-QUICK_ROWS = ["pqn:hadamax:fp32", "pqn:hadamax:bf16", "pqn:nature:fp32",
-              "dqn:nature:fp32", "c51:nature:fp32", "rainbow:nature:fp32"]
+# One row per script under 3 minutes: ale-py builds its 132 PQN envs serially (about 20 s per process),
+# and the Hadamax rows of the DQN family act at batch 1 + 4 eval envs (slow per step), so full runs only.
+QUICK_ROWS = ["pqn:hadamax:fp32", "pqn:nature:fp32", "dqn:nature:fp32", "c51:nature:fp32", "rainbow:nature:fp32"]
 
 
 @dataclasses.dataclass
@@ -62,7 +62,7 @@ class Sizes:
     --quick only shortens the rollout, so the bootstrap pass weighs a little more."""
     pqn_num_steps: int = 32
     pqn_updates_timed: int = 2  # learner-only, after one warm-up update
-    pqn_updates_e2e: int = 3  # end-to-end; the rate spans updates 2..3
+    pqn_updates_e2e: int = 3  # end-to-end; the rate spans the updates after the first
     dqn_learning_starts: int = 200
     dqn_steps_after_start: int = 500  # SPS points every 100 iterations (Rainbow: every 100 gradient steps)
     rainbow_steps_after_start: int = 900
@@ -70,7 +70,7 @@ class Sizes:
     env_steps_timed: int = 40
 
 
-QUICK = Sizes(pqn_num_steps=4, pqn_updates_timed=2, pqn_updates_e2e=3, dqn_learning_starts=100,
+QUICK = Sizes(pqn_num_steps=4, pqn_updates_timed=1, pqn_updates_e2e=2, dqn_learning_starts=100,
               dqn_steps_after_start=200, rainbow_steps_after_start=900, dqn_train_steps_timed=4, env_steps_timed=20)
 
 
@@ -246,7 +246,7 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
     bf16 = args.precision == "bf16"
     net = build_dqn_family_network(mod, args, obs_shape, num_actions).to(device, memory_format=torch.channels_last)
     target = copy.deepcopy(net)
-    optimizer = torch.optim.Adam(net.parameters(), lr=args.learning_rate, eps=getattr(args, "adam_eps", 1e-8))
+    optimizer = mod.make_optimizer(net, args.learning_rate, getattr(args, "adam_eps", 1e-8))
     total = args.num_envs + args.num_eval_envs
     acting_obs = torch.randint(0, 256, (total,) + obs_shape, dtype=torch.uint8)
     obs = torch.randint(0, 256, (args.batch_size,) + obs_shape, dtype=torch.uint8)
@@ -299,7 +299,7 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
     args.compile = False  # FLOPs of the eager passes (FlopCounterMode does not see into compiled graphs)
     scratch_acting, scratch_forward, scratch_passes = network_passes(scratch, scratch_target)
     act_flops = count_flops(lambda: act(scratch_acting))
-    train_flops = count_flops(lambda: train(scratch, scratch_forward, scratch_passes, torch.optim.Adam(scratch.parameters())))
+    train_flops = count_flops(lambda: train(scratch, scratch_forward, scratch_passes, mod.make_optimizer(scratch, args.learning_rate)))
     return dict(learner_sps=1.0 / per_step, act_share=t_act / args.num_envs / per_step,
                 act_samples_per_s=total / t_act, train_samples_per_s=args.batch_size / t_train,
                 flops_per_step=act_flops / args.num_envs + train_flops / args.train_frequency,

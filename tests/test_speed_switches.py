@@ -155,3 +155,22 @@ def test_dqn_family_learns_cartpole_with_the_opt_in_switches(tmp_path, script, s
     print(f"{script} CartPole {' '.join(switch)}: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
           f"last {greedy_games} greedy games {np.mean(greedy[-greedy_games:]):.1f}")
     assert np.mean(train[-20:]) >= 300
+
+
+@pytest.mark.parametrize("module", [dqn, c51, rainbow], ids=["dqn", "c51", "rainbow"])
+def test_dqn_family_fused_adam_matches_the_per_tensor_loop(module):
+    """make_optimizer's fused Adam is the same update as the default loop (up to rounding)."""
+    nets = replay_agent_networks(module)
+    nets[1].load_state_dict(nets[0].state_dict())
+    optimizers = [module.make_optimizer(nets[0], 1e-3, 0.01 / 32),
+                  torch.optim.Adam(nets[1].parameters(), lr=1e-3, eps=0.01 / 32, foreach=False)]
+    rng = torch.Generator().manual_seed(1)
+    for _ in range(30):
+        obs = torch.randn(64, 4, generator=rng)
+        for net, optimizer in zip(nets, optimizers):
+            out = net.q_values(obs) if module is rainbow else net(obs)
+            optimizer.zero_grad(set_to_none=True)
+            out.square().mean().backward()
+            optimizer.step()
+    for a, b in zip(nets[0].parameters(), nets[1].parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
