@@ -357,7 +357,7 @@ class Hadamax(nn.Module):
         self.out_features = 512
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x.contiguous(memory_format=torch.channels_last).float().div_(255.0)  # reorder while still 1-byte uint8
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
         return self.act(self.norm(self.fc(self.blocks(x))))
 
 
@@ -380,7 +380,7 @@ class NatureEncoder(nn.Module):
         self.out_features = 512
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x.contiguous(memory_format=torch.channels_last).float().div_(255.0)  # reorder while still 1-byte uint8
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
         return self.head(self.convs(x))
 
 
@@ -415,7 +415,7 @@ class ImpalaEncoder(nn.Module):
         return torch.flatten(F.relu(x), 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x.contiguous(memory_format=torch.channels_last).float().div_(255.0)  # reorder while still 1-byte uint8
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
         return F.relu(self.fc(self._torso(x)))
 
 
