@@ -2,6 +2,7 @@
 
 import json
 import pathlib
+import signal
 import subprocess
 import sys
 
@@ -62,3 +63,18 @@ def cartpole_returns(script: str, flags: list[str], cwd: pathlib.Path, timeout: 
     run_script(script, *flags, cwd=cwd, timeout=timeout)
     _, scalars = read_run(cwd)
     return [v for _, v in scalars["charts/episodic_return"]], [v for _, v in scalars["eval/episodic_return"]]
+
+
+def kill_after_first_checkpoint(script: str, flags: list[str], cwd: pathlib.Path) -> pathlib.Path:
+    """Starts a run and SIGKILLs it as soon as it reports its first checkpoint; returns that checkpoint."""
+    proc = subprocess.Popen([sys.executable, str(ROOT / script), *flags], cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    path = None
+    for line in proc.stdout:
+        if line.startswith("checkpoint saved to"):
+            path = line.split()[3]
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait(timeout=60)
+    assert path is not None and proc.returncode == -signal.SIGKILL
+    return cwd / path

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import c51_hadamax as c51
-from conftest import cartpole_returns, read_run, refusal, run_script, write_bad_checkpoint
+from conftest import cartpole_returns, read_run, run_script
 
 
 @pytest.fixture(autouse=True)
@@ -106,7 +106,6 @@ def test_defaults_are_cleanrl_atari_values():
     assert (args.gamma, args.start_e, args.end_e, args.exploration_fraction, args.total_timesteps) == (0.99, 1.0, 0.01, 0.1, 10_000_000)
 
 
-SCRIPT = "c51_hadamax.py"
 BAD_INPUT = [
     (["--checkpoint-every", "-1"], "--checkpoint-every must be 0 or more"),
     (["--representation-every", "0"], "--representation-every must be positive"),
@@ -119,20 +118,6 @@ BAD_INPUT = [
     (["--env-id", "Pendulum-v1"], "Discrete"),
     (["--buffer-size", str(10**10)], "lower --buffer-size"),
 ]
-
-
-@pytest.mark.parametrize("flags, message", BAD_INPUT)
-def test_bad_input_is_refused_in_one_line(tmp_path, flags, message):
-    proc = run_script("c51_hadamax.py", "--no-cuda", *flags, cwd=tmp_path, timeout=120, check=False)
-    assert message in refusal(proc)
-    assert not (tmp_path / "runs").exists()
-
-
-@pytest.mark.parametrize("kind", ["foreign", "corrupt"])
-def test_a_bad_resume_file_is_refused_in_one_line(tmp_path, kind):
-    write_bad_checkpoint(tmp_path / "checkpoint.pt", kind)
-    proc = run_script(SCRIPT, "--resume", "checkpoint.pt", cwd=tmp_path, timeout=120, check=False)
-    assert ("written by pqn_hadamax.py" if kind == "foreign" else "not a readable checkpoint") in refusal(proc)
 
 
 def test_help_documents_cleanrls_flags(tmp_path):

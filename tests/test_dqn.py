@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import dqn_hadamax as dqn
-from conftest import cartpole_returns, read_run, refusal, run_script, write_bad_checkpoint
+from conftest import cartpole_returns, read_run, run_script
 
 
 @pytest.fixture(autouse=True)
@@ -59,7 +59,6 @@ def test_several_envs_give_the_same_number_of_updates(tmp_path):
     assert counts[0] == counts[1] == ("2,000", "250", "10")
 
 
-SCRIPT = "dqn_hadamax.py"
 BAD_INPUT = [
     (["--checkpoint-every", "-1"], "--checkpoint-every must be 0 or more"),
     (["--representation-every", "0"], "--representation-every must be positive"),
@@ -73,20 +72,6 @@ BAD_INPUT = [
     (["--env-id", "Pendulum-v1"], "Discrete"),
     (["--buffer-size", str(10**10)], "lower --buffer-size"),
 ]
-
-
-@pytest.mark.parametrize("flags, message", BAD_INPUT)
-def test_bad_input_is_refused_in_one_line(tmp_path, flags, message):
-    proc = run_script("dqn_hadamax.py", "--no-cuda", *flags, cwd=tmp_path, timeout=120, check=False)
-    assert message in refusal(proc)
-    assert not (tmp_path / "runs").exists()
-
-
-@pytest.mark.parametrize("kind", ["foreign", "corrupt"])
-def test_a_bad_resume_file_is_refused_in_one_line(tmp_path, kind):
-    write_bad_checkpoint(tmp_path / "checkpoint.pt", kind)
-    proc = run_script(SCRIPT, "--resume", "checkpoint.pt", cwd=tmp_path, timeout=120, check=False)
-    assert ("written by pqn_hadamax.py" if kind == "foreign" else "not a readable checkpoint") in refusal(proc)
 
 
 def test_help_documents_cleanrls_flags(tmp_path):

@@ -9,8 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 import rainbow_hadamax as rb
-from test_reliability import kill_after_first_checkpoint
-from conftest import cartpole_returns, read_run, refusal, run_script
+from conftest import cartpole_returns, kill_after_first_checkpoint, read_run, run_script
 
 
 def chi_square_pvalue(counts, expected) -> float:
@@ -540,13 +539,6 @@ BAD_INPUT = [
     (["--representation-every", "0"], "--representation-every must be positive"),
     (["--resume", "missing.pt"], "no such file"),
 ]
-
-
-@pytest.mark.parametrize("flags, message", BAD_INPUT)
-def test_bad_input_is_refused_in_one_line(tmp_path, flags, message):
-    proc = run_script("rainbow_hadamax.py", "--no-cuda", *flags, cwd=tmp_path, timeout=120, check=False)
-    assert message in refusal(proc)
-    assert not (tmp_path / "runs").exists()
 
 
 def test_help_documents_every_flag(tmp_path):

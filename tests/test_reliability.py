@@ -85,30 +85,9 @@ RESUMABLE = {
 }
 
 
-def kill_after_first_checkpoint(script, flags, cwd):
-    """Starts a run and SIGKILLs it as soon as it reports its first checkpoint; returns that checkpoint."""
-    import signal
-    import subprocess
-    import sys
-
-    from conftest import ROOT
-
-    proc = subprocess.Popen([sys.executable, str(ROOT / script), *flags], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
-    path = None
-    for line in proc.stdout:
-        if line.startswith("checkpoint saved to"):
-            path = line.split()[3]
-            proc.send_signal(signal.SIGKILL)
-            break
-    proc.wait(timeout=60)
-    assert path is not None and proc.returncode == -signal.SIGKILL
-    return cwd / path
-
-
 @pytest.mark.parametrize("script", sorted(RESUMABLE))
 def test_a_killed_run_resumes_to_the_same_weights(tmp_path, script):
-    from conftest import read_run, run_script
+    from conftest import kill_after_first_checkpoint, read_run, run_script
 
     flags = RESUMABLE[script] + ["--no-cuda", "--torch-deterministic", "--seed", "3"]
     whole, killed = tmp_path / "whole", tmp_path / "killed"
@@ -213,3 +192,37 @@ def test_tracking_the_representation_logs_it_and_leaves_training_as_it_was(tmp_p
     # PQN measures after the update (64 steps each) in which a multiple of 500 falls.
     expected = [512, 1024] if script == "pqn_hadamax.py" else [500, 1000, 1500, 2000]
     assert [step for step, _ in tracked["representation/srank_penultimate"]] == expected
+
+
+# --------------------------------------------------------------------------------------------------
+# Bad input and bad resume files, per script: one `error:` line, a non-zero exit, nothing built.
+# Each script's own cases are listed in its test file.
+# --------------------------------------------------------------------------------------------------
+import test_c51  # noqa: E402
+import test_dqn  # noqa: E402
+import test_pqn  # noqa: E402
+import test_rainbow  # noqa: E402
+
+BAD_INPUT = {"pqn_hadamax.py": test_pqn.BAD_INPUT, "dqn_hadamax.py": test_dqn.BAD_INPUT,
+             "c51_hadamax.py": test_c51.BAD_INPUT, "rainbow_hadamax.py": test_rainbow.BAD_INPUT}
+
+
+@pytest.mark.parametrize("script, flags, message", [(s, f, m) for s, cases in BAD_INPUT.items() for f, m in cases])
+def test_bad_input_is_refused_in_one_line(tmp_path, script, flags, message):
+    from conftest import refusal, run_script
+
+    proc = run_script(script, "--no-cuda", *flags, cwd=tmp_path, timeout=120, check=False)
+    assert message in refusal(proc)
+    assert not (tmp_path / "runs").exists()  # refused before anything was built
+
+
+@pytest.mark.parametrize("kind", ["foreign", "corrupt"])
+@pytest.mark.parametrize("script", list(BAD_INPUT))
+def test_a_bad_resume_file_is_refused_in_one_line(tmp_path, script, kind):
+    from conftest import refusal, run_script, write_bad_checkpoint
+
+    writer = "dqn_hadamax.py" if script == "pqn_hadamax.py" else "pqn_hadamax.py"
+    write_bad_checkpoint(tmp_path / "checkpoint.pt", kind, writer)
+    line = refusal(run_script(script, "--resume", "checkpoint.pt", cwd=tmp_path, timeout=120, check=False))
+    assert line.startswith("error: --resume")
+    assert (f"written by {writer}" if kind == "foreign" else "not a readable checkpoint") in line
