@@ -38,7 +38,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (envs, exploration and weights)"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic algorithms where available"""
+    """if toggled, `torch.backends.cudnn.deterministic=True` (cuDNN picks deterministic conv algorithms; other GPU kernels may still vary)"""
     cuda: bool = True
     """if toggled, use the GPU when one is visible (a warning, then the CPU, when none is)"""
     track: bool = False
@@ -165,18 +165,32 @@ class VecEnv:
     Envs reset in the same step in which they end (so `obs` after a done is the first of the next
     episode, and the real last observation is returned separately). On Atari, a life loss ends the
     training episode when `life_loss` is set, while scores and lengths are counted over whole games.
+    After a life loss in a game with FIRE the env relaunches play by itself: its next actions are
+    replaced by those the reference presses, whatever the agent chose, and step returns the actions
+    executed (so transitions record them). `relaunch="envpool"` presses FIRE (envpool's per-life reset);
+    "cleanrl" presses NOOP, FIRE and action 2 (CleanRL's EpisodicLifeEnv + FireResetEnv).
     """
 
-    def __init__(self, env_id: str, num_envs: int, seed: int, life_loss: bool = True):
+    def __init__(self, env_id: str, num_envs: int, seed: int, life_loss: bool = True,
+                 relaunch: Literal["envpool", "cleanrl"] = "envpool"):
         rom = check_env_id(env_id)
         self.is_atari = rom is not None
         self.seed = seed
+        self.relaunch_actions = np.zeros(0, dtype=np.int64)
         if self.is_atari:
+            from ale_py import ALEInterface, Action, LoggerMode, roms
             from ale_py.vector_env import AtariVectorEnv
 
             self.envs = AtariVectorEnv(
                 rom, num_envs, life_loss_info=life_loss, autoreset_mode="SameStep", **ATARI_SETTINGS
             )
+            ALEInterface.setLoggerMode(LoggerMode.Error)
+            ale = ALEInterface()
+            ale.loadROM(roms.get_rom_path(rom))
+            minimal_actions = list(ale.getMinimalActionSet())
+            if Action.FIRE in minimal_actions:
+                fire = minimal_actions.index(Action.FIRE)
+                self.relaunch_actions = np.array([fire] if relaunch == "envpool" else [0, fire, 2])
         else:
             self.envs = gym.make_vec(
                 env_id,
@@ -193,27 +207,42 @@ class VecEnv:
         self.num_actions = int(self.envs.single_action_space.n)
         self.game_return = np.zeros(num_envs, dtype=np.float64)
         self.game_length = np.zeros(num_envs, dtype=np.int64)
+        self.relaunch_step = np.full(num_envs, -1)  # the next relaunch action of each env (-1: none)
 
     def reset(self) -> np.ndarray:
         obs, info = self.envs.reset(seed=self.seed)
-        self.lives = info.get("lives")
+        self.lives, self.episode_frame = info.get("lives"), info.get("episode_frame_number")
         self.game_return[:] = 0
         self.game_length[:] = 0
+        self.relaunch_step[:] = -1
         return obs
 
     def step(self, actions: np.ndarray):
-        """Returns obs, raw reward, terminated, truncated, final_obs and the games that ended.
+        """Returns obs, raw reward, terminated, truncated, final_obs, the games that ended and the actions executed.
 
         final_obs is the real observation after this step (obs, with the last observations of the envs
-        whose game ended put back in place of their reset frames), for algorithms that bootstrap from it; `ended` is (env indices, scores, lengths).
+        whose game ended put back in place of their reset frames), for algorithms that bootstrap from it;
+        `ended` is (env indices, scores, lengths); the actions executed are `actions` with the relaunch
+        actions in place of the choices of the envs relaunching after a life loss.
         """
+        relaunching = self.relaunch_step >= 0
+        if relaunching.any():
+            actions = actions.copy()
+            actions[relaunching] = self.relaunch_actions[self.relaunch_step[relaunching]]
+            self.relaunch_step[relaunching] += 1
+            self.relaunch_step[self.relaunch_step == len(self.relaunch_actions)] = -1
         obs, reward, terminated, truncated, info = self.envs.step(actions)
         self.game_return += reward
         self.game_length += 1
         if self.is_atari:
-            # A life loss counts the game's lives down; a new game starts again from the top.
-            game_over = truncated | (terminated & (info["lives"] >= self.lives))
-            self.lives = info["lives"]
+            # A step plays `frameskip` frames of a game, so an episode frame count that moved by anything
+            # else belongs to a new game (the lives counter cannot tell: bonus lives can mask a game over).
+            frame = info["episode_frame_number"]
+            game_over = (terminated | truncated) & (frame != self.episode_frame + ATARI_SETTINGS["frameskip"])
+            self.relaunch_step[game_over] = -1
+            if len(self.relaunch_actions):
+                self.relaunch_step[(info["lives"] < self.lives) & ~game_over] = 0
+            self.lives, self.episode_frame = info["lives"], frame
         else:
             game_over = terminated | truncated
         final_obs = obs
@@ -229,7 +258,7 @@ class VecEnv:
         scores, lengths = self.game_return[ended].copy(), self.game_length[ended].copy()
         self.game_return[ended] = 0
         self.game_length[ended] = 0
-        return obs, reward, terminated, truncated, final_obs, (ended, scores, lengths)
+        return obs, reward, terminated, truncated, final_obs, (ended, scores, lengths), actions
 
     def get_state(self) -> bytes | None:
         """The envs mid-game, for checkpoints; None where they cannot be saved (ale-py's C++ envs)."""
@@ -348,21 +377,29 @@ class Hadamax(nn.Module):
 
 
 class NatureEncoder(nn.Module):
-    """PQN's Nature CNN: 3 VALID convs (8/4, 4/2, 3/1), each LN(channels) + ReLU, then Linear 512, LN, ReLU."""
+    """The Nature CNN: 3 VALID convs (8/4, 4/2, 3/1) with ReLU, flatten, Linear 512, ReLU.
 
-    def __init__(self, obs_shape):
+    With layer_norm (PQN's baseline) every conv and the 512 layer get a LayerNorm (over channels at each
+    pixel, and over the 512 features) and he-normal init; without it, it is CleanRL's DQN-family network
+    as it is: no normalization, PyTorch's default init.
+    """
+
+    def __init__(self, obs_shape, layer_norm: bool = True):
         super().__init__()
+        self.layer_norm = layer_norm
         layers = []
         for in_channels, out_channels, kernel, stride in ((obs_shape[0], 32, 8, 4), (32, 64, 4, 2), (64, 64, 3, 1)):
-            layers += [nn.Conv2d(in_channels, out_channels, kernel, stride), ChannelLayerNorm(out_channels), nn.ReLU()]
+            layers += [nn.Conv2d(in_channels, out_channels, kernel, stride)]
+            layers += [ChannelLayerNorm(out_channels), nn.ReLU()] if layer_norm else [nn.ReLU()]
         self.convs = nn.Sequential(*layers, nn.Flatten())
         with torch.no_grad():
             flat = self.convs(torch.zeros(1, *obs_shape)).shape[1]
-        self.head = nn.Sequential(nn.Linear(flat, 512), nn.LayerNorm(512, eps=1e-6), nn.ReLU())
-        for module in self.modules():
-            if isinstance(module, (nn.Conv2d, nn.Linear)):
-                variance_scaling_(module.weight, 2.0, "fan_in")
-                nn.init.zeros_(module.bias)
+        self.head = nn.Sequential(nn.Linear(flat, 512), *([nn.LayerNorm(512, eps=1e-6)] if layer_norm else []), nn.ReLU())
+        if layer_norm:
+            for module in self.modules():
+                if isinstance(module, (nn.Conv2d, nn.Linear)):
+                    variance_scaling_(module.weight, 2.0, "fan_in")
+                    nn.init.zeros_(module.bias)
         self.out_features = 512
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -436,12 +473,14 @@ class MLPEncoder(nn.Module):
         return x
 
 
-def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, activation="gelu", depth=3) -> nn.Module:
-    """The encoder named by the args: images (C, H, W) get a CNN, flat vectors the MLP counterpart."""
+def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, activation="gelu", depth=3,
+                 nature_layer_norm=True) -> nn.Module:
+    """The encoder named by the args: images (C, H, W) get a CNN, flat vectors the MLP counterpart.
+    nature_layer_norm picks the Nature CNN of the script's reference: PQN's (True) or CleanRL's (False)."""
     if len(obs_shape) == 3:
         if encoder == "hadamax":
             return Hadamax(obs_shape, hadamard=hadamard, maxpool=maxpool, activation=activation, depth=depth)
-        return NatureEncoder(obs_shape) if encoder == "nature" else ImpalaEncoder(obs_shape)
+        return NatureEncoder(obs_shape, nature_layer_norm) if encoder == "nature" else ImpalaEncoder(obs_shape)
     if len(obs_shape) != 1:
         raise SystemExit(f"error: observations of shape {tuple(obs_shape)} are neither images (C, H, W) nor vectors.")
     if encoder == "impala":
@@ -449,6 +488,15 @@ def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, acti
     if encoder == "nature":  # PQN's LayerNorm + ReLU MLP
         return MLPEncoder(obs_shape[0], hadamard=False, activation="relu")
     return MLPEncoder(obs_shape[0], hadamard=hadamard, activation=activation)
+
+
+def check_encoder_args(args) -> None:
+    """The ablation switches shape Hadamax alone: refuse them with another encoder instead of ignoring them."""
+    changed = [flag for flag, is_default in (("--no-hadamard", args.hadamard), ("--no-maxpool", args.maxpool),
+                                             (f"--activation {args.activation}", args.activation == "gelu"),
+                                             (f"--depth {args.depth}", args.depth == 3)) if not is_default]
+    if args.encoder != "hadamax" and changed:
+        raise SystemExit(f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax.")
 
 
 def tune_malloc():
