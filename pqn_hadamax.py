@@ -48,11 +48,13 @@ class Args:
     wandb_entity: str | None = None
     """the Weights and Biases entity (team)"""
     capture_video: bool = False
-    """if toggled, save videos of the final greedy evaluation to `videos/{run_name}` (needs `pip install moviepy`)"""
+    """if toggled, save an RGB video of the first game of the final evaluation to `videos/{run_name}` (needs --save-model and `pip install moviepy`)"""
     save_model: bool = False
     """if toggled, save the weights and args to `runs/{run_name}` and evaluate them greedily"""
     eval_episodes: int = 10
-    """number of greedy games played by the evaluation after `--save-model`"""
+    """number of games played by the evaluation after `--save-model`"""
+    eval_epsilon: float = 0.0
+    """the epsilon of the eval envs and of the final evaluation (purejaxql's EPS_TEST: greedy)"""
 
     # Environment
     env_id: str = "Breakout-v5"
@@ -61,8 +63,8 @@ class Args:
     """total agent steps over all training envs (Atari frames = 4 x agent steps)"""
     num_envs: int = 128
     """the number of parallel training environments"""
-    num_eval_envs: int = 4
-    """the number of extra environments played greedily alongside training (logged as eval/episodic_return)"""
+    num_eval_envs: int = 8
+    """the number of extra environments played at --eval-epsilon alongside training, as purejaxql's TEST_ENVS (logged as eval/episodic_return)"""
 
     # Encoder
     encoder: Literal["hadamax", "nature", "impala"] = "hadamax"
@@ -490,13 +492,23 @@ def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, acti
     return MLPEncoder(obs_shape[0], hadamard=hadamard, activation=activation)
 
 
-def check_encoder_args(args) -> None:
-    """The ablation switches shape Hadamax alone: refuse them with another encoder instead of ignoring them."""
+def check_shared_args(args) -> None:
+    """Refuse, in one line, flags that every script shares and that cannot work together."""
+    # The ablation switches shape Hadamax alone: refused with another encoder instead of being ignored.
     changed = [flag for flag, is_default in (("--no-hadamard", args.hadamard), ("--no-maxpool", args.maxpool),
                                              (f"--activation {args.activation}", args.activation == "gelu"),
                                              (f"--depth {args.depth}", args.depth == 3)) if not is_default]
     if args.encoder != "hadamax" and changed:
         raise SystemExit(f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax.")
+    if not 0.0 <= args.eval_epsilon <= 1.0:
+        raise SystemExit(f"error: --eval-epsilon must lie in [0, 1], got {args.eval_epsilon}.")
+    if args.capture_video and not args.save_model:
+        raise SystemExit("error: --capture-video records the final evaluation, which --save-model runs; add --save-model.")
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401
+        except ImportError:
+            raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
 
 
 def tune_malloc():
@@ -595,6 +607,9 @@ def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, f
 # --------------------------------------------------------------------------------------------------
 # PQN
 # --------------------------------------------------------------------------------------------------
+RELAUNCH = "envpool"  # play after a life loss goes on as in purejaxql's envpool: FIRE (see VecEnv)
+
+
 class QNetwork(nn.Module):
     def __init__(self, encoder: nn.Module, num_actions: int):
         super().__init__()
@@ -629,14 +644,18 @@ def make_optimizer(q_network: nn.Module, learning_rate: float) -> torch.optim.Op
     return torch.optim.RAdam(q_network.parameters(), lr=learning_rate, foreach=True)
 
 
-def act(q_network: nn.Module, obs: torch.Tensor, epsilon: float, num_train: int, num_actions: int, bf16: bool):
-    """One acting pass over all envs: epsilon-greedy actions for the first num_train (training) envs, greedy
-    ones for the eval envs after them, and max_a Q(o, a) of the training envs. Stays on the device."""
+def act(q_network: nn.Module, obs: torch.Tensor, epsilon: float, eval_epsilon: float, num_train: int,
+        num_actions: int, bf16: bool):
+    """One acting pass over all envs: epsilon-greedy actions for the first num_train (training) envs and
+    eval_epsilon-greedy ones for the eval envs after them, and max_a Q(o, a) of the training envs. Stays on
+    the device."""
     with torch.inference_mode(), torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
         q_max, actions = q_network(obs).float().max(1)
-        explore = torch.rand(num_train, device=obs.device) < epsilon
-        random_actions = torch.randint(0, num_actions, (num_train,), device=obs.device)
-        actions[:num_train] = torch.where(explore, random_actions, actions[:num_train])
+        epsilons = torch.full(actions.shape, eval_epsilon, device=obs.device)
+        epsilons[:num_train] = epsilon
+        explore = torch.rand(actions.shape, device=obs.device) < epsilons
+        random_actions = torch.randint(0, num_actions, actions.shape, device=obs.device)
+        actions = torch.where(explore, random_actions, actions)
     return actions, q_max[:num_train]
 
 
@@ -690,6 +709,7 @@ def compile_networks(q_network: nn.Module, device: torch.device) -> tuple[nn.Mod
 
 def check_args(args: Args):
     """Refuse sizes that cannot work before any env or network is built."""
+    check_shared_args(args)
     for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "eval_episodes"):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
@@ -709,24 +729,81 @@ def check_args(args: Args):
         raise SystemExit("error: --gamma and --q-lambda must lie in [0, 1].")
 
 
-def evaluate(model: nn.Module, env_id: str, episodes: int, seed: int, device: torch.device,
-             autocast_dtype=None, capture_frames: bool = False):
-    """Greedy (epsilon 0) whole-game scores of `model`; also the first game's frames when asked."""
+class GameRecorder:
+    """RGB frames of real play of env 0 of an Atari VecEnv, up to the end of its first game.
+
+    ale-py's vector env returns only the 84x84 network input, so an ALE emulator of the same ROM beside it
+    replays env 0's reset (FIRE where the game has it, then the no-ops its frame count shows) and every
+    executed action frame by frame. Without sticky actions the emulator is deterministic, so it plays the
+    same game; its rewards and lives are checked against the env's at every step, and recording stops with
+    a warning if they ever disagree.
+    """
+
+    def __init__(self, envs: VecEnv, rom: str):
+        from ale_py import ALEInterface, Action, LoggerMode, roms
+
+        ALEInterface.setLoggerMode(LoggerMode.Error)
+        self.ale = ALEInterface()
+        self.ale.setFloat("repeat_action_probability", ATARI_SETTINGS["repeat_action_probability"])
+        self.ale.loadROM(roms.get_rom_path(rom))
+        self.minimal_actions = list(self.ale.getMinimalActionSet())
+        self.ale.reset_game()
+        reset_frames = int(envs.episode_frame[0])
+        if ATARI_SETTINGS["use_fire_reset"] and Action.FIRE in self.minimal_actions:
+            self.ale.act(Action.FIRE)
+            reset_frames -= 1
+        for _ in range(reset_frames):
+            self.ale.act(Action.NOOP)
+        self.frames = [self.ale.getScreenRGB()]
+        self.recording = True
+
+    def step(self, action: int, reward: float, lives: int, game_over: bool):
+        """Plays env 0's executed action; reward, lives and game_over are what the env reported for it."""
+        if not self.recording:
+            return
+        played = 0.0
+        for _ in range(ATARI_SETTINGS["frameskip"]):
+            played += self.ale.act(self.minimal_actions[action])
+            if self.ale.game_over():
+                break
+        if played != reward or self.ale.game_over() != game_over or (not game_over and self.ale.lives() != lives):
+            print("warning: the video's emulator fell out of step with the env; the video stops here", file=sys.stderr)
+            self.recording = False
+            return
+        self.frames.append(self.ale.getScreenRGB())
+        self.recording = not game_over
+
+
+def evaluate(q_values, env_id: str, episodes: int, seed: int, device: torch.device, epsilon: float,
+             relaunch: str, bf16: bool = False, record: bool = False) -> tuple[list[float], list[np.ndarray]]:
+    """Whole-game scores of epsilon-greedy play on `q_values` (a batch of observations -> Q-values), and
+    with `record` the RGB frames of the first game of env 0 (Atari only).
+
+    Each of min(episodes, 8) envs plays a fixed share of the games and all of them are waited for: keeping
+    the first `episodes` games to end would favour short games (an env can end two or three short games
+    while another plays one long one).
+    """
     num_envs = min(episodes, 8)
-    envs = VecEnv(env_id, num_envs, seed, life_loss=False)
+    quota = np.full(num_envs, episodes // num_envs)
+    quota[: episodes % num_envs] += 1
+    envs = VecEnv(env_id, num_envs, seed, life_loss=False, relaunch=relaunch)
     obs = envs.reset()
-    scores, frames = [], []
-    model.eval()
-    while len(scores) < episodes:
-        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=autocast_dtype is not None):
-            actions = model(torch.as_tensor(obs, device=device)).argmax(1).cpu().numpy()
-        if capture_frames and not scores and envs.is_atari:
-            frames.append(obs[0, -1])
-        obs, _, _, _, _, (ended, game_scores, _) = envs.step(actions)
-        scores += game_scores.tolist()
+    recorder = GameRecorder(envs, atari_rom(env_id)) if record and envs.is_atari else None
+    rng = np.random.default_rng(seed)
+    scores = [[] for _ in range(num_envs)]
+    while any(len(env_scores) < n for env_scores, n in zip(scores, quota)):
+        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
+            actions = q_values(torch.as_tensor(obs, device=device)).argmax(1).cpu().numpy()
+        explore = rng.random(num_envs) < epsilon
+        actions = np.where(explore, rng.integers(0, envs.num_actions, num_envs), actions)
+        obs, reward, _, _, _, (ended, game_scores, _), executed = envs.step(actions)
+        if recorder:
+            recorder.step(int(executed[0]), float(reward[0]), int(envs.lives[0]), 0 in ended)
+        for env_index, score in zip(ended, game_scores):
+            if len(scores[env_index]) < quota[env_index]:
+                scores[env_index].append(float(score))
     envs.close()
-    model.train()
-    return scores[:episodes], frames
+    return [score for env_scores in scores for score in env_scores], recorder.frames if recorder else []
 
 
 if __name__ == "__main__":
@@ -736,11 +813,6 @@ if __name__ == "__main__":
         checkpoint = load_checkpoint(args.resume, os.path.basename(__file__))
         args = Args(**(checkpoint["args"] | {"resume": args.resume}))
     check_args(args)
-    if args.capture_video:
-        try:
-            import moviepy  # noqa: F401
-        except ImportError:
-            raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
     tune_malloc()
     device = pick_device(args.cuda)
     num_updates = args.total_timesteps // (args.num_envs * args.num_steps)
@@ -756,7 +828,7 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
 
     # Training and greedy eval envs share one vector (the eval ones are the last num_eval_envs).
-    envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed)
+    envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed, relaunch=RELAUNCH)
     obs_shape = envs.single_observation_space.shape
     encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
     q_network = QNetwork(encoder, envs.num_actions).to(device, memory_format=torch.channels_last)
@@ -810,12 +882,12 @@ if __name__ == "__main__":
         for step in range(args.num_steps):
             epsilon = max(args.end_e, args.start_e + (args.end_e - args.start_e) * global_step
                           / (args.exploration_fraction * args.total_timesteps))
-            actions, q_max = act(acting_network, next_obs, epsilon, n, envs.num_actions, use_bf16)
+            actions, q_max = act(acting_network, next_obs, epsilon, args.eval_epsilon, n, envs.num_actions, use_bf16)
             rollout_obs[step] = next_obs[:n]
-            rollout_actions[step] = actions[:n]
             rollout_q_max[step] = q_max
 
-            obs, reward, terminated, truncated, _, (ended, scores, lengths) = envs.step(actions.cpu().numpy())
+            obs, reward, terminated, truncated, _, (ended, scores, lengths), executed = envs.step(actions.cpu().numpy())
+            rollout_actions[step] = torch.as_tensor(executed[:n], device=device)  # FIRE where play was relaunched
             global_step += n
             train_reward = np.sign(reward[:n]) if envs.is_atari else reward[:n]
             rollout_rewards[step] = torch.as_tensor(train_reward * args.reward_scale, device=device)
@@ -873,15 +945,15 @@ if __name__ == "__main__":
         save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": envs.num_actions}, model_path)
         print(f"model saved to {model_path}")
         scores, frames = evaluate(q_network, args.env_id, args.eval_episodes, args.seed + 10_000, device,
-                                  torch.bfloat16 if use_bf16 else None, capture_frames=args.capture_video)
+                                  args.eval_epsilon, RELAUNCH, use_bf16, record=args.capture_video)
         for i, score in enumerate(scores):
             writer.add_scalar("eval/final_episodic_return", score, i)
         with open(f"runs/{run_name}/eval.json", "w") as f:
             json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
-        print(f"greedy evaluation over {len(scores)} games: mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
+        print(f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon}: mean {np.mean(scores):.2f}, "
+              f"std {np.std(scores):.2f}")
         if args.capture_video and frames:
             from gymnasium.utils.save_video import save_video
 
-            save_video([np.repeat(f[..., None], 3, axis=2) for f in frames], f"videos/{run_name}", fps=15,
-                       name_prefix="eval")
+            save_video(frames, f"videos/{run_name}", fps=15, name_prefix="eval")
     writer.close()

@@ -28,7 +28,7 @@ def play(env_id, num_envs, steps, buffer_size, seed=0):
     counts = dict(resets=0, truncations=0, game_overs=0, life_losses=0)
     for _ in range(steps):
         actions = rng.integers(0, envs.num_actions, num_envs)
-        next_obs, reward, terminated, truncated, final_obs, (ended, _, _) = envs.step(actions)
+        next_obs, reward, terminated, truncated, final_obs, (ended, _, _), _ = envs.step(actions)
         reset = np.zeros(num_envs, dtype=bool)
         reset[ended] = True
         # What the buffer relies on: final_obs is the observation right after this step, one frame
