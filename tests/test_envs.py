@@ -22,7 +22,7 @@ def test_every_atari57_game_constructs_resets_and_steps():
         obs = envs.reset()
         assert obs.shape == (2, 4, 84, 84) and obs.dtype == np.uint8, game
         for _ in range(3):
-            obs, reward, terminated, truncated, final_obs, _ = envs.step(np.random.randint(0, envs.num_actions, 2))
+            obs, reward, terminated, truncated, final_obs, _, _ = envs.step(np.random.randint(0, envs.num_actions, 2))
         assert obs.shape == final_obs.shape == (2, 4, 84, 84) and reward.shape == (2,), game
         envs.close()
 
@@ -55,8 +55,9 @@ def test_life_loss_ends_training_episodes_but_scores_count_whole_games():
     life_losses, games, score, previous = 0, 0, np.zeros(3), obs_a
     for _ in range(700):
         actions = rng.integers(0, with_lives.num_actions, 3)
-        obs_a, rew_a, term_a, trunc_a, final_a, (ended_a, scores_a, lengths_a) = with_lives.step(actions)
-        obs_b, rew_b, term_b, trunc_b, final_b, (ended_b, scores_b, lengths_b) = whole_games.step(actions)
+        obs_a, rew_a, term_a, trunc_a, final_a, (ended_a, scores_a, lengths_a), executed_a = with_lives.step(actions)
+        obs_b, rew_b, term_b, trunc_b, final_b, (ended_b, scores_b, lengths_b), executed_b = whole_games.step(actions)
+        np.testing.assert_array_equal(executed_a, executed_b)
         np.testing.assert_array_equal(obs_a, obs_b)
         np.testing.assert_array_equal(final_a, final_b)
         np.testing.assert_array_equal(rew_a, rew_b)
@@ -85,7 +86,7 @@ def test_gymnasium_envs_return_the_real_final_observation():
     obs = envs.reset()
     seen_end = False
     for _ in range(200):
-        obs, reward, terminated, truncated, final_obs, (ended, scores, lengths) = envs.step(np.random.randint(0, 2, 4))
+        obs, reward, terminated, truncated, final_obs, (ended, scores, lengths), executed = envs.step(np.random.randint(0, 2, 4))
         done = terminated | truncated
         if done.any():
             seen_end = True
@@ -98,3 +99,80 @@ def test_gymnasium_envs_return_the_real_final_observation():
 def test_continuous_actions_are_refused():
     with pytest.raises(SystemExit, match="Box action space"):
         pqn.VecEnv("Pendulum-v1", 1, seed=0)
+
+
+def noop_play(env_id: str, relaunch: str, steps: int, relaunch_off: bool = False):
+    """Plays NOOP (action 0) in one env; the steps at which lives were lost, the game's end, and the actions executed."""
+    envs = pqn.VecEnv(env_id, 1, seed=0, life_loss=False, relaunch=relaunch)
+    if relaunch_off:
+        envs.relaunch_actions = envs.relaunch_actions[:0]
+    envs.reset()
+    lives, losses, executed_actions, end = envs.lives[0], [], [], None
+    for step in range(steps):
+        _, _, _, _, _, (ended, _, _), executed = envs.step(np.zeros(1, dtype=np.int64))
+        executed_actions.append(int(executed[0]))
+        if len(ended):
+            end = step
+            break
+        if envs.lives[0] < lives:
+            losses.append(step)
+        lives = envs.lives[0]
+    envs.close()
+    return losses, end, executed_actions
+
+
+@pytest.mark.parametrize("relaunch, presses", [("envpool", [1]), ("cleanrl", [0, 1, 2])])
+def test_play_is_relaunched_after_every_life_loss(relaunch, presses):
+    """NOOP-only Breakout: without the relaunch the ball never comes back after the first lost life; with it
+    all 5 lives are lost within a few hundred steps, and the executed actions show exactly the relaunch
+    presses (FIRE, or CleanRL's NOOP, FIRE, 2) on the steps after each life loss."""
+    losses, end, executed = noop_play("Breakout-v5", relaunch, 3000)
+    assert len(losses) == 4 and end is not None and end < 400, (losses, end)
+    expected = np.zeros(len(executed), dtype=int)
+    for loss in losses:
+        expected[loss + 1: loss + 1 + len(presses)] = presses
+    np.testing.assert_array_equal(executed, expected)
+
+    frozen_losses, frozen_end, frozen_executed = noop_play("Breakout-v5", relaunch, 3000, relaunch_off=True)
+    assert len(frozen_losses) == 1 and frozen_end is None and not any(frozen_executed)
+
+
+def test_beam_rider_needs_cleanrl_s_second_press():
+    """BeamRider resumes after a lost life on UP (action 2), not on FIRE: CleanRL's NOOP, FIRE, 2 relaunches
+    it; envpool's FIRE alone leaves it waiting for the agent, as in purejaxql (the README says so)."""
+    cleanrl_losses, cleanrl_end, _ = noop_play("BeamRider-v5", "cleanrl", 3000)
+    envpool_losses, envpool_end, _ = noop_play("BeamRider-v5", "envpool", 3000)
+    assert cleanrl_end is not None and len(cleanrl_losses) == 2
+    assert envpool_end is None and len(envpool_losses) == 1
+
+
+def test_games_without_fire_are_not_relaunched():
+    envs = pqn.VecEnv("MsPacman-v5", 2, seed=0)
+    assert len(envs.relaunch_actions) == 0
+    envs.close()
+
+
+class FakeAtari:
+    """Stands in for ale-py's vector env: plays back (terminated, lives, episode frame number) per step."""
+
+    def __init__(self, script):
+        self.script = iter(script)
+
+    def step(self, actions):
+        terminated, lives, frame = next(self.script)
+        n = len(actions)
+        info = {"lives": np.full(n, lives), "episode_frame_number": np.full(n, frame),
+                "final_obs": np.zeros((n, 4, 84, 84), dtype=np.uint8)}
+        return (np.zeros((n, 4, 84, 84), dtype=np.uint8), np.zeros(n), np.full(n, terminated), np.zeros(n, dtype=bool), info)
+
+
+def test_game_over_is_read_from_the_episode_frame_count_not_the_lives():
+    """A game that ends while bonus lives put the counter above a new game's (5 -> 3 after the reset) is a
+    game over, which a lives rule would take for a life loss; a life loss keeps the frame count going."""
+    envs = pqn.VecEnv("Breakout-v5", 1, seed=0)
+    envs.reset()
+    envs.envs.close()
+    envs.envs = FakeAtari([(False, 5, 104), (True, 4, 108), (True, 3, 21), (False, 3, 25)])
+    envs.lives, envs.episode_frame = np.array([5]), np.array([100])
+    ended_at = [step for step in range(4) if len(envs.step(np.zeros(1, dtype=np.int64))[5][0])]
+    assert ended_at == [2]

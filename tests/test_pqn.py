@@ -148,3 +148,34 @@ def test_pqn_learns_cartpole(tmp_path):
           f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
     assert np.mean(train[-50:]) >= 300  # with epsilon 0.2 still exploring
     assert np.mean(greedy[-10:]) >= 300
+
+
+def test_greedy_eval_envs_of_an_untrained_network_do_not_stall_in_breakout():
+    """Greedy play relies on the relaunch after a lost life: an untrained Hadamax network rarely picks FIRE,
+    and before the relaunch its eval games sat at the 27,000-step cap. With it every game ends in a few
+    hundred steps (measured: 146-266 over 20 games)."""
+    torch.manual_seed(1)
+    envs = pqn.VecEnv("Breakout-v5", 8, seed=10_001, life_loss=False, relaunch=pqn.RELAUNCH)
+    net = pqn.QNetwork(pqn.make_encoder(envs.single_observation_space.shape), envs.num_actions)
+    obs, lengths = envs.reset(), {}
+    for _ in range(2_000):
+        with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16):
+            actions = net(torch.as_tensor(obs)).float().argmax(1).numpy()
+        obs, _, _, _, _, (ended, _, game_lengths), _ = envs.step(actions)
+        lengths.update((int(i), int(n)) for i, n in zip(ended, game_lengths) if i not in lengths)
+        if len(lengths) == 8:
+            break
+    envs.close()
+    assert len(lengths) == 8 and max(lengths.values()) < 2_000, lengths
+
+
+def test_eval_envs_act_at_eval_epsilon_and_training_envs_at_epsilon():
+    torch.manual_seed(0)
+    net = pqn.QNetwork(pqn.make_encoder((4,)), 3)
+    obs = torch.zeros(2_000, 4)  # one observation, so the greedy action is the same everywhere
+    greedy = net(obs[:1]).argmax(1).item()
+    actions, q_max = pqn.act(net, obs, epsilon=0.0, eval_epsilon=1.0, num_train=1_000, num_actions=3, bf16=False)
+    assert (actions[:1_000] == greedy).all() and q_max.shape == (1_000,)
+    assert 0.25 < (actions[1_000:] == greedy).float().mean() < 0.42  # random: 1/3 of them hit the greedy one
+    actions, _ = pqn.act(net, obs, epsilon=1.0, eval_epsilon=0.0, num_train=1_000, num_actions=3, bf16=False)
+    assert (actions[1_000:] == greedy).all() and 0.25 < (actions[:1_000] == greedy).float().mean() < 0.42

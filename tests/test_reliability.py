@@ -207,7 +207,17 @@ BAD_INPUT = {"pqn_hadamax.py": test_pqn.BAD_INPUT, "dqn_hadamax.py": test_dqn.BA
              "c51_hadamax.py": test_c51.BAD_INPUT, "rainbow_hadamax.py": test_rainbow.BAD_INPUT}
 
 
-@pytest.mark.parametrize("script, flags, message", [(s, f, m) for s, cases in BAD_INPUT.items() for f, m in cases])
+# Flags every script shares, refused the same way by each.
+SHARED_BAD_INPUT = [
+    (["--encoder", "nature", "--no-hadamard"], "error: --no-hadamard changes the Hadamax encoder only"),
+    (["--encoder", "impala", "--activation", "relu", "--depth", "5"], "error: --activation relu, --depth 5 changes the Hadamax"),
+    (["--capture-video"], "records the final evaluation, which --save-model runs; add --save-model"),
+    (["--eval-epsilon", "1.5"], "--eval-epsilon must lie in [0, 1]"),
+]
+
+
+@pytest.mark.parametrize("script, flags, message",
+                         [(s, f, m) for s, cases in BAD_INPUT.items() for f, m in cases + SHARED_BAD_INPUT])
 def test_bad_input_is_refused_in_one_line(tmp_path, script, flags, message):
     from conftest import refusal, run_script
 
