@@ -133,11 +133,12 @@ def test_cli_on_paper_csv_writes_plots_and_json(tmp_path):
     assert ar.read_scores_csv(tmp_path / "t.csv") == ar.read_scores_csv(TOOLS / "paper_200M_scores.csv")
 
 
-def write_fake_tb_run(root: Path, env_id, seed, encoder, points, eval_points=None, total=1000):
+def write_fake_tb_run(root: Path, env_id, seed, encoder, points, eval_points=None, total=1000, script="pqn_hadamax.py"):
     """A run folder as the training scripts write it, through torch's SummaryWriter."""
     from torch.utils.tensorboard import SummaryWriter
 
-    name = f"{env_id.replace('ALE/', '')}__pqn_hadamax__{seed}__{1700000000 + len(list(root.iterdir()))}"
+    exp_name = script[:-3]
+    name = f"{env_id.replace('ALE/', '')}__{exp_name}__{seed}__{1700000000 + len(list(root.iterdir()))}"
     writer = SummaryWriter(str(root / name))
     for step, value in points:
         writer.add_scalar(ar.TRAIN_TAG, value, step)
@@ -145,7 +146,8 @@ def write_fake_tb_run(root: Path, env_id, seed, encoder, points, eval_points=Non
         writer.add_scalar(ar.EVAL_TAG, value, step)
     writer.add_scalar("charts/SPS", 1.0, total)
     writer.close()
-    args = {"env_id": env_id, "exp_name": "pqn_hadamax", "seed": seed, "encoder": encoder, "total_timesteps": total}
+    args = {"env_id": env_id, "exp_name": exp_name, "seed": seed, "encoder": encoder, "total_timesteps": total,
+            "script": script}
     (root / name / "args.json").write_text(json.dumps(args))
 
 
@@ -156,7 +158,7 @@ def fake_runs(tmp_path_factory):
     for seed, last in [(1, 10.0), (2, 20.0)]:
         # training returns only; the last 10% of 1000 steps holds steps 900 and 1000
         write_fake_tb_run(root, "Pong-v5", seed, "hadamax", [(100, -21), (500, 0), (900, last - 2), (1000, last + 2)])
-    # eval returns take precedence over training returns
+    # PQN's reference (purejaxql) reports its test envs: eval returns are scored where logged
     write_fake_tb_run(root, "ALE/Pong-v5", 1, "nature", [(950, 99.0)], eval_points=[(800, 0.0), (920, -5.0), (990, -3.0)])
     # CartPole is not an Atari game: kept raw
     write_fake_tb_run(root, "CartPole-v1", 1, "hadamax", [(10, 20.0), (990, 500.0)])
@@ -187,6 +189,26 @@ def test_cli_on_runs_folder(fake_runs, tmp_path):
     assert float(rows["Pong"]["pqn_hadamax_hadamax"]) == 15.0
     assert float(rows["Pong"]["pqn_hadamax_nature"]) == -4.0
     assert rows["CartPole"]["pqn_hadamax_nature"] == ""
+
+
+def test_each_script_is_scored_on_the_returns_its_reference_reports(tmp_path, capsys):
+    """PQN on its eval envs (purejaxql's test envs), the DQN family on its training games (CleanRL's curves);
+    --returns picks one for all, and the report's first line says which was scored."""
+    write_fake_tb_run(tmp_path, "Pong-v5", 1, "nature", [(950, 5.0)], eval_points=[(960, 9.0)], script="dqn_hadamax.py")
+    write_fake_tb_run(tmp_path, "Pong-v5", 1, "nature", [(950, 1.0)], eval_points=[(960, 3.0)], script="pqn_hadamax.py")
+    write_fake_tb_run(tmp_path, "Pong-v5", 2, "nature", [(950, 7.0)], script="c51_hadamax.py")
+    finals = lambda returns: {r["label"]: r["final"] for r in ar.read_runs(tmp_path, returns)}  # noqa: E731
+    assert finals("reference") == {"dqn_hadamax_nature": 5.0, "pqn_hadamax_nature": 3.0, "c51_hadamax_nature": 7.0}
+    assert finals("training") == {"dqn_hadamax_nature": 5.0, "pqn_hadamax_nature": 1.0, "c51_hadamax_nature": 7.0}
+    assert finals("eval") == {"dqn_hadamax_nature": 9.0, "pqn_hadamax_nature": 3.0}  # C51 logged no eval returns
+    assert "c51_hadamax__2" in capsys.readouterr().err
+    line = ar.returns_line(ar.read_runs(tmp_path))
+    assert line == ("scored: c51_hadamax_nature: charts/episodic_return (training games); dqn_hadamax_nature: "
+                    "charts/episodic_return (training games); pqn_hadamax_nature: eval/episodic_return (eval envs)")
+    out = subprocess.run([sys.executable, TOOLS / "atari_report.py", tmp_path, "--returns", "training"],
+                         capture_output=True, text=True, check=True).stdout
+    assert out.startswith("scored: c51_hadamax_nature: charts/episodic_return (training games); ")
+    assert "eval/episodic_return" not in out.splitlines()[0]
 
 
 # ---------------------------------------------------------------- sweep

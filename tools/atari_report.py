@@ -30,11 +30,17 @@ Plots and files written by --out DIR:
   random/human scores, raw otherwise) against agent steps, mean over seeds, band = min to max.
 - summary.json: the table above, per-game Z and per-game raw means.
 
-A run's final score is the mean of `eval/episodic_return` over the last 10% of training steps
-(steps >= 0.9 * total_timesteps from args.json, or of the largest logged step without it); runs
-that log no eval returns use `charts/episodic_return` (whole-game unclipped training scores)
-instead. If no episode ended inside that window, the last logged episode is used and a warning
-is printed. The agent label of a run is `{exp_name}_{encoder}` from its args.json, so one script
+A run's final score is the mean of its returns over the last 10% of training steps (steps >=
+0.9 * total_timesteps from args.json, or of the largest logged step without it). Which returns,
+`--returns`:
+- reference (default): the ones the script's reference program reports. PQN: the eval envs'
+  (`eval/episodic_return`, purejaxql's test envs, greedy by default); DQN, C51, Rainbow: the training
+  games' (`charts/episodic_return`, as CleanRL's published curves). A PQN run without eval envs falls
+  back to its training games, with a warning.
+- training: `charts/episodic_return`, whole-game unclipped scores of the training envs (exploring).
+- eval: `eval/episodic_return`, the eval envs played at --eval-epsilon beside training.
+The report's first line names the returns scored for each agent. If no episode ended inside that
+window, the last logged episode is used and a warning is printed. The agent label of a run is `{exp_name}_{encoder}` from its args.json, so one script
 run with two encoders gives two agents.
 """
 from __future__ import annotations
@@ -59,6 +65,10 @@ ATARI10 = {"Amidar": 0.0825, "Bowling": 0.0559, "Frostbite": 0.0691, "KungFuMast
 ATARI3 = {"BattleZone": 0.3706, "NameThisGame": 0.5133, "Phoenix": 0.1015}
 
 EVAL_TAG, TRAIN_TAG = "eval/episodic_return", "charts/episodic_return"
+TAG_NAMES = {EVAL_TAG: "eval envs", TRAIN_TAG: "training games"}
+# The returns each script's reference program reports (purejaxql's test envs; CleanRL's training games).
+REFERENCE_TAG = {"pqn_hadamax.py": EVAL_TAG, "dqn_hadamax.py": TRAIN_TAG, "c51_hadamax.py": TRAIN_TAG,
+                 "rainbow_hadamax.py": TRAIN_TAG}
 FINAL_FRACTION = 0.1  # the final score averages the last 10% of training steps
 
 
@@ -198,8 +208,8 @@ def write_scores_csv(scores: dict[str, dict[str, list[float]]], path: Path) -> N
             w.writerow([g, *(repr(m[g]) if g in m else "" for m in means.values())])
 
 
-def read_run(run_dir: Path) -> dict:
-    """One TensorBoard run -> label, game, seed, final score and its return curve."""
+def read_run(run_dir: Path, returns: str = "reference") -> dict:
+    """One TensorBoard run -> label, game, seed, final score and its return curve (of `returns`, see above)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     run_dir = Path(run_dir)
@@ -212,9 +222,16 @@ def read_run(run_dir: Path) -> dict:
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})  # 0 = keep every point
     acc.Reload()
     tags = acc.Tags()["scalars"]
-    tag = EVAL_TAG if EVAL_TAG in tags else TRAIN_TAG if TRAIN_TAG in tags else None
-    if tag is None:
-        raise ValueError(f"{run_dir}: neither {EVAL_TAG} nor {TRAIN_TAG} was logged")
+    if returns == "reference":
+        tag = REFERENCE_TAG.get(args.get("script", ""), TRAIN_TAG)
+        if tag == EVAL_TAG and tag not in tags and TRAIN_TAG in tags:
+            print(f"warning: {run_dir}: no eval returns (--num-eval-envs 0?); scoring its training games",
+                  file=sys.stderr)
+            tag = TRAIN_TAG
+    else:
+        tag = EVAL_TAG if returns == "eval" else TRAIN_TAG
+    if tag not in tags:
+        raise ValueError(f"{run_dir}: {tag} ({TAG_NAMES[tag]}) was not logged")
     events = acc.Scalars(tag)
     steps = np.array([e.step for e in events], dtype=float)
     values = np.array([e.value for e in events], dtype=float)
@@ -236,17 +253,26 @@ def read_run(run_dir: Path) -> dict:
     }
 
 
-def read_runs(root: Path) -> list[dict]:
+def read_runs(root: Path, returns: str = "reference") -> list[dict]:
     run_dirs = sorted({p.parent for p in Path(root).rglob("events.out.tfevents.*")})
     if not run_dirs:
         raise SystemExit(f"no TensorBoard event files under {root}")
     runs = []
     for d in run_dirs:
         try:
-            runs.append(read_run(d))
+            runs.append(read_run(d, returns))
         except ValueError as e:  # e.g. a run still in its first episodes
             print(f"warning: skipped {e}", file=sys.stderr)
     return runs
+
+
+def returns_line(runs: list[dict]) -> str:
+    """Which returns were scored, per agent: e.g. `scored: dqn_hadamax_nature: charts/episodic_return (training games)`."""
+    by_agent = defaultdict(set)
+    for r in runs:
+        by_agent[r["label"]].add(r["tag"])
+    return "scored: " + "; ".join(f"{agent}: " + ", ".join(f"{t} ({TAG_NAMES[t]})" for t in sorted(tags))
+                                  for agent, tags in sorted(by_agent.items()))
 
 
 def runs_to_scores(runs: list[dict]) -> dict[str, dict[str, list[float]]]:
@@ -354,11 +380,14 @@ def main(argv=None) -> None:
     p.add_argument("--compare", nargs=2, metavar=("A", "B"),
                    help="agents for the per-game improvement plot (default: the first two)")
     p.add_argument("--csv-out", type=Path, help="write the per-game table (mean over seeds) as CSV")
+    p.add_argument("--returns", choices=["reference", "training", "eval"], default="reference",
+                   help="which returns of a run are scored (default: those its script's reference reports)")
     args = p.parse_args(argv)
 
     if args.source.is_dir():
-        runs = read_runs(args.source)
+        runs = read_runs(args.source, args.returns)
         scores = runs_to_scores(runs)
+        print(returns_line(runs) + "\n")
     else:
         runs, scores = [], read_scores_csv(args.source)
     summary = aggregate(scores)
