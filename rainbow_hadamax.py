@@ -1,11 +1,12 @@
 """Hadamax-Rainbow: Rainbow DQN (Hessel et al., 2018) with the Hadamax encoder, in one file.
 
-All six Rainbow components on top of the Hadamax encoder's 512 features (CleanRL's defaults, SPEC 3):
-factorised-Gaussian noisy linear layers (the only exploration), dueling value/advantage streams over a
-51-atom distribution on [-10, 10] (C51), double-Q action selection for the distributional target,
-3-step returns, prioritized replay (sum tree, alpha 0.5, beta 0.4 -> 1.0), and a target network.
-CleanRL's Nature-CNN Rainbow has a noisy 512-unit layer in each stream; here the encoder's own 512 layer
-(Linear, LayerNorm, GELU) is that hidden layer, and the noisy value and advantage layers sit on it.
+All six Rainbow components as CleanRL's rainbow_atari.py has them (SPEC 3): Gaussian noisy linear layers
+(the only exploration; independent noise per weight as in CleanRL's code, or --noise factorised), dueling
+value/advantage streams over a 51-atom distribution on [-10, 10] (C51), double-Q action selection for the
+distributional target, 3-step returns, prioritized replay (sum tree, alpha 0.5, beta 0.4 -> 1.0, weights
+divided by the batch's largest), and a target network. --encoder nature is CleanRL's network: the plain
+Nature convs, then per stream NoisyLinear(3136, 512), ReLU, NoisyLinear. Hadamax swaps only the torso:
+its blocks (7744 features), then per stream NoisyLinear(7744, 512), LayerNorm, GELU, NoisyLinear.
 
 The replay memory stores one frame per transition (uint8 84x84 on Atari) and rebuilds the 4-frame
 stacks at sample time exactly as ale-py's vector env builds them; n-step returns never cross an
@@ -121,6 +122,8 @@ class Args:
     """the initial importance-sampling exponent beta, annealed linearly to 1 over training"""
     prioritized_replay_eps: float = 1e-6
     """added to the per-sample losses to make the priorities"""
+    importance_weight_norm: Literal["batch", "buffer"] = "batch"
+    """divide the importance weights by the largest in the sampled batch (CleanRL) or the largest possible in the memory (openai-baselines)"""
     n_atoms: int = 51
     """the number of atoms of the return distribution"""
     v_min: float = -10
@@ -128,7 +131,9 @@ class Args:
     v_max: float = 10
     """the return upper bound (the last atom)"""
     noisy_sigma0: float = 0.5
-    """the initial noise scale sigma0 of the factorised Gaussian noisy layers"""
+    """the initial noise scale sigma0 of the noisy layers (weight sigma sigma0 / sqrt(fan-in))"""
+    noise: Literal["independent", "factorised"] = "independent"
+    """the noisy layers' noise: a Gaussian per weight and bias (CleanRL's code), or factorised Gaussian (Fortunato et al.)"""
     compile: bool = False
     """if toggled, torch.compile the acting and target passes (on a GPU also training, with CUDA graphs); slower to start"""
 
@@ -611,40 +616,52 @@ def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, f
 
 
 # --------------------------------------------------------------------------------------------------
-# Rainbow: a noisy dueling distributional head on the encoder's features, the double-Q C51 target,
-# and an n-step prioritized replay memory of single frames.
+# Rainbow: CleanRL's noisy dueling distributional network (on the encoder's torso), the double-Q C51
+# target, and an n-step prioritized replay memory of single frames.
 # --------------------------------------------------------------------------------------------------
 class NoisyLinear(nn.Module):
-    """Factorised Gaussian noisy linear layer (Fortunato et al., 2018).
+    """Gaussian noisy linear layer (Fortunato et al., 2018): W = mu_W + sigma_W * eps_W, b = mu_b + sigma_b * eps_b.
 
-    W = mu_W + sigma_W * f(eps_out) f(eps_in)^T and b = mu_b + sigma_b * f(eps_out), with
-    f(x) = sign(x) sqrt(|x|) of unit normals; mu ~ U(-1/sqrt(in), 1/sqrt(in)), sigma = sigma0 / sqrt(in).
-    The noise is used in training mode (or with noise=True); without it the layer is the plain linear
-    layer of the mean weights. `reset_noise` draws new eps_in and eps_out.
+    mu ~ U(-1/sqrt(in), 1/sqrt(in)) and sigma_W = sigma0 / sqrt(in). noise="independent" is CleanRL's
+    rainbow_atari.py (its comment says factorised; its code is not): every weight and every bias entry
+    draws a unit normal of its own, and sigma_b = sigma0 / sqrt(out). noise="factorised" is the paper's:
+    eps_W = f(eps_out) f(eps_in)^T and eps_b = f(eps_out), f(x) = sign(x) sqrt(|x|) of unit normals, and
+    sigma_b = sigma0 / sqrt(in). The noise is used in training mode (or with noise=True); without it the
+    layer is the plain linear layer of the mean weights. `reset_noise` draws new noise.
     """
 
-    def __init__(self, in_features: int, out_features: int, sigma0: float = 0.5):
+    def __init__(self, in_features: int, out_features: int, sigma0: float = 0.5,
+                 noise: Literal["independent", "factorised"] = "independent"):
         super().__init__()
-        self.in_features, self.out_features = in_features, out_features
+        if noise not in ("independent", "factorised"):
+            raise ValueError(f"noise must be 'independent' or 'factorised', got {noise!r}")
+        self.in_features, self.out_features, self.noise = in_features, out_features, noise
         bound = 1.0 / math.sqrt(in_features)
         self.weight_mu = nn.Parameter(torch.empty(out_features, in_features).uniform_(-bound, bound))
         self.weight_sigma = nn.Parameter(torch.full((out_features, in_features), sigma0 * bound))
         self.bias_mu = nn.Parameter(torch.empty(out_features).uniform_(-bound, bound))
-        self.bias_sigma = nn.Parameter(torch.full((out_features,), sigma0 * bound))
-        self.register_buffer("eps_in", torch.zeros(in_features))
-        self.register_buffer("eps_out", torch.zeros(out_features))
+        bias_fan = out_features if noise == "independent" else in_features
+        self.bias_sigma = nn.Parameter(torch.full((out_features,), sigma0 / math.sqrt(bias_fan)))
+        self.register_buffer("weight_epsilon", torch.zeros(out_features, in_features))
+        self.register_buffer("bias_epsilon", torch.zeros(out_features))
         self.reset_noise()
 
     @torch.no_grad()
     def reset_noise(self):
-        for eps in (self.eps_in, self.eps_out):
-            eps.normal_()
-            eps.copy_(eps.sign() * eps.abs().sqrt())
+        if self.noise == "independent":
+            self.weight_epsilon.normal_()
+            self.bias_epsilon.normal_()
+            return
+        eps_in, eps_out = (torch.randn(size, device=self.weight_epsilon.device)
+                           for size in (self.in_features, self.out_features))
+        eps_in, eps_out = (eps.sign() * eps.abs().sqrt() for eps in (eps_in, eps_out))
+        self.weight_epsilon.copy_(torch.outer(eps_out, eps_in))
+        self.bias_epsilon.copy_(eps_out)
 
     def noisy_weight(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The weight and bias with the current noise."""
-        weight = self.weight_mu + self.weight_sigma * torch.outer(self.eps_out, self.eps_in)
-        return weight, self.bias_mu + self.bias_sigma * self.eps_out
+        return (self.weight_mu + self.weight_sigma * self.weight_epsilon,
+                self.bias_mu + self.bias_sigma * self.bias_epsilon)
 
     def forward(self, x: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
         if noise is None:
@@ -654,44 +671,106 @@ class NoisyLinear(nn.Module):
         return F.linear(x, *self.noisy_weight())
 
 
-class RainbowNetwork(nn.Module):
-    """Encoder features -> noisy dueling streams -> log-probabilities (B, actions, atoms) of the returns.
+class NoisyStream(nn.Module):
+    """One dueling stream: NoisyLinear(features, hidden), LayerNorm (or none), activation, NoisyLinear(hidden, out)."""
 
-    The value stream gives V (B, 1, atoms) and the advantage stream A (B, actions, atoms); the logits are
-    V + A - mean_a A (Wang et al., 2016, per atom, as in Rainbow), soft-maxed over the atoms.
+    def __init__(self, in_features: int, hidden: int, out_features: int, sigma0: float = 0.5,
+                 noise: Literal["independent", "factorised"] = "independent", layer_norm: bool = True,
+                 activation: Literal["gelu", "relu"] = "gelu"):
+        super().__init__()
+        self.hidden = NoisyLinear(in_features, hidden, sigma0, noise)
+        self.norm = nn.LayerNorm(hidden, eps=1e-6) if layer_norm else nn.Identity()
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        self.out = NoisyLinear(hidden, out_features, sigma0, noise)
+
+    def features(self, x: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
+        """The stream's hidden features (after the activation)."""
+        return self.act(self.norm(self.hidden(x, noise)))
+
+    def forward(self, x: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
+        return self.out(self.features(x, noise), noise)
+
+
+class RainbowNetwork(nn.Module):
+    """Torso features -> noisy dueling streams -> log-probabilities (B, actions, atoms) of the returns.
+
+    Each stream has a noisy hidden layer of its own (NoisyStream). The value stream gives V (B, 1, atoms),
+    the advantage stream A (B, actions, atoms); the logits are V + A - mean_a A (Wang et al., 2016, per atom,
+    as in Rainbow), soft-maxed over the atoms. With the Nature CNN's convs as the torso, hidden 512, no
+    LayerNorm and ReLU, this is CleanRL's NoisyDuelingDistributionalNetwork; make_network builds the variants.
+    The torso takes the raw observations and gives flat features of width torso.out_features.
     """
 
-    def __init__(self, encoder: nn.Module, num_actions: int, n_atoms: int = 51, v_min: float = -10.0,
-                 v_max: float = 10.0, sigma0: float = 0.5):
+    def __init__(self, torso: nn.Module, num_actions: int, n_atoms: int = 51, v_min: float = -10.0,
+                 v_max: float = 10.0, sigma0: float = 0.5, hidden: int = 512, layer_norm: bool = True,
+                 activation: Literal["gelu", "relu"] = "gelu", noise: Literal["independent", "factorised"] = "independent"):
         super().__init__()
-        self.encoder = encoder
+        self.torso = torso
         self.num_actions, self.n_atoms, self.v_min, self.v_max = num_actions, n_atoms, float(v_min), float(v_max)
-        self.value = NoisyLinear(encoder.out_features, n_atoms, sigma0)
-        self.advantage = NoisyLinear(encoder.out_features, num_actions * n_atoms, sigma0)
+        stream = dict(sigma0=sigma0, noise=noise, layer_norm=layer_norm, activation=activation)
+        self.value = NoisyStream(torso.out_features, hidden, n_atoms, **stream)
+        self.advantage = NoisyStream(torso.out_features, hidden, num_actions * n_atoms, **stream)
         self.register_buffer("support", torch.linspace(v_min, v_max, n_atoms))
 
     def head(self, features: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
-        """The dueling logits (B, actions, atoms) of the features."""
+        """The dueling logits (B, actions, atoms) of the torso features."""
         value = self.value(features, noise).view(-1, 1, self.n_atoms)
         advantage = self.advantage(features, noise).view(-1, self.num_actions, self.n_atoms)
         return value + advantage - advantage.mean(dim=1, keepdim=True)
 
     def forward(self, x: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
         """Log-probabilities (B, actions, atoms); noise follows the training mode unless given."""
-        return F.log_softmax(self.head(self.encoder(x), noise).float(), dim=2)
+        return F.log_softmax(self.head(self.torso(x), noise).float(), dim=2)
 
     def q_values(self, x: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
         return (self.forward(x, noise).exp() * self.support).sum(2)
 
     def act(self, x: torch.Tensor, num_noisy: int) -> torch.Tensor:
         """Q-values of one batch in which the first num_noisy rows use the noise and the rest the mean weights."""
-        features = self.encoder(x)
+        features = self.torso(x)
         logits = torch.cat([self.head(features[:num_noisy], True), self.head(features[num_noisy:], False)])
         return (F.softmax(logits.float(), dim=2) * self.support).sum(2)
 
     def reset_noise(self):
-        self.value.reset_noise()
-        self.advantage.reset_noise()
+        for module in self.modules():
+            if isinstance(module, NoisyLinear):
+                module.reset_noise()
+
+    def representation(self, obs: torch.Tensor) -> dict[str, float]:
+        """representation_metrics of the torso's layers (its Hadamax blocks or Nature conv layers), with the
+        penultimate features those before the output layers: both streams' hidden features side by side
+        (mean weights), 2 x 512 units."""
+        metrics = representation_metrics(self.torso, obs)
+        with torch.no_grad():
+            features = self.torso(obs)
+            hidden = torch.cat([self.value.features(features, False), self.advantage.features(features, False)], 1)
+        metrics["representation/srank_penultimate"] = srank(hidden.float())
+        metrics["representation/dead_fraction"] = (hidden.float().var(0) < 1e-4).float().mean().item()
+        return metrics
+
+
+def rainbow_torso(encoder: nn.Module) -> tuple[nn.Module, int]:
+    """The encoder without its own deterministic head, and that head's width (the streams' hidden width).
+
+    The head's layers become Identity, so no unused parameters are built into the network: Hadamax keeps
+    its blocks (7744 features at 84x84), the Nature CNN its convs (3136), Impala its residual stages (576);
+    the MLP of vector observations is the torso whole (256). The encoder keeps its own forward (the uint8
+    scaling and channels_last), so representation_metrics still hooks its Hadamax blocks or Nature ReLUs;
+    its out_features becomes the torso's width.
+    """
+    if isinstance(encoder, Hadamax):
+        features, hidden = encoder.fc.in_features, encoder.fc.out_features
+        encoder.fc, encoder.norm, encoder.act = nn.Identity(), nn.Identity(), nn.Identity()
+    elif isinstance(encoder, NatureEncoder):
+        features, hidden = encoder.head[0].in_features, encoder.head[0].out_features
+        encoder.head = nn.Identity()
+    elif isinstance(encoder, ImpalaEncoder):  # its forward's last ReLU repeats the torso's own: a no-op
+        features, hidden = encoder.fc.in_features, encoder.fc.out_features
+        encoder.fc = nn.Identity()
+    else:
+        features = hidden = encoder.out_features
+    encoder.out_features = features
+    return encoder, hidden
 
 
 def project_distribution(probs: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor,
@@ -973,13 +1052,18 @@ class PrioritizedReplay:
         out[back > self.history[envs, slots][:, None]] = 0
         return out
 
-    def sample(self, batch_size: int, beta: float) -> dict:
+    def sample(self, batch_size: int, beta: float, weight_norm: Literal["batch", "buffer"] = "batch") -> dict:
         """A batch drawn with probability proportional to the priorities, one draw in each of batch_size
         equal slices of the total (stratified), and importance weights (N P(i))^-beta normalised by the
-        largest possible weight (that of the smallest priority): (p_min / p_i)^beta."""
+        largest weight in the batch (weight_norm "batch", CleanRL's: (p_min_batch / p_i)^beta, the largest is 1)
+        or by the largest possible one, that of the smallest priority in the memory ("buffer", openai-baselines':
+        (p_min / p_i)^beta)."""
+        if weight_norm not in ("batch", "buffer"):
+            raise ValueError(f"weight_norm must be 'batch' or 'buffer', got {weight_norm!r}")
         self.flush()
         indices = self.tree.stratified(batch_size, self.rng)
         priorities = self.tree.get(indices)
+        smallest = priorities.min() if weight_norm == "batch" else self.tree.min_positive()
         envs, slots = np.divmod(indices, self.ring)
         next_slots = (slots + self.horizon[envs, slots]) % self.ring
         return dict(
@@ -988,7 +1072,7 @@ class PrioritizedReplay:
             returns=self.returns[envs, slots],
             discounts=self.discounts[envs, slots],
             next_obs=self.stacks(envs, next_slots),
-            weights=((self.tree.min_positive() / priorities) ** beta).astype(np.float32),
+            weights=((smallest / priorities) ** beta).astype(np.float32),
             indices=indices,
         )
 
@@ -1096,8 +1180,17 @@ def format_duration(seconds: float) -> str:
 
 
 def make_network(obs_shape, num_actions: int, args: Args) -> RainbowNetwork:
-    encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
-    return RainbowNetwork(encoder, num_actions, args.n_atoms, args.v_min, args.v_max, args.noisy_sigma0)
+    """CleanRL's NoisyDuelingDistributionalNetwork with --encoder nature (its plain Nature convs, then per
+    stream NoisyLinear(3136, 512), ReLU, NoisyLinear); the other encoders swap only the torso (rainbow_torso).
+    Hadamax's streams give their hidden layer the LayerNorm and activation of its own 512 layer (LayerNorm,
+    GELU or --activation relu), Impala's ReLU as its 256 layer, and the MLPs' LayerNorm and their activation."""
+    encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth,
+                           nature_layer_norm=False)
+    torso, hidden = rainbow_torso(encoder)
+    cnn_baseline = len(obs_shape) == 3 and args.encoder in ("nature", "impala")
+    return RainbowNetwork(torso, num_actions, args.n_atoms, args.v_min, args.v_max, args.noisy_sigma0, hidden,
+                          layer_norm=not cnn_baseline, activation=args.activation if args.encoder == "hadamax" else "relu",
+                          noise=args.noise)
 
 
 if __name__ == "__main__":
@@ -1233,7 +1326,7 @@ if __name__ == "__main__":
                 train_credit -= 1.0
                 q_network.reset_noise()  # new noise for every gradient step, in both networks
                 target_network.reset_noise()
-                batch = memory.sample(args.batch_size, beta)
+                batch = memory.sample(args.batch_size, beta, args.importance_weight_norm)
                 b_obs, b_next_obs, b_actions, b_returns, b_discounts, b_weights = (
                     torch.as_tensor(batch[k], device=device)
                     for k in ("obs", "next_obs", "actions", "returns", "discounts", "weights"))
@@ -1269,7 +1362,7 @@ if __name__ == "__main__":
             if indices.size:
                 env_index, slot = np.divmod(representation_rng.choice(indices, 256), memory.ring)
                 sample = torch.as_tensor(memory.stacks(env_index, slot), device=device)
-                for tag, value in representation_metrics(q_network.encoder, sample).items():
+                for tag, value in q_network.representation(sample).items():
                     writer.add_scalar(tag, value, global_step)
         if args.checkpoint_every and (global_step // args.checkpoint_every != (global_step - n) // args.checkpoint_every
                                       or last_iteration):

@@ -3,6 +3,7 @@
 import math
 import re
 import shutil
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -44,18 +45,24 @@ def test_the_statistical_helpers_accept_right_and_reject_wrong_distributions():
 # --------------------------------------------------------------------------------------------------
 # 1. Noisy nets
 # --------------------------------------------------------------------------------------------------
-def test_noisy_linear_mean_path_is_a_plain_linear_layer():
+@pytest.mark.parametrize("noise", ["independent", "factorised"])
+def test_noisy_linear_mean_path_is_a_plain_linear_layer(noise):
     torch.manual_seed(0)
-    layer = rb.NoisyLinear(300, 40, sigma0=0.5)
-    bound = 1 / math.sqrt(300)
-    assert layer.weight_mu.abs().max() <= bound and layer.bias_mu.abs().max() <= bound
-    assert torch.allclose(layer.weight_sigma, torch.full((40, 300), 0.5 * bound))
-    assert torch.allclose(layer.bias_sigma, torch.full((40,), 0.5 * bound))
-    plain = torch.nn.Linear(300, 40)
+    fan_in, fan_out = 300, 40
+    layer = rb.NoisyLinear(fan_in, fan_out, sigma0=0.5, noise=noise)
+    bound = 1 / math.sqrt(fan_in)
+    for mu in (layer.weight_mu, layer.bias_mu):  # U(-1/sqrt(in), 1/sqrt(in))
+        assert mu.abs().max() <= bound and mu.abs().max() > 0.9 * bound
+    assert abs(layer.weight_mu.std().item() - bound / math.sqrt(3)) < 0.02 * bound
+    torch.testing.assert_close(layer.weight_sigma, torch.full((fan_out, fan_in), 0.5 * bound))
+    # The bias sigma: sigma0 / sqrt(out) in CleanRL's independent noise, sigma0 / sqrt(in) in the paper's factorised one.
+    bias_sigma = 0.5 / math.sqrt(fan_out if noise == "independent" else fan_in)
+    torch.testing.assert_close(layer.bias_sigma, torch.full((fan_out,), bias_sigma))
+    plain = torch.nn.Linear(fan_in, fan_out)
     with torch.no_grad():
         plain.weight.copy_(layer.weight_mu)
         plain.bias.copy_(layer.bias_mu)
-    x = torch.randn(16, 300)
+    x = torch.randn(16, fan_in)
     layer.eval()  # evaluation turns the noise off
     torch.testing.assert_close(layer(x), plain(x), rtol=0, atol=0)
     layer.reset_noise()
@@ -65,46 +72,102 @@ def test_noisy_linear_mean_path_is_a_plain_linear_layer():
     torch.testing.assert_close(layer(x, noise=False), plain(x), rtol=0, atol=0)
     # gradients reach the means and the noise scales
     layer(x).sum().backward()
-    assert layer.weight_sigma.grad.abs().sum() > 0 and layer.bias_mu.grad.abs().sum() > 0
+    assert layer.weight_sigma.grad.abs().sum() > 0 and layer.bias_sigma.grad.abs().sum() > 0
+    assert layer.bias_mu.grad.abs().sum() > 0
 
 
-def test_noisy_linear_noise_is_factorised_gaussian_with_the_right_statistics():
-    torch.manual_seed(1)
-    fan_in, fan_out, draws = 64, 48, 3000
-    layer = rb.NoisyLinear(fan_in, fan_out, sigma0=0.5)
-    with torch.no_grad():  # larger, unequal noise scales make the output statistics informative
-        layer.weight_sigma.uniform_(0.05, 0.3)
-        layer.bias_sigma.uniform_(0.05, 0.3)
-    layer.requires_grad_(False)
-    x = torch.randn(fan_in)
-    eps_in, eps_out, weight_noise, bias_noise, outputs = [], [], [], [], []
+def test_the_default_noise_is_cleanrls():
+    assert rb.Args().noise == "independent"
+    assert rb.NoisyLinear(8, 4).noise == "independent"
+    net = rb.make_network((4,), 2, rb.Args(env_id="CartPole-v1"))
+    assert {m.noise for m in net.modules() if isinstance(m, rb.NoisyLinear)} == {"independent"}
+    net = rb.make_network((4,), 2, rb.Args(env_id="CartPole-v1", noise="factorised"))
+    assert {m.noise for m in net.modules() if isinstance(m, rb.NoisyLinear)} == {"factorised"}
+
+
+def draw_noise(layer, draws, x):
+    """(weight noise (draws, out, in), bias noise (draws, out), outputs (draws, out)) over draws reset_noise calls."""
+    weight_noise, bias_noise, outputs = [], [], []
     for _ in range(draws):
         layer.reset_noise()
         weight, bias = layer.noisy_weight()
-        w_eps = (weight - layer.weight_mu) / layer.weight_sigma
-        b_eps = (bias - layer.bias_mu) / layer.bias_sigma
-        # factorised: W noise = f(eps_out) f(eps_in)^T, b noise = f(eps_out)
-        torch.testing.assert_close(w_eps, torch.outer(layer.eps_out, layer.eps_in), rtol=1e-4, atol=1e-4)
-        torch.testing.assert_close(b_eps, layer.eps_out, rtol=1e-4, atol=1e-5)
-        eps_in.append(layer.eps_in.clone())
-        eps_out.append(layer.eps_out.clone())
-        weight_noise.append(w_eps[:4, :4].flatten())
-        bias_noise.append(b_eps)
+        weight_noise.append((weight - layer.weight_mu) / layer.weight_sigma)
+        bias_noise.append((bias - layer.bias_mu) / layer.bias_sigma)
         outputs.append(layer(x[None])[0])
-    eps_in, eps_out = torch.stack(eps_in).numpy(), torch.stack(eps_out).numpy()
+    return (torch.stack(weight_noise), torch.stack(bias_noise).double().numpy(),
+            torch.stack(outputs).double().numpy())
+
+
+def unequal_sigmas(layer):
+    """Larger, unequal noise scales make the output statistics informative."""
+    with torch.no_grad():
+        layer.weight_sigma.uniform_(0.05, 0.3)
+        layer.bias_sigma.uniform_(0.05, 0.3)
+    layer.requires_grad_(False)
+
+
+def test_independent_noise_draws_a_unit_normal_per_weight_and_bias():
+    """CleanRL's NoisyLinear: weight_epsilon (out, in) and bias_epsilon (out,) are fresh unit normals, entry by entry."""
+    torch.manual_seed(1)
+    fan_in, fan_out, draws = 24, 16, 4000
+    layer = rb.NoisyLinear(fan_in, fan_out, sigma0=0.5, noise="independent")
+    unequal_sigmas(layer)
+    x = torch.randn(fan_in)
+    weight_noise, bias_noise, outputs = draw_noise(layer, draws, x)
+    # Every draw is a full-rank matrix (a factorised draw has rank 1).
+    assert all(torch.linalg.matrix_rank(w).item() == min(fan_out, fan_in) for w in weight_noise[:100])
+    weight_noise = weight_noise.double().numpy()
+    # Each entry is a unit normal (a factorised entry f(e_i) f(e_j) is not) ...
+    assert normal_ks_pvalue(weight_noise[:, :4, :4]) > 1e-3 and normal_ks_pvalue(bias_noise) > 1e-3
+    # ... independent of every other entry: neither the entries nor their squares correlate (in a factorised
+    # draw the squares of entries that share a row or column do, with correlation ~0.39, and so do they with
+    # the bias noise of their row). Two rows, two columns and the bias: same-row, same-column and other pairs.
+    entries = np.concatenate([weight_noise[:, :2, :].reshape(draws, -1), weight_noise[:, 2:, :2].reshape(draws, -1),
+                              bias_noise], axis=1)
+    for values in (entries, entries**2):
+        corr = np.corrcoef(values.T)
+        off_diagonal = corr[~np.eye(len(corr), dtype=bool)]
+        assert np.abs(off_diagonal).max() < 5 / math.sqrt(draws)
+    # Successive draws are independent too.
+    lag = np.corrcoef(weight_noise[1:, 0, 0], weight_noise[:-1, 0, 0])[0, 1]
+    assert abs(lag) < 5 / math.sqrt(draws)
+    # Outputs: mean = the mean path; Var y_i = sum_j sigma_ij^2 x_j^2 + sigma_b_i^2.
+    mean_path = layer(x[None], noise=False)[0].double().numpy()
+    expected_var = (layer.weight_sigma.double().numpy() ** 2 * x.double().numpy() ** 2).sum(1) \
+        + layer.bias_sigma.double().numpy() ** 2
+    assert np.all(np.abs(outputs.mean(0) - mean_path) < 5 * np.sqrt(expected_var / draws))
+    np.testing.assert_allclose(outputs.var(0), expected_var, rtol=0.2)
+    assert abs(np.mean(outputs.var(0) / expected_var) - 1) < 0.05
+
+
+def test_factorised_noise_has_rank_one_and_the_papers_statistics():
+    torch.manual_seed(1)
+    fan_in, fan_out, draws = 64, 48, 3000
+    layer = rb.NoisyLinear(fan_in, fan_out, sigma0=0.5, noise="factorised")
+    unequal_sigmas(layer)
+    x = torch.randn(fan_in)
+    weight_noise, bias_noise, outputs = draw_noise(layer, draws, x)
+    eps_in = []
+    for w, b in zip(weight_noise, torch.tensor(bias_noise, dtype=torch.float32)):
+        # W noise = f(eps_out) f(eps_in)^T, b noise = f(eps_out): rank 1, with the bias noise as its column factor
+        assert torch.linalg.matrix_rank(w).item() == 1
+        row = int(b.abs().argmax())
+        f_in = w[row] / b[row]
+        torch.testing.assert_close(w, torch.outer(b, f_in), rtol=1e-4, atol=1e-4)
+        eps_in.append(f_in)
+    eps_in, eps_out = torch.stack(eps_in).double().numpy(), bias_noise
     # f(e) = sign(e) sqrt(|e|) of a unit normal e: sign(f) f^2 is a unit normal again.
     for eps in (eps_in, eps_out):
         assert normal_ks_pvalue(np.sign(eps) * eps**2) > 1e-3
     # E f = 0, E f^2 = E|e| = sqrt(2/pi); a weight entry f_i f_j has variance 2/pi.
-    weight_noise, bias_noise = torch.stack(weight_noise).numpy(), torch.stack(bias_noise).numpy()
+    weight_noise = weight_noise[:, :4, :4].reshape(draws, -1).double().numpy()
     assert abs(weight_noise.mean()) < 0.02 and abs(weight_noise.var() - 2 / np.pi) < 0.03
     assert abs(bias_noise.mean()) < 0.02 and abs(bias_noise.var() - np.sqrt(2 / np.pi)) < 0.03
     # Outputs: mean = the mean path; Var y_i = sqrt(2/pi) (sqrt(2/pi) sum_j sigma_ij^2 x_j^2 + sigma_b_i^2).
-    outputs = torch.stack(outputs).numpy()
-    mean_path = layer(x[None], noise=False)[0].detach().numpy()
+    mean_path = layer(x[None], noise=False)[0].double().numpy()
     c = np.sqrt(2 / np.pi)
-    expected_var = c * (c * (layer.weight_sigma.detach().numpy() ** 2 * x.numpy() ** 2).sum(1)
-                        + layer.bias_sigma.detach().numpy() ** 2)
+    expected_var = c * (c * (layer.weight_sigma.double().numpy() ** 2 * x.double().numpy() ** 2).sum(1)
+                        + layer.bias_sigma.double().numpy() ** 2)
     stderr = np.sqrt(expected_var / draws)
     assert np.all(np.abs(outputs.mean(0) - mean_path) < 5 * stderr)
     np.testing.assert_allclose(outputs.var(0), expected_var, rtol=0.25)
@@ -122,44 +185,169 @@ def test_acting_uses_noise_for_training_rows_and_mean_weights_for_eval_rows():
         net.eval()
         torch.testing.assert_close(net.q_values(x), net.q_values(x, noise=False))
         before = net.q_values(x, noise=True)
+        layers = [m for m in net.modules() if isinstance(m, rb.NoisyLinear)]
+        noise_before = [m.weight_epsilon.clone() for m in layers]
         net.reset_noise()
         assert not torch.allclose(before, net.q_values(x, noise=True))
+    # reset_noise draws new noise in all four noisy layers (both streams' hidden and output layers)
+    assert len(layers) == 4 and all(not torch.equal(m.weight_epsilon, old) for m, old in zip(layers, noise_before))
 
 
 # --------------------------------------------------------------------------------------------------
-# 2. Dueling streams over the atoms
+# 2. Dueling streams over the atoms: CleanRL's network with --encoder nature, the torso swapped otherwise
 # --------------------------------------------------------------------------------------------------
+def noisy_linear_by_hand(layer, x, noise):
+    """y = x (mu_W + sigma_W eps_W)^T + mu_b + sigma_b eps_b with the layer's current noise, or the mean weights."""
+    weight, bias = layer.weight_mu, layer.bias_mu
+    if noise:
+        weight, bias = weight + layer.weight_sigma * layer.weight_epsilon, bias + layer.bias_sigma * layer.bias_epsilon
+    return x @ weight.T + bias
+
+
+def stream_hidden_by_hand(stream, features, noise, layer_norm, activation):
+    h = noisy_linear_by_hand(stream.hidden, features, noise)
+    if layer_norm:
+        h = (h - h.mean(1, keepdim=True)) / torch.sqrt(h.var(1, unbiased=False, keepdim=True) + 1e-6)
+        h = h * stream.norm.weight + stream.norm.bias
+    return {"relu": torch.relu, "gelu": lambda v: F.gelu(v, approximate="tanh")}[activation](h)
+
+
+def dueling_by_hand(net, features, actions, atoms, noise, layer_norm, activation):
+    """The log-probabilities from torso features: per stream NoisyLinear, [LayerNorm eps 1e-6], activation,
+    NoisyLinear; logits V + A - mean_a A per atom; log-softmax over the atoms."""
+    value, advantage = (noisy_linear_by_hand(s.out, stream_hidden_by_hand(s, features, noise, layer_norm, activation), noise)
+                        for s in (net.value, net.advantage))
+    value, advantage = value.view(-1, 1, atoms), advantage.view(-1, actions, atoms)
+    return torch.log_softmax(value + advantage - advantage.mean(1, keepdim=True), 2)
+
+
+def shapes(module):
+    return Counter(tuple(p.shape) for p in module.parameters())
+
+
+def stream_shapes(features, hidden, out, layer_norm):
+    return Counter({(hidden, features): 2, (hidden,): 2 + 2 * layer_norm, (out, hidden): 2, (out,): 2})
+
+
 def test_dueling_combination_and_distribution():
     torch.manual_seed(3)
     actions, atoms = 5, 51
     net = rb.RainbowNetwork(rb.MLPEncoder(8), num_actions=actions, n_atoms=atoms, v_min=-10, v_max=10)
     x = torch.randn(7, 8)
     with torch.no_grad():
-        features = net.encoder(x)
-        v = F.linear(features, *net.value.noisy_weight()).view(7, 1, atoms)
-        a = F.linear(features, *net.advantage.noisy_weight()).view(7, actions, atoms)
+        features = net.torso(x)
+        v = net.value(features).view(7, 1, atoms)
+        a = net.advantage(features).view(7, actions, atoms)
         expected = v + a - a.mean(1, keepdim=True)
         torch.testing.assert_close(net.head(features), expected)
         log_probs = net(x)
         torch.testing.assert_close(log_probs, torch.log_softmax(expected, 2))
+        torch.testing.assert_close(log_probs, dueling_by_hand(net, features, actions, atoms, True, True, "gelu"),
+                                   rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(log_probs.exp().sum(2), torch.ones(7, actions))
         support = torch.linspace(-10, 10, atoms)
         torch.testing.assert_close(net.q_values(x), (log_probs.exp() * support).sum(2))
         # The advantage is identified only up to a per-atom shift shared by all actions: adding one changes nothing.
         shift = torch.randn(atoms)
-        net.advantage.bias_mu += shift.repeat(actions)
+        net.advantage.out.bias_mu += shift.repeat(actions)
         torch.testing.assert_close(net(x), log_probs, rtol=1e-5, atol=1e-5)
-    assert net.value.out_features == atoms and net.advantage.out_features == actions * atoms
+    assert net.value.out.out_features == atoms and net.advantage.out.out_features == actions * atoms
 
 
-def test_the_rainbow_head_sits_on_the_hadamax_features():
-    net = rb.RainbowNetwork(rb.Hadamax((4, 84, 84)), num_actions=6)
-    encoder_params = 4_126_150 - (512 * 6 + 6)  # SPEC 1 less the plain output layer
-    head_params = 2 * (512 * 51 + 51) + 2 * (512 * 6 * 51 + 6 * 51)
-    assert sum(p.numel() for p in net.parameters()) == encoder_params + head_params
+def test_the_nature_network_is_cleanrls_noisy_dueling_distributional_network():
+    """CleanRL's rainbow_atari.py: 6,868,842 parameters for 6 actions and 51 atoms, PyTorch's default conv init,
+    and a forward pass equal to one written from its description with plain F.conv2d and matrix products."""
+    torch.manual_seed(4)
+    actions, atoms = 6, 51
+    net = rb.make_network((4, 84, 84), actions, rb.Args(encoder="nature"))
+    assert sum(p.numel() for p in net.parameters()) == 6_868_842
+    convs = Counter({(32, 4, 8, 8): 1, (32,): 1, (64, 32, 4, 4): 1, (64,): 2, (64, 64, 3, 3): 1})
+    assert shapes(net) == convs + stream_shapes(3136, 512, atoms, False) + stream_shapes(3136, 512, actions * atoms, False)
+    assert not any(isinstance(m, (torch.nn.LayerNorm, rb.ChannelLayerNorm)) for m in net.modules())
+    conv_layers = [m for m in net.modules() if isinstance(m, torch.nn.Conv2d)]
+    for conv in conv_layers:  # PyTorch's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases
+        bound = 1 / math.sqrt(conv.weight[0].numel())
+        assert conv.weight.abs().max() <= bound and conv.bias.abs().max() <= bound
+        assert abs(conv.weight.std().item() * math.sqrt(3) / bound - 1) < 0.05
+    obs = torch.randint(0, 256, (3, 4, 84, 84), dtype=torch.uint8)
+    net.reset_noise()
     with torch.no_grad():
-        out = net(torch.randint(0, 256, (2, 4, 84, 84), dtype=torch.uint8))
-    assert out.shape == (2, 6, 51)
+        h = obs.float() / 255.0
+        for conv, stride in zip(conv_layers, (4, 2, 1)):
+            h = torch.relu(F.conv2d(h, conv.weight, conv.bias, stride=stride))
+        features = h.reshape(3, -1)
+        assert features.shape == (3, 3136)
+        noisy, mean = (dueling_by_hand(net, features, actions, atoms, noise, False, "relu") for noise in (True, False))
+        assert (noisy - mean).abs().max() > 1e-3  # the noise matters
+        close = dict(rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(net(obs), noisy, **close)  # training mode: the noise is on
+        torch.testing.assert_close(net(obs, noise=False), mean, **close)
+        support = torch.linspace(-10, 10, atoms)
+        torch.testing.assert_close(net.act(obs, 2), torch.cat([noisy[:2], mean[2:]]).exp() @ support, **close)
+        net.eval()
+        torch.testing.assert_close(net(obs), mean, **close)
+
+
+@pytest.mark.parametrize("activation", ["gelu", "relu"])
+def test_the_hadamax_variant_swaps_only_the_torso(activation):
+    """The Hadamax blocks (7744 features) replace the convs; each stream is NoisyLinear(7744, 512), LayerNorm,
+    GELU (or --activation relu), NoisyLinear. Hadamax's own deterministic 512 layer is not built."""
+    torch.manual_seed(5)
+    actions, atoms = 6, 51
+    net = rb.make_network((4, 84, 84), actions, rb.Args(activation=activation))
+    blocks = rb.Hadamax((4, 84, 84)).blocks
+    assert shapes(net.torso) == shapes(blocks)  # the blocks alone: 156,608 parameters
+    streams = stream_shapes(7744, 512, atoms, True) + stream_shapes(7744, 512, actions * atoms, True)
+    assert shapes(net) == shapes(blocks) + streams
+    assert sum(p.numel() for p in net.parameters()) == 16_386_698
+    obs = torch.randint(0, 256, (2, 4, 84, 84), dtype=torch.uint8)
+    with torch.no_grad():
+        features = net.torso.blocks(obs.float() / 255.0)
+        assert features.shape == (2, 7744)
+        torch.testing.assert_close(net.torso(obs), features)
+        for noise in (True, False):
+            torch.testing.assert_close(net(obs, noise=noise),
+                                       dueling_by_hand(net, features, actions, atoms, noise, True, activation),
+                                       rtol=1e-4, atol=1e-5)
+
+
+def test_impala_and_mlp_variants_put_the_streams_on_the_torso():
+    torch.manual_seed(6)
+    # Impala: its residual stages (576 features at 84x84), then streams as wide as its 256 layer, with its ReLU.
+    net = rb.make_network((4, 84, 84), 4, rb.Args(encoder="impala", n_atoms=11))
+    assert net.torso.out_features == 576 and net.value.hidden.out_features == 256
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in net.modules())
+    obs = torch.randint(0, 256, (2, 4, 84, 84), dtype=torch.uint8)
+    with torch.no_grad():
+        features = net.torso._torso(obs.float() / 255.0)
+        torch.testing.assert_close(net(obs), dueling_by_hand(net, features, 4, 11, True, False, "relu"), rtol=1e-4, atol=1e-5)
+    # Vector observations: the whole MLP is the torso (256), then streams with LayerNorm and the MLP's activation.
+    for encoder, activation in (("hadamax", "gelu"), ("nature", "relu")):
+        net = rb.make_network((4,), 2, rb.Args(env_id="CartPole-v1", encoder=encoder, n_atoms=11))
+        assert isinstance(net.torso, rb.MLPEncoder) and net.value.hidden.in_features == 256
+        obs = torch.randn(5, 4)
+        with torch.no_grad():
+            torch.testing.assert_close(net(obs), dueling_by_hand(net, net.torso(obs), 2, 11, True, True, activation),
+                                       rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("encoder", ["nature", "hadamax"])
+def test_representation_metrics_cover_the_torso_and_both_streams(encoder):
+    torch.manual_seed(7)
+    net = rb.make_network((4, 84, 84), 6, rb.Args(encoder=encoder))
+    obs = torch.randint(0, 256, (40, 4, 84, 84), dtype=torch.uint8)
+    metrics = net.representation(obs)
+    assert set(metrics) == {"representation/srank_layer1", "representation/srank_layer2", "representation/srank_layer3",
+                            "representation/srank_penultimate", "representation/dead_fraction"}
+    with torch.no_grad():  # the penultimate features: both streams' hidden layers (mean weights), 2 x 512 units
+        features = net.torso(obs)
+        activation = "gelu" if encoder == "hadamax" else "relu"
+        hidden = torch.cat([stream_hidden_by_hand(s, features, False, encoder == "hadamax", activation)
+                            for s in (net.value, net.advantage)], 1)
+    assert hidden.shape == (40, 1024)
+    assert metrics["representation/srank_penultimate"] == rb.srank(hidden)
+    assert metrics["representation/dead_fraction"] == pytest.approx((hidden.var(0) < 1e-4).float().mean().item())
+    assert all(1 <= metrics[f"representation/srank_layer{i}"] <= 40 for i in (1, 2, 3))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -410,7 +598,8 @@ def test_new_transitions_enter_at_the_maximum_priority_and_updates_take_effect()
     assert new.size and np.allclose(memory.tree.get(new), (3.0 + 1e-6) ** 0.5)
 
 
-def test_importance_weights_are_normalised_by_the_largest_possible_weight():
+def prioritised_memory():
+    """A memory whose priorities come from random losses, with its sampleable indices and their P(i)."""
     memory = fill_memory(ring=80, steps=120)
     envs, slots = sampleable(memory)
     indices = envs * memory.ring + slots
@@ -419,16 +608,44 @@ def test_importance_weights_are_normalised_by_the_largest_possible_weight():
     memory.update_priorities(indices, losses)
     memory.flush()
     p = (losses + 1e-6) ** 0.5
-    N, probs = indices.size, p / p.sum()
+    return memory, indices, p, p / p.sum()
+
+
+def test_importance_weights_are_normalised_by_the_largest_weight_in_the_batch():
+    """CleanRL's (the default): w_i = (N P(i))^-beta / max over the batch of (N P(j))^-beta."""
+    memory, indices, p, probs = prioritised_memory()
+    N = indices.size
+    for beta in (0.4, 0.7, 1.0):
+        for _ in range(20):
+            state = memory.rng.bit_generator.state
+            batch = memory.sample(16, beta)  # the default is "batch"
+            memory.rng.bit_generator.state = state
+            np.testing.assert_array_equal(memory.sample(16, beta, "batch")["weights"], batch["weights"])
+            where = np.searchsorted(indices, batch["indices"])
+            weights = (N * probs[where]) ** -beta
+            np.testing.assert_allclose(batch["weights"], weights / weights.max(), rtol=1e-5)
+            assert batch["weights"].max() == 1.0  # exactly, that of the batch's smallest priority
+    # Also in a batch that misses the memory's smallest priority.
+    smallest = indices[np.argmin(p)]
+    batch = next(b for b in (memory.sample(4, 1.0) for _ in range(1000)) if smallest not in b["indices"])
+    assert batch["weights"].max() == 1.0
+    with pytest.raises(ValueError):
+        memory.sample(4, 1.0, "max")
+
+
+def test_importance_weights_in_buffer_mode_are_normalised_by_the_largest_possible_weight():
+    """--importance-weight-norm buffer (openai-baselines'): divided by the weight of the memory's smallest priority."""
+    memory, indices, p, probs = prioritised_memory()
+    N = indices.size
     for beta in (0.4, 0.7, 1.0):
         max_weight = ((N * probs) ** -beta).max()  # of the smallest priority, over the whole memory
-        batch = memory.sample(16, beta)
+        batch = memory.sample(16, beta, "buffer")
         where = np.searchsorted(indices, batch["indices"])
         np.testing.assert_allclose(batch["weights"], (N * probs[where]) ** -beta / max_weight, rtol=1e-5)
         assert batch["weights"].max() <= 1.0
     # A batch that misses the smallest priority has no weight of 1 (not normalised by the batch maximum).
     smallest = indices[np.argmin(p)]
-    batch = next(b for b in (memory.sample(4, 1.0) for _ in range(1000)) if smallest not in b["indices"])
+    batch = next(b for b in (memory.sample(4, 1.0, "buffer") for _ in range(1000)) if smallest not in b["indices"])
     assert batch["weights"].max() < 1.0
 
 
@@ -466,7 +683,7 @@ def test_frame_stacks_equal_the_env_stacks_across_episode_ends_and_wrap_around(n
     lives_lost, games = 0, 0
     for t in range(steps):
         actions = rng.integers(0, envs.num_actions, num_envs)
-        next_obs, reward, terminated, truncated, final_obs, (ended, _, _) = envs.step(actions)
+        next_obs, reward, terminated, truncated, final_obs, (ended, _, _), _ = envs.step(actions)
         reset = np.zeros(num_envs, dtype=bool)
         reset[ended] = True
         for e in range(num_envs):
@@ -498,7 +715,7 @@ def test_batches_from_replay_are_what_the_network_takes():
     envs = rb.VecEnv("Pong-v5", 2, seed=0)
     obs = envs.reset()
     for _ in range(12):
-        next_obs, reward, terminated, truncated, final_obs, (ended, _, _) = envs.step(np.zeros(2, dtype=np.int64))
+        next_obs, reward, terminated, truncated, final_obs, (ended, _, _), _ = envs.step(np.zeros(2, dtype=np.int64))
         reset = np.isin(np.arange(2), ended)
         memory.add(obs, np.zeros(2, dtype=np.int64), np.sign(reward), terminated, truncated, final_obs, reset)
         obs = next_obs
@@ -522,6 +739,7 @@ def test_defaults_are_cleanrl_rainbow():
     assert (a.n_step, a.prioritized_replay_alpha, a.prioritized_replay_beta, a.prioritized_replay_eps) == (3, 0.5, 0.4, 1e-6)
     assert (a.learning_rate, a.adam_eps, a.target_network_frequency, a.tau) == (6.25e-5, 1.5e-4, 8000, 1.0)
     assert (a.n_atoms, a.v_min, a.v_max, a.noisy_sigma0, a.env_id) == (51, -10, 10, 0.5, "Breakout-v5")
+    assert (a.noise, a.importance_weight_norm) == ("independent", "batch")  # CleanRL's code
 
 
 BAD_INPUT = [
@@ -559,7 +777,7 @@ SMOKE = ["--env-id", "Pong-v5", "--no-cuda", "--num-envs", "2", "--num-eval-envs
 
 def test_atari_smoke_run_logs_the_tags(tmp_path):
     proc = run_script("rainbow_hadamax.py", *SMOKE, cwd=tmp_path)
-    assert "4,489,354 parameters" in proc.stdout  # Hadamax encoder + noisy dueling head over 51 atoms, 6 actions
+    assert "16,386,698 parameters" in proc.stdout  # Hadamax blocks + two noisy 7744-512 streams over 51 atoms, 6 actions
     run_dir, scalars = read_run(tmp_path)
     assert run_dir.name.startswith("Pong-v5__rainbow_hadamax__1__")
     assert TRAIN_TAGS <= set(scalars)
@@ -578,6 +796,18 @@ def test_gradient_steps_keep_the_update_to_data_ratio(tmp_path, num_envs, train_
     steps = int(re.findall(r"gradient steps ([\d,]+)", proc.stdout)[-1].replace(",", ""))
     # Training starts after agent step 100: (400 - 100) / train_frequency gradient steps, within one vector step.
     assert abs(steps - expected) <= num_envs / train_frequency
+
+
+@pytest.mark.parametrize("flags, rank", [([], 256), (["--noise", "factorised", "--importance-weight-norm", "buffer"], 1)])
+def test_the_noise_flag_reaches_the_networks(tmp_path, flags, rank):
+    run_script("rainbow_hadamax.py", "--env-id", "CartPole-v1", "--no-cuda", "--num-eval-envs", "0", "--total-timesteps",
+               "300", "--learning-starts", "100", "--buffer-size", "1000", "--batch-size", "8", "--checkpoint-every",
+               "300", *flags, cwd=tmp_path)
+    run_dir, _ = read_run(tmp_path)
+    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    for part in ("model", "target_network"):  # the hidden layers' noise: independent (full rank) or factorised (rank 1)
+        for stream in ("value", "advantage"):
+            assert torch.linalg.matrix_rank(checkpoint[part][f"{stream}.hidden.weight_epsilon"]) == rank
 
 
 @pytest.mark.slow
