@@ -81,8 +81,8 @@ class Args:
     """ablation switch: the Hadamax activation (tanh-approximated GELU, or ReLU)"""
     depth: Literal[3, 5, 7] = 3
     """Hadamax conv layers: 5 or 7 duplicate blocks 2 and 3 (without pooling the duplicates)"""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """the compute precision: bf16 runs the network under autocast (weights and optimizer stay fp32)"""
+    precision: Literal["tf32", "fp32", "bf16"] = "tf32"
+    """tf32: TensorFloat-32 matmuls and convs on a GPU (the paper's JAX default); fp32: strict IEEE; bf16: autocast (on the CPU tf32 is fp32)"""
     checkpoint_every: int = 0
     """agent steps between checkpoints to runs/{run_name}/checkpoint.pt, written atomically (0: none)"""
     resume: str | None = None
@@ -544,6 +544,22 @@ def pick_device(cuda: bool) -> torch.device:
     return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
 
 
+def set_precision(precision: str, device: torch.device) -> str:
+    """Sets the float32 math of matmuls and convolutions; returns how the network computes, for the log.
+
+    On a GPU, tf32 and bf16 allow TensorFloat-32 (what JAX/XLA, which the paper's PQN ran on, uses by default
+    on A100-class GPUs), and fp32 asks for strict IEEE fp32. The CPU has no TF32: fp32 and tf32 are the same.
+    """
+    if device.type == "cuda":
+        mode = "ieee" if precision == "fp32" else "tf32"
+        torch.backends.cuda.matmul.fp32_precision = mode
+        torch.backends.cudnn.conv.fp32_precision = mode
+        float32 = "TF32 matmuls and convolutions" if mode == "tf32" else "strict IEEE fp32"
+    else:
+        float32 = "fp32 (no TF32 on the CPU)"
+    return f"{float32}, network under bf16 autocast" if precision == "bf16" else float32
+
+
 def save_atomically(obj, path: str):
     """torch.save to a temporary file, fsync, then rename: a kill or a full disk mid-write leaves the
     previous file at `path` intact (and no temporary file behind)."""
@@ -971,6 +987,7 @@ if __name__ == "__main__":
         args = Args(**(checkpoint["args"] | {"resume": args.resume}))
     check_args(args)
     device = pick_device(args.cuda)
+    precision_note = set_precision(args.precision, device)
     num_iterations = args.total_timesteps // args.num_envs
     run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
     if checkpoint:
@@ -1008,7 +1025,7 @@ if __name__ == "__main__":
                                                       else (q_network, q_network.logits, target_network.logits))
     num_params = sum(p.numel() for p in q_network.parameters())
     print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
-          f"replay memory {rb.nbytes / 1e9:.2f} GB, {args.total_timesteps:,} agent steps on {device}")
+          f"replay memory {rb.nbytes / 1e9:.2f} GB, {args.total_timesteps:,} agent steps on {device}, {precision_note}")
 
     if args.track:
         import wandb

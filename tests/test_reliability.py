@@ -236,3 +236,21 @@ def test_a_bad_resume_file_is_refused_in_one_line(tmp_path, script, kind):
     line = refusal(run_script(script, "--resume", "checkpoint.pt", cwd=tmp_path, timeout=120, check=False))
     assert line.startswith("error: --resume")
     assert (f"written by {writer}" if kind == "foreign" else "not a readable checkpoint") in line
+
+
+def test_precision_sets_tf32_on_a_gpu_and_leaves_the_cpu_alone():
+    """tf32 (the default) and bf16 allow TensorFloat-32 matmuls and convs on CUDA, fp32 asks for strict IEEE;
+    on the CPU nothing is set. The flags are global, so they are read back and restored here."""
+    matmul, conv = torch.backends.cuda.matmul, torch.backends.cudnn.conv
+    saved = matmul.fp32_precision, conv.fp32_precision
+    try:
+        assert pqn.Args().precision == "tf32"
+        assert pqn.set_precision("tf32", torch.device("cpu")) == "fp32 (no TF32 on the CPU)"
+        assert (matmul.fp32_precision, conv.fp32_precision) == saved
+        assert pqn.set_precision("fp32", torch.device("cuda")) == "strict IEEE fp32"
+        assert (matmul.fp32_precision, conv.fp32_precision) == ("ieee", "ieee")
+        assert pqn.set_precision("tf32", torch.device("cuda")) == "TF32 matmuls and convolutions"
+        assert (matmul.fp32_precision, conv.fp32_precision) == ("tf32", "tf32")
+        assert pqn.set_precision("bf16", torch.device("cuda")).endswith("network under bf16 autocast")
+    finally:
+        matmul.fp32_precision, conv.fp32_precision = saved
