@@ -4,7 +4,7 @@
     python benchmarks/speed.py --quick      # under 3 minutes: fewer rows, shorter rollouts and runs
     python benchmarks/speed.py --rows pqn:hadamax:bf16+compile pqn:nature:fp32
 
-A row is script:encoder:switches (switches: fp32 or bf16, `+compile` for --compile). For each row:
+A row is script:encoder:switches (switches: fp32, tf32 or bf16, `+compile` for --compile). For each row:
 
 - env-only: the script's VecEnv (its training and eval envs) stepped with random actions, counted in
   training agent steps/s (the eval envs ride along, as in the script).
@@ -28,17 +28,40 @@ A row is script:encoder:switches (switches: fp32 or bf16, `+compile` for --compi
 - peak RSS: ru_maxrss of the end-to-end subprocess (os.wait4 on that child).
 
 Every measurement runs in its own fresh process (allocator settings and threads as in the script).
-Timings on a shared machine are noisy: compare rows of one run, and see the load printed with the table.
+Timings on a shared machine are noisy: compare rows of one run.
+
+The run judges its own conditions (judge_conditions, judge_rows): it measures the matmul peak before
+and after the rows, the load average at start and end, and the share of the machine's CPU time that
+other processes took while the rows ran. The table's first line is a WARNING naming the numbers when
+- the two peaks of a precision differ by more than 15% of the larger (the machine changed under us);
+- the 1-minute load average at start is above 0.5 x cores (on 2 cores: one core's worth of other
+  runnable work, which leaves a 2-thread worker about 2/3 of the CPU it assumes);
+- other processes took more than 15% of all CPU time during the rows (/proc/stat minus this run's own
+  and its children's CPU time). The raw 1-minute load at the end is recorded but not judged on Linux:
+  it counts this benchmark's own workers (a 2-thread worker alone makes it about 2 on 2 cores);
+- any efficiency is above 110%: end-to-end cannot beat the bound of its own parts, so such a figure is
+  a measurement artefact (printed as e.g. "118%*" with a footnote), not a result;
+- the run was stopped (SIGTERM, e.g. by `timeout`) before every row was measured.
+The JSON records the warnings (meta.warnings, meta.trusted); with --strict the run exits 3 on any.
+
+--device auto (the default) measures on the GPU when torch sees one: the learner-only workers and the
+end-to-end runs (`--cuda`) use it, with torch.cuda.synchronize() closing every timed region, and the
+peak is a GPU matmul (fp32 strict, tf32 and bf16). A row's precision is passed to the script as it is
+(fp32, tf32 or bf16); on CUDA the learner-only workers set it with the script's own set_precision()
+(TF32 matmuls and convolutions unless the precision is fp32, strict IEEE). On the CPU tf32 is fp32.
 """
 
 import argparse
 import copy
 import dataclasses
 import importlib
+import inspect
 import json
 import os
 import pathlib
 import platform
+import resource
+import signal
 import subprocess
 import sys
 import tempfile
@@ -92,7 +115,8 @@ def import_script(module: str):
 def script_args(mod, spec: dict, env_id: str, sizes: Sizes):
     """The script's Args with the row's switches and the benchmark's PQN sizes."""
     fields = {f.name for f in dataclasses.fields(mod.Args)}
-    kwargs = dict(env_id=env_id, encoder=spec["encoder"], precision=spec["precision"], cuda=False)
+    kwargs = dict(env_id=env_id, encoder=spec["encoder"], precision=spec["precision"],
+                  cuda=spec.get("device", "cpu") == "cuda")
     if spec["compile"]:
         if "compile" not in fields:
             raise SystemExit(f"{spec['module']} has no --compile")
@@ -102,24 +126,63 @@ def script_args(mod, spec: dict, env_id: str, sizes: Sizes):
     return mod.Args(**kwargs)
 
 
-def worker_peak(_spec, _env_id, _sizes) -> dict:
-    """Best-of matmul throughput in fp32 and bf16 (GFLOP/s), the ceiling the % peak columns use."""
+def sync(device) -> None:
+    """Waits for the device's queued work, so that a timer read after it covers that work (CUDA runs
+    asynchronously; on the CPU there is nothing to wait for)."""
     import torch
 
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def apply_precision(precision: str, device) -> None:
+    """The float32 math of matmuls and convolutions as the scripts' set_precision() sets it on CUDA:
+    TF32 unless the precision is fp32 (strict IEEE); bf16 runs the network under autocast on top. On
+    the CPU, where there is no TF32, nothing changes. The peak worker uses it; the learner workers call
+    the script's own set_precision() where it has one."""
+    import torch
+
+    if torch.device(device).type != "cuda":
+        return
+    mode = "ieee" if precision == "fp32" else "tf32"
+    if hasattr(torch.backends.cuda.matmul, "fp32_precision"):  # torch 2.9 and later (mixing APIs raises)
+        torch.backends.cuda.matmul.fp32_precision = mode
+        torch.backends.cudnn.conv.fp32_precision = mode
+    else:
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = mode == "tf32"
+
+
+def worker_peak(spec, _env_id, _sizes) -> dict:
+    """Best-of matmul throughput (GFLOP/s) per precision, the ceiling the % peak columns use: fp32 and
+    bf16 on the CPU; on CUDA fp32 (strict), tf32 and bf16."""
+    import torch
+
+    device = torch.device(spec.get("device", "cpu"))
+    precisions = [("fp32", torch.float32), ("bf16", torch.bfloat16)]
+    if device.type == "cuda":
+        precisions.insert(1, ("tf32", torch.float32))
     out = {}
-    n = 2048
-    for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
-        a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    n = 8192 if device.type == "cuda" else 2048
+    for name, dtype in precisions:
+        apply_precision(name, device)
+        a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
         for _ in range(3):
             a @ b
         best = float("inf")
         for _ in range(10):
+            sync(device)
             start = time.perf_counter()
             for _ in range(4):
                 a @ b
+            sync(device)
             best = min(best, (time.perf_counter() - start) / 4)
         out[name] = 2 * n**3 / best / 1e9
     return out
+
+
+def peak_for(peak: dict, precision: str) -> float:
+    """The peak a row's precision is compared with: tf32 is fp32 where no tf32 peak was measured (CPU)."""
+    return peak.get(precision) or peak["fp32"]
 
 
 def worker_env(spec, env_id, sizes) -> dict:
@@ -151,18 +214,28 @@ def count_flops(fn) -> int:
 
 
 def learner_setup(spec, env_id, sizes):
-    """The script module, its Args for the row, the CPU, and the env's frame shape and action count,
-    with the script's allocator setting applied as the script applies it."""
+    """The script module, its Args for the row, the device, and the env's frame shape and action count,
+    with the script's allocator and precision settings applied as the script applies them."""
     import torch
 
     mod = import_script(spec["module"])
     args = script_args(mod, spec, env_id, sizes)
+    device = torch.device(spec.get("device", "cpu"))
     mod.tune_malloc()
+    getattr(mod, "set_precision", apply_precision)(args.precision, device)
+    torch.backends.cudnn.deterministic = args.torch_deterministic  # as the script sets it (cuDNN's algorithms)
     torch.manual_seed(0)
     envs = mod.VecEnv(env_id, 1, 0)
     obs_shape, num_actions = envs.single_observation_space.shape, envs.num_actions
     envs.close()
-    return mod, args, torch.device("cpu"), obs_shape, num_actions
+    return mod, args, device, obs_shape, num_actions
+
+
+def pqn_act(mod, network, obs, epsilon: float, num_train: int, num_actions: int, bf16: bool):
+    """The script's own act(); newer versions also take the eval envs' epsilon (greedy here)."""
+    if "eval_epsilon" in inspect.signature(mod.act).parameters:
+        return mod.act(network, obs, epsilon, 0.0, num_train, num_actions, bf16)
+    return mod.act(network, obs, epsilon, num_train, num_actions, bf16)
 
 
 def worker_learner_pqn(spec, env_id, sizes) -> dict:
@@ -189,20 +262,23 @@ def worker_learner_pqn(spec, env_id, sizes) -> dict:
     times = {"act": 0.0, "train": 0.0}
 
     def one_update():
+        sync(device)
         start = time.perf_counter()
         for step in range(T):
-            actions, q_max = mod.act(acting, obs, 0.1, n, num_actions, bf16)
+            actions, q_max = pqn_act(mod, acting, obs, 0.1, n, num_actions, bf16)
             rollout_obs[step] = obs[:n]
             rollout_actions[step] = actions[:n]
             rollout_q_max[step] = q_max
             actions.cpu().numpy()  # the host copy the env step needs
         last_q_max = mod.max_q(acting, obs, bf16)[:n]
         returns = mod.lambda_returns(rewards, dones, rollout_q_max, last_q_max, args.gamma, args.q_lambda)
+        sync(device)
         middle = time.perf_counter()
         loss, q = mod.train_on_rollout(training, optimizer, rollout_obs.reshape((-1,) + obs_shape),
                                        rollout_actions.reshape(-1), returns.reshape(-1), args.update_epochs,
                                        args.num_minibatches, args.max_grad_norm, bf16)
         loss.item()
+        sync(device)
         end = time.perf_counter()
         times["act"] += middle - start
         times["train"] += end - middle
@@ -211,9 +287,11 @@ def worker_learner_pqn(spec, env_id, sizes) -> dict:
     one_update()
     warm_up = time.perf_counter() - warm_start
     times.update(act=0.0, train=0.0)
+    sync(device)
     start = time.perf_counter()
     for _ in range(sizes.pqn_updates_timed):
         one_update()
+    sync(device)
     elapsed = time.perf_counter() - start
 
     minibatch = n * T // args.num_minibatches
@@ -248,9 +326,9 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
     target = copy.deepcopy(net)
     optimizer = mod.make_optimizer(net, args.learning_rate, getattr(args, "adam_eps", 1e-8))
     total = args.num_envs + args.num_eval_envs
-    acting_obs = torch.randint(0, 256, (total,) + obs_shape, dtype=torch.uint8)
-    obs = torch.randint(0, 256, (args.batch_size,) + obs_shape, dtype=torch.uint8)
-    next_obs = torch.randint(0, 256, (args.batch_size,) + obs_shape, dtype=torch.uint8)
+    acting_obs = torch.randint(0, 256, (total,) + obs_shape, dtype=torch.uint8, device=device)
+    obs = torch.randint(0, 256, (args.batch_size,) + obs_shape, dtype=torch.uint8, device=device)
+    next_obs = torch.randint(0, 256, (args.batch_size,) + obs_shape, dtype=torch.uint8, device=device)
 
     def network_passes(online, tgt):
         """(acting, training, no-grad passes on next obs) as the script calls them, compiled under --compile."""
@@ -268,15 +346,15 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
     acting, training, next_obs_passes = network_passes(net, target)
 
     def act(acting=acting):
-        with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             out = acting(acting_obs).float()
         out.reshape(total, -1).argmax(1).cpu().numpy()
 
     def train(model=net, forward=training, passes=next_obs_passes, opt=optimizer):
-        with torch.no_grad(), torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+        with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             for next_pass in passes:
                 next_pass(next_obs).float()
-        with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+        with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             loss = forward(obs).float().square().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -287,9 +365,11 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
     def timed(fn, reps):
         fn()
         fn()
+        sync(device)
         start = time.perf_counter()
         for _ in range(reps):
             fn()
+        sync(device)
         return (time.perf_counter() - start) / reps
 
     t_act = timed(act, 4 * sizes.dqn_train_steps_timed)
@@ -309,8 +389,9 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
 WORKERS = {"peak": worker_peak, "env": worker_env, "learner_pqn": worker_learner_pqn, "learner_dqn": worker_learner_dqn}
 
 
-def run_worker(kind: str, spec: dict, env_id: str, quick: bool, timeout: float) -> dict:
-    cmd = [sys.executable, __file__, "--worker", kind, "--spec", json.dumps(spec), "--env-id", env_id]
+def run_worker(kind: str, spec: dict, env_id: str, quick: bool, timeout: float, device: str = "cpu") -> dict:
+    cmd = [sys.executable, __file__, "--worker", kind, "--spec", json.dumps(spec), "--env-id", env_id,
+           "--device", device]
     if quick:
         cmd.append("--quick")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
@@ -324,9 +405,10 @@ def run_worker(kind: str, spec: dict, env_id: str, quick: bool, timeout: float) 
 # --------------------------------------------------------------------------------------------------
 # End-to-end: the script itself on a short real run.
 # --------------------------------------------------------------------------------------------------
-def e2e_flags(spec: dict, env_id: str, sizes: Sizes, mod_args) -> tuple[list[str], int]:
+def e2e_flags(spec: dict, env_id: str, sizes: Sizes, mod_args, device: str = "cpu") -> tuple[list[str], int]:
     """The script's flags for a short real run, and the agent step after which rates count."""
-    flags = ["--env-id", env_id, "--no-cuda", "--encoder", spec["encoder"], "--precision", spec["precision"]]
+    flags = ["--env-id", env_id, "--cuda" if device == "cuda" else "--no-cuda", "--encoder", spec["encoder"],
+             "--precision", spec["precision"]]
     if spec["compile"]:
         flags.append("--compile")
     if spec["script"] == "pqn":
@@ -349,26 +431,29 @@ def sps_points(run_dir: pathlib.Path) -> list[tuple[int, float]]:
     return [(e.step, e.wall_time) for e in acc.Scalars("charts/SPS")]
 
 
-def run_e2e(spec: dict, env_id: str, sizes: Sizes, timeout: float) -> dict:
+def run_e2e(spec: dict, env_id: str, sizes: Sizes, timeout: float, device: str = "cpu") -> dict:
     sys.path.insert(0, str(ROOT))
     mod_args = importlib.import_module(spec["module"]).Args()
-    flags, first_step = e2e_flags(spec, env_id, sizes, mod_args)
+    flags, first_step = e2e_flags(spec, env_id, sizes, mod_args, device)
     with tempfile.TemporaryDirectory(prefix="speed_") as tmp:
         start = time.time()
         with open(f"{tmp}/stdout", "w") as out, open(f"{tmp}/stderr", "w") as err:
             proc = subprocess.Popen([sys.executable, str(ROOT / f"{spec['module']}.py"), *flags], cwd=tmp,
                                     stdout=out, stderr=err)
         # wait4 on this very child gives its own peak RSS (RUSAGE_CHILDREN would fold in earlier children).
-        while True:
-            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                break
-            if time.time() - start > timeout:
-                proc.kill()
-                os.wait4(proc.pid, 0)
-                proc.returncode = -9
-                raise RuntimeError(f"end-to-end run timed out after {timeout:.0f} s")
-            time.sleep(0.2)
+        try:
+            while True:
+                pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+                if pid:
+                    break
+                if time.time() - start > timeout:
+                    raise RuntimeError(f"end-to-end run timed out after {timeout:.0f} s")
+                time.sleep(0.2)
+        except BaseException:  # a timeout, or Stopped (SIGTERM): the run does not outlive its measurement
+            proc.kill()
+            os.wait4(proc.pid, 0)
+            proc.returncode = -9
+            raise
         proc.returncode = os.waitstatus_to_exitcode(status)
         wall = time.time() - start
         if proc.returncode != 0:
@@ -384,9 +469,118 @@ def run_e2e(spec: dict, env_id: str, sizes: Sizes, timeout: float) -> dict:
 
 
 # --------------------------------------------------------------------------------------------------
+# The run's own conditions: pure judging functions (tested in tests/test_benchmark_judging.py) and the
+# few readings they judge.
+# --------------------------------------------------------------------------------------------------
+PEAK_TOLERANCE = 0.15  # the start and end peaks of a precision may differ by this share of the larger
+BUSY_LOAD_PER_CORE = 0.5  # a 1-minute load average above this x cores at the start: a busy machine
+BUSY_CPU_SHARE = 0.15  # other processes' share of all CPU time during the rows above this: a busy machine
+ARTEFACT_EFFICIENCY = 1.10  # end-to-end above this x its bound: a measurement artefact
+STRICT_EXIT = 3  # the exit status of --strict on any warning
+
+
+class Stopped(BaseException):
+    """SIGTERM (e.g. from `timeout`) while measuring: the rows measured so far are still written."""
+
+
+def load_average() -> list[float] | None:
+    try:
+        return list(os.getloadavg())
+    except (OSError, AttributeError):
+        return None
+
+
+def cpu_sample() -> dict:
+    """Wall time; busy CPU seconds of the whole machine since boot (/proc/stat, steal included: time the
+    VM did not get); and the CPU seconds of this process and its waited-for children (the workers and
+    end-to-end runs). machine and cpus are None off Linux."""
+    own = sum(u.ru_utime + u.ru_stime for u in map(resource.getrusage, (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)))
+    sample = dict(wall=time.time(), machine=None, cpus=None, own=own)
+    try:
+        lines = pathlib.Path("/proc/stat").read_text().splitlines()
+    except OSError:
+        return sample
+    values = [int(x) for x in lines[0].split()[1:]]  # user nice system idle iowait irq softirq steal ...
+    busy = sum(values[:3]) + sum(values[5:8])  # guest time is already counted in user and nice
+    sample.update(machine=busy / os.sysconf("SC_CLK_TCK"),
+                  cpus=sum(line.startswith("cpu") and line[3:4].isdigit() for line in lines))
+    return sample
+
+
+def others_cpu_share(start: dict, end: dict) -> float | None:
+    """The share of all CPU time (wall x the CPUs /proc/stat counts) that processes other than this run
+    and its children used between two cpu_sample()s; None where /proc/stat is not there."""
+    if start.get("machine") is None or end.get("machine") is None or not end.get("cpus"):
+        return None
+    wall = end["wall"] - start["wall"]
+    if wall <= 0:
+        return None
+    others = (end["machine"] - start["machine"]) - (end["own"] - start["own"])
+    return max(0.0, others / (wall * end["cpus"]))
+
+
+def judge_conditions(peak_start: dict, peak_end: dict | None, load_start: list[float] | None,
+                     load_end: list[float] | None, cores: int, others_share: float | None) -> list[str]:
+    """Why the run's conditions cannot be trusted, one plain sentence per reason (none: trusted).
+
+    peak_start/peak_end: GFLOP/s per precision before and after the rows (peak_end None: not measured);
+    load_start/load_end: os.getloadavg() at start and end; cores: os.cpu_count(); others_share: what
+    others_cpu_share() found during the rows (None off Linux)."""
+    warnings = []
+    for name in [k for k in peak_start if k in (peak_end or {})]:
+        before, after = peak_start[name], peak_end[name]
+        drift = abs(after - before) / max(before, after)
+        if drift > PEAK_TOLERANCE:
+            warnings.append(f"the {name} matmul peak was {before:,.0f} GFLOP/s before the rows and {after:,.0f} "
+                            f"after (they differ by {drift:.1%} of the larger; tolerance {PEAK_TOLERANCE:.0%})")
+    limit = BUSY_LOAD_PER_CORE * cores
+    if load_start and load_start[0] > limit:
+        warnings.append(f"busy machine: the 1-minute load average was {load_start[0]:.2f} at the start on {cores} "
+                        f"cores (limit {limit:.2f})")
+    if others_share is not None and others_share > BUSY_CPU_SHARE:
+        end = f"; 1-minute load at the end {load_end[0]:.2f}" if load_end else ""
+        warnings.append(f"busy machine: other processes took {others_share:.0%} of the CPU time while the rows ran "
+                        f"(limit {BUSY_CPU_SHARE:.0%}){end}")
+    elif others_share is None and load_end and load_end[0] > limit + cores:
+        # No /proc/stat: the end load holds this run's own workers (up to `cores` runnable threads) on top.
+        warnings.append(f"busy machine: the 1-minute load average was {load_end[0]:.2f} at the end on {cores} cores "
+                        f"(limit {limit + cores:.2f} with this run's own workers)")
+    return warnings
+
+
+def is_artefact(efficiency) -> bool:
+    return isinstance(efficiency, (int, float)) and efficiency > ARTEFACT_EFFICIENCY
+
+
+def efficiency_text(efficiency) -> str:
+    """A row's efficiency cell: "93%", or "118%*" above 110% (a measurement artefact, see the footnote)."""
+    text = fmt(efficiency, "{:.0%}")
+    return text + "*" if is_artefact(efficiency) else text
+
+
+def judge_rows(rows: list[dict]) -> list[str]:
+    """The warning for rows whose efficiency is above 110%: end-to-end cannot beat the bound of its own
+    parts, so the parts or the run were timed under different conditions."""
+    flagged = [r for r in rows if is_artefact(r.get("efficiency"))]
+    if not flagged:
+        return []
+    return [f"efficiency above {ARTEFACT_EFFICIENCY:.0%} (a measurement artefact, not a result) in "
+            + ", ".join(f"{r['row']} ({r['efficiency']:.0%})" for r in flagged)]
+
+
+def exit_code(warnings: list[str], strict: bool) -> int:
+    return STRICT_EXIT if strict and warnings else 0
+
+
+def combined_peak(peak_start: dict, peak_end: dict | None) -> dict:
+    """The ceiling % peak is taken against: the better of the two measurements of each precision."""
+    return {k: max(v, (peak_end or {}).get(k, v)) for k, v in peak_start.items()}
+
+
+# --------------------------------------------------------------------------------------------------
 # The table.
 # --------------------------------------------------------------------------------------------------
-def machine() -> str:
+def machine(device: str = "cpu") -> str:
     import torch
 
     cpu = platform.processor()
@@ -397,41 +591,79 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
+    text = f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
+    if device == "cuda":
+        text += f", GPU {torch.cuda.get_device_name(0)} (CUDA {torch.version.cuda})"
+    return text
 
 
-def load() -> str:
-    try:
-        return " ".join(f"{x:.2f}" for x in os.getloadavg())
-    except OSError:
-        return "n/a"
+def fmt_load(value) -> str:
+    if isinstance(value, str):
+        return value
+    return " ".join(f"{x:.2f}" for x in value) if value else "n/a"
 
 
 def fmt(value, spec="{:,.0f}"):
     return spec.format(value) if isinstance(value, (int, float)) else "–"
 
 
+def fmt_peak(peak: dict | None) -> str:
+    return ", ".join(f"{k} {v:,.0f}" for k, v in peak.items()) if peak else "not measured"
+
+
 def markdown(meta: dict, rows: list[dict]) -> str:
-    lines = [f"Machine: {meta['machine']}. Matmul peak in this run: fp32 {meta['peak']['fp32']:,.0f}, "
-             f"bf16 {meta['peak']['bf16']:,.0f} GFLOP/s. Load average (1/5/15 min) at start {meta['load_start']}, "
-             f"at end {meta['load_end']}. Mode: {meta['mode']}, {meta['env_id']}, {meta['date']}.", "",
-             "| script | encoder | switches | env-only | learner-only | bound | end-to-end | efficiency "
-             "| GFLOP/step | GFLOP/s | % peak | peak RSS MB |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    warnings = meta.get("warnings") or []
+    lines = [f"WARNING: this run cannot be trusted: {'; '.join(warnings)}.", ""] if warnings else []
+    if "peak_start" in meta:
+        peaks = f"Matmul peak (GFLOP/s) before the rows: {fmt_peak(meta['peak_start'])}; after: {fmt_peak(meta.get('peak_end'))}."
+    else:
+        peaks = f"Matmul peak in this run: {fmt_peak(meta['peak'])} GFLOP/s."
+    share = meta.get("others_cpu_share")
+    others = f" Other processes' share of the CPU during the rows: {share:.0%}." if isinstance(share, float) else ""
+    lines += [f"Machine: {meta['machine']}. {peaks} Load average (1/5/15 min) at start {fmt_load(meta['load_start'])}, "
+              f"at end {fmt_load(meta['load_end'])}.{others} Mode: {meta['mode']}, {meta['env_id']}, {meta['date']}.", "",
+              "| script | encoder | switches | env-only | learner-only | bound | end-to-end | efficiency "
+              "| GFLOP/step | GFLOP/s | % peak | peak RSS MB |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         head = f"| {r['module']}.py | {r['encoder']} | {r['switches']} "
         if r.get("status"):
-            lines.append(head + f"| {r['status']} |" + " |" * 9)
+            lines.append(head + f"| {r['status']} |" + " |" * 8)  # 12 columns
             continue
-        eff = fmt(r.get("efficiency"), "{:.0%}")
         lines.append(head + f"| {fmt(r.get('env_sps'))} | {fmt(r.get('learner_sps'))} | {fmt(r.get('bound_sps'))} "
-                     f"| {fmt(r.get('e2e_sps'))} | {eff} | {fmt(r.get('flops_per_step', 0) / 1e9, '{:.3f}')} "
+                     f"| {fmt(r.get('e2e_sps'))} | {efficiency_text(r.get('efficiency'))} "
+                     f"| {fmt(r.get('flops_per_step', 0) / 1e9, '{:.3f}')} "
                      f"| {fmt(r.get('gflops'), '{:,.1f}')} | {fmt(r.get('peak_share'), '{:.0%}')} "
                      f"| {fmt(r.get('peak_rss_mb'))} |")
     lines += ["", "Agent steps/s (Atari frames/s = 4x). bound = 1 / (1/env-only + 1/learner-only); efficiency = "
               "end-to-end / bound; GFLOP/s and % peak from end-to-end. Errors, where any, follow the table."]
+    if any(is_artefact(r.get("efficiency")) for r in rows):
+        lines.append(f"\n\\* Above {ARTEFACT_EFFICIENCY:.0%}: end-to-end beat the bound of its own parts, which a "
+                     "loop doing both cannot; a measurement artefact (the parts and the run were timed under "
+                     "different conditions), not a result.")
     lines += [f"- {r['row']}: {r['error']}" for r in rows if r.get("error")]
     return "\n".join(lines)
+
+
+def progress(row: dict) -> str:
+    return (f"{row['row']}: " + ", ".join(f"{k} {row[k]:,.1f}" for k in ("env_sps", "learner_sps", "bound_sps", "e2e_sps")
+                                          if k in row)
+            + (f", efficiency {efficiency_text(row['efficiency'])}" if "efficiency" in row else "")
+            + (f"  [{row['error']}]" if "error" in row else ""))
+
+
+def resolve_device(choice: str) -> str:
+    import torch
+
+    if choice == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if choice == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("error: --device cuda, but torch sees no GPU (torch.cuda.is_available() is False).")
+    return choice
+
+
+def stop(_signum, _frame):
+    raise Stopped()
 
 
 def main():
@@ -440,6 +672,10 @@ def main():
     parser.add_argument("--quick", action="store_true", help="under 3 minutes: fewer rows, shorter rollouts and runs")
     parser.add_argument("--rows", nargs="+", help=f"rows as script:encoder:switches (default: {' '.join(FULL_ROWS)})")
     parser.add_argument("--env-id", default="Breakout-v5")
+    parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
+                        help="where the learner and end-to-end runs compute (auto: the GPU when torch sees one)")
+    parser.add_argument("--strict", action="store_true",
+                        help=f"exit {STRICT_EXIT} when the run cannot be trusted (the table's WARNING line)")
     parser.add_argument("--json", default=str(ROOT / "benchmarks" / "speed.json"), help="where the results go")
     parser.add_argument("--markdown", default=str(ROOT / "benchmarks" / "speed.md"), help="where the table goes")
     parser.add_argument("--timeout", type=float, default=1200, help="seconds for any one measurement")
@@ -449,51 +685,85 @@ def main():
     sizes = QUICK if opts.quick else Sizes()
 
     if opts.worker:
-        result = WORKERS[opts.worker](json.loads(opts.spec), opts.env_id, sizes)
+        result = WORKERS[opts.worker](dict(json.loads(opts.spec), device=opts.device), opts.env_id, sizes)
         print("RESULT " + json.dumps(result), flush=True)
         return
 
+    signal.signal(signal.SIGTERM, stop)
     started = time.time()
+    cpu_start, load_start = cpu_sample(), load_average()
     sys.path.insert(0, str(ROOT))
+    device = resolve_device(opts.device)
     specs = [parse_row(r) for r in (opts.rows or (QUICK_ROWS if opts.quick else FULL_ROWS))]
-    meta = dict(machine=machine(), load_start=load(), mode="quick" if opts.quick else "full", env_id=opts.env_id,
-                date=time.strftime("%Y-%m-%d %H:%M"), sizes=dataclasses.asdict(sizes))
-    meta["peak"] = run_worker("peak", {}, opts.env_id, opts.quick, opts.timeout)
-    print(f"matmul peak: fp32 {meta['peak']['fp32']:,.0f}, bf16 {meta['peak']['bf16']:,.0f} GFLOP/s", flush=True)
-    env_cache, rows = {}, []
-    for spec in specs:
-        row = dict(spec, switches=spec["row"].split(":", 2)[2])
-        rows.append(row)
-        if not (ROOT / f"{spec['module']}.py").exists():
-            row["status"] = "not present"
-            print(f"{spec['row']}: not present", flush=True)
-            continue
-        try:
-            # The VecEnv is one shared class: measure each (training envs, eval envs) layout once.
-            args = importlib.import_module(spec["module"]).Args()
-            layout = (args.num_envs, args.num_eval_envs)
-            if layout not in env_cache:
-                env_cache[layout] = run_worker("env", spec, opts.env_id, opts.quick, opts.timeout)
-            row.update(env_cache[layout])
-            kind = "learner_pqn" if spec["script"] == "pqn" else "learner_dqn"
-            row.update(run_worker(kind, spec, opts.env_id, opts.quick, opts.timeout))
-            row["bound_sps"] = 1.0 / (1.0 / row["env_sps"] + 1.0 / row["learner_sps"])
-            row.update(run_e2e(spec, opts.env_id, sizes, opts.timeout))
-            row["efficiency"] = row["e2e_sps"] / row["bound_sps"]
-            row["gflops"] = row["flops_per_step"] * row["e2e_sps"] / 1e9
-            row["peak_share"] = row["gflops"] / meta["peak"][spec["precision"]]
-        except Exception as e:  # keep measuring the other rows
-            row["error"] = f"{type(e).__name__}: {e}"
-        print(f"{spec['row']}: " + ", ".join(f"{k} {row[k]:,.1f}" for k in
-              ("env_sps", "learner_sps", "bound_sps", "e2e_sps") if k in row)
-              + (f", efficiency {row['efficiency']:.0%}" if "efficiency" in row else "")
-              + (f"  [{row['error']}]" if "error" in row else ""), flush=True)
-    meta["load_end"] = load()
+    cores = os.cpu_count() or 1
+    meta = dict(machine=machine(device), device=device, load_start=fmt_load(load_start), load_avg_start=load_start,
+                mode="quick" if opts.quick else "full", env_id=opts.env_id, date=time.strftime("%Y-%m-%d %H:%M"),
+                sizes=dataclasses.asdict(sizes))
+    early = judge_conditions({}, None, load_start, None, cores, None)
+    if early:
+        print(f"warning: {early[0]}", flush=True)
+    rows, stopped = [], None
+    try:
+        meta["peak_start"] = run_worker("peak", {}, opts.env_id, opts.quick, opts.timeout, device)
+        print(f"matmul peak before the rows: {fmt_peak(meta['peak_start'])} GFLOP/s", flush=True)
+        env_cache = {}
+        for spec in specs:
+            row = dict(spec, switches=spec["row"].split(":", 2)[2])
+            rows.append(row)
+            if not (ROOT / f"{spec['module']}.py").exists():
+                row["status"] = "not present"
+                print(f"{spec['row']}: not present", flush=True)
+                continue
+            try:
+                # The VecEnv is one shared class: measure each (training envs, eval envs) layout once.
+                args = importlib.import_module(spec["module"]).Args()
+                layout = (args.num_envs, args.num_eval_envs)
+                if layout not in env_cache:
+                    env_cache[layout] = run_worker("env", spec, opts.env_id, opts.quick, opts.timeout, device)
+                row.update(env_cache[layout])
+                kind = "learner_pqn" if spec["script"] == "pqn" else "learner_dqn"
+                row.update(run_worker(kind, spec, opts.env_id, opts.quick, opts.timeout, device))
+                row["bound_sps"] = 1.0 / (1.0 / row["env_sps"] + 1.0 / row["learner_sps"])
+                row.update(run_e2e(spec, opts.env_id, sizes, opts.timeout, device))
+                row["efficiency"] = row["e2e_sps"] / row["bound_sps"]
+                row["efficiency_artefact"] = is_artefact(row["efficiency"])
+                row["gflops"] = row["flops_per_step"] * row["e2e_sps"] / 1e9
+            except Exception as e:  # keep measuring the other rows
+                row["error"] = f"{type(e).__name__}: {e}"
+            print(progress(row), flush=True)
+        meta["peak_end"] = run_worker("peak", {}, opts.env_id, opts.quick, opts.timeout, device)
+        print(f"matmul peak after the rows: {fmt_peak(meta['peak_end'])} GFLOP/s", flush=True)
+    except Stopped:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # write what was measured
+        measured = {r["row"] for r in rows}
+        if rows and not any(k in rows[-1] for k in ("status", "error", "efficiency")):
+            rows[-1]["error"] = "stopped (SIGTERM) while measuring"
+        rows += [dict(s, switches=s["row"].split(":", 2)[2], status="not run (stopped)") for s in specs
+                 if s["row"] not in measured]
+        stopped = f"the run was stopped (SIGTERM) after {sum('efficiency' in r for r in rows)} of {len(specs)} rows"
+        stopped += "; the peak after the rows was not measured" if "peak_start" in meta else "; no peak was measured"
+        print(f"warning: {stopped}", flush=True)
+    meta.setdefault("peak_start", {})
+    meta["peak"] = combined_peak(meta["peak_start"], meta.get("peak_end"))
+    for row in rows:
+        if "gflops" in row and meta["peak"]:
+            row["peak_share"] = row["gflops"] / peak_for(meta["peak"], row["precision"])
+    load_end = load_average()
+    meta.update(load_end=fmt_load(load_end), load_avg_end=load_end,
+                others_cpu_share=others_cpu_share(cpu_start, cpu_sample()))
+    meta["warnings"] = (judge_conditions(meta["peak_start"], meta.get("peak_end"), load_start, load_end, cores,
+                                         meta["others_cpu_share"]) + judge_rows(rows) + ([stopped] if stopped else []))
+    meta["trusted"] = not meta["warnings"]
     meta["duration_s"] = time.time() - started
     table = markdown(meta, rows)
-    print("\n" + table + f"\n\n({meta['duration_s']:.0f} s)")
+    print("\n" + table + f"\n\n({meta['duration_s']:.0f} s)", flush=True)
     pathlib.Path(opts.json).write_text(json.dumps(dict(meta=meta, rows=rows), indent=2) + "\n")
     pathlib.Path(opts.markdown).write_text(table + "\n")
+    code = exit_code(meta["warnings"], opts.strict)
+    if code:
+        print(f"error: --strict: this run cannot be trusted ({len(meta['warnings'])} warning(s), the table's first line)",
+              file=sys.stderr)
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,276 @@
+"""benchmarks/speed.py judges its own conditions, and benchmarks/gpu_check.sh refuses a machine without a GPU.
+
+The judging is tested as pure functions on made-up peaks, loads and rows, and main() with its workers
+replaced by fakes: nothing here times anything real.
+"""
+
+import importlib.util
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from conftest import ROOT
+
+spec = importlib.util.spec_from_file_location("speed", ROOT / "benchmarks" / "speed.py")
+speed = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(speed)
+
+PEAK = {"fp32": 100.0, "bf16": 400.0}
+IDLE = [0.1, 0.2, 0.2]
+
+
+# --------------------------------------------------------------------------------------------------
+# The pure judges.
+# --------------------------------------------------------------------------------------------------
+def test_steady_conditions_pass():
+    assert speed.judge_conditions(PEAK, {"fp32": 90.0, "bf16": 420.0}, IDLE, [1.9, 1.0, 0.5], 2, 0.02) == []
+
+
+def test_peaks_that_disagree_are_named():
+    (warning,) = speed.judge_conditions(PEAK, {"fp32": 40.0, "bf16": 390.0}, IDLE, IDLE, 2, 0.0)
+    assert "fp32" in warning and "100 GFLOP/s before" in warning and "40 after" in warning and "60.0%" in warning
+    assert "bf16" not in warning  # 2.5% apart: within the tolerance
+    # Just inside and just outside 15% of the larger, either way round.
+    assert speed.judge_conditions({"fp32": 100.0}, {"fp32": 85.5}, IDLE, IDLE, 2, 0.0) == []
+    assert len(speed.judge_conditions({"fp32": 84.0}, {"fp32": 100.0}, IDLE, IDLE, 2, 0.0)) == 1
+    # No peak after the rows (a stopped run): nothing to compare.
+    assert speed.judge_conditions(PEAK, None, IDLE, IDLE, 2, 0.0) == []
+
+
+def test_a_busy_start_is_named():
+    (warning,) = speed.judge_conditions(PEAK, PEAK, [1.95, 1.2, 0.6], IDLE, 2, 0.0)
+    assert "busy machine" in warning and "1.95 at the start on 2 cores" in warning and "limit 1.00" in warning
+    assert speed.judge_conditions(PEAK, PEAK, [1.0, 1.0, 1.0], IDLE, 2, 0.0) == []  # at the limit: not above it
+    assert speed.judge_conditions(PEAK, PEAK, [7.0, 7.0, 7.0], IDLE, 16, 0.0) == []  # 16 cores allow 8
+
+
+def test_other_processes_during_the_rows_are_named():
+    (warning,) = speed.judge_conditions(PEAK, PEAK, IDLE, [3.9, 2.0, 1.0], 2, 0.48)
+    assert "other processes took 48% of the CPU time" in warning and "load at the end 3.90" in warning
+    # The end load alone is not judged where the CPU share is known: it holds this run's own workers.
+    assert speed.judge_conditions(PEAK, PEAK, IDLE, [2.0, 1.5, 1.0], 2, 0.03) == []
+    # Without /proc/stat (share None) the end load is judged, allowing `cores` of this run's own threads.
+    assert speed.judge_conditions(PEAK, PEAK, IDLE, [2.9, 2.0, 1.0], 2, None) == []
+    assert "3.10 at the end" in speed.judge_conditions(PEAK, PEAK, IDLE, [3.1, 2.0, 1.0], 2, None)[0]
+
+
+def test_others_cpu_share_from_samples():
+    start = dict(wall=100.0, machine=1000.0, cpus=2, own=50.0)
+    # 10 s on 2 CPUs = 20 CPU s; the machine was busy 16 s of which 6 were this run's: others took 10 of 20.
+    assert speed.others_cpu_share(start, dict(wall=110.0, machine=1016.0, cpus=2, own=56.0)) == pytest.approx(0.5)
+    assert speed.others_cpu_share(start, dict(wall=110.0, machine=1006.0, cpus=2, own=56.5)) == 0.0  # tick rounding
+    assert speed.others_cpu_share(dict(start, machine=None), dict(wall=110.0, machine=None, cpus=None, own=56.0)) is None
+    sample = speed.cpu_sample()  # the real reading has the fields the judge needs
+    assert set(sample) == {"wall", "machine", "cpus", "own"} and sample["own"] > 0
+
+
+def test_efficiency_above_110_percent_is_an_artefact():
+    assert speed.efficiency_text(0.93) == "93%"
+    assert speed.efficiency_text(1.10) == "110%"  # the limit itself is a result
+    assert speed.efficiency_text(1.18) == "118%*"
+    assert speed.efficiency_text(None) == "–"
+    rows = [dict(row="pqn:hadamax:fp32", efficiency=10.76), dict(row="pqn:nature:fp32", efficiency=0.9),
+            dict(row="dqn:nature:fp32", efficiency=20.69), dict(row="c51:nature:fp32", status="not present")]
+    (warning,) = speed.judge_rows(rows)
+    assert "measurement artefact" in warning and "pqn:hadamax:fp32 (1076%)" in warning and "dqn:nature:fp32 (2069%)" in warning
+    assert "pqn:nature:fp32" not in warning
+    assert speed.judge_rows(rows[1:2]) == []
+
+
+def test_strict_exit_code():
+    assert speed.exit_code(["busy machine: ..."], strict=True) == speed.STRICT_EXIT != 0
+    assert speed.exit_code(["busy machine: ..."], strict=False) == 0
+    assert speed.exit_code([], strict=True) == 0
+
+
+def table_row(**extra):
+    row = dict(speed.parse_row("pqn:hadamax:fp32"), switches="fp32", env_sps=3000.0, learner_sps=1000.0,
+               bound_sps=750.0, e2e_sps=700.0, efficiency=0.93, flops_per_step=2.2e9, gflops=198.0, peak_share=0.4,
+               peak_rss_mb=1500.0)
+    return row | extra
+
+
+def test_the_table_says_so_in_its_first_line():
+    meta = dict(machine="test machine", peak_start=PEAK, peak_end={"fp32": 40.0, "bf16": 390.0}, peak=PEAK,
+                load_start="1.95 1.20 0.60", load_end="2.00 1.50 1.00", others_cpu_share=0.3, mode="quick",
+                env_id="Breakout-v5", date="today")
+    rows = [table_row(efficiency=1.18), table_row(row="pqn:nature:fp32", module="pqn_hadamax", encoder="nature")]
+    meta["warnings"] = speed.judge_conditions(PEAK, meta["peak_end"], [1.95, 1.2, 0.6], [2.0, 1.5, 1.0], 2, 0.3) \
+        + speed.judge_rows(rows)
+    lines = speed.markdown(meta, rows).splitlines()
+    assert lines[0].startswith("WARNING: this run cannot be trusted: the fp32 matmul peak was 100 GFLOP/s before")
+    assert "1.95 at the start" in lines[0] and "30% of the CPU time" in lines[0] and "(118%)" in lines[0]
+    assert "before the rows: fp32 100, bf16 400; after: fp32 40, bf16 390" in lines[2]
+    assert "| 750 | 700 | 118%* | 2.200 |" in "\n".join(lines)  # flagged in the cell, not a plain result
+    assert "| 750 | 700 | 93% | 2.200 |" in "\n".join(lines)
+    assert any(line.startswith("\\* Above 110%") and "artefact" in line for line in lines)
+
+
+def test_a_trusted_table_keeps_its_format():
+    meta = dict(machine="test machine", peak_start=PEAK, peak_end=PEAK, peak=PEAK, load_start="0.10 0.20 0.20",
+                load_end="1.90 1.00 0.50", others_cpu_share=0.01, mode="quick", env_id="Breakout-v5", date="today",
+                warnings=[])
+    table = speed.markdown(meta, [table_row()])
+    assert table.startswith("Machine: test machine.") and "WARNING" not in table and "Above 110%" not in table
+    assert "| pqn_hadamax.py | hadamax | fp32 | 3,000 | 1,000 | 750 | 700 | 93% | 2.200 | 198.0 | 40% | 1,500 |" in table
+
+
+# --------------------------------------------------------------------------------------------------
+# main() with fake workers: the warnings reach the JSON and --strict's exit status.
+# --------------------------------------------------------------------------------------------------
+def fake_run(monkeypatch, tmp_path, peaks, loads, busy_cpu_s, e2e_sps, strict, rows=("pqn:hadamax:fp32",),
+             stop_at=None):
+    """speed.main() over fake measurements. peaks/loads: before and after; busy_cpu_s: CPU seconds the
+    machine spent beyond this run's own over the 10 fake seconds of the run (2 CPUs); stop_at: the kind of
+    worker call that gets SIGTERM. Returns (exit status, the JSON, the table)."""
+    peaks, loads = iter(peaks), iter(loads)
+    samples = iter([dict(wall=0.0, machine=0.0, cpus=2, own=0.0), dict(wall=10.0, machine=busy_cpu_s, cpus=2, own=0.0)])
+    calls = []
+
+    def worker(kind, spec, env_id, quick, timeout, device="cpu"):
+        calls.append(kind)
+        if kind == stop_at and calls.count(kind) == 2:
+            raise speed.Stopped()
+        if kind == "peak":
+            return next(peaks)
+        if kind == "env":
+            return dict(env_sps=1000.0, num_envs=128, num_eval_envs=8)
+        return dict(learner_sps=1000.0, flops_per_step=1e9, act_share=0.5)
+
+    monkeypatch.setattr(speed, "run_worker", worker)
+    monkeypatch.setattr(speed, "run_e2e", lambda *a, **k: dict(e2e_sps=e2e_sps, e2e_steps=512, e2e_wall_s=1.0))
+    monkeypatch.setattr(speed, "load_average", lambda: next(loads))
+    monkeypatch.setattr(speed, "cpu_sample", lambda: next(samples))
+    monkeypatch.setattr(speed, "machine", lambda device="cpu": "fake machine")
+    monkeypatch.setattr(speed.os, "cpu_count", lambda: 2)
+    argv = ["speed.py", "--quick", "--device", "cpu", "--rows", *rows, "--json", str(tmp_path / "s.json"),
+            "--markdown", str(tmp_path / "s.md")] + (["--strict"] if strict else [])
+    monkeypatch.setattr(sys, "argv", argv)
+    handler = signal.getsignal(signal.SIGTERM)  # main() installs its own (and ignores SIGTERM once stopped)
+    try:
+        with pytest.raises(SystemExit) as exit_info:
+            speed.main()
+    finally:
+        signal.signal(signal.SIGTERM, handler)
+    return exit_info.value.code, json.loads((tmp_path / "s.json").read_text()), (tmp_path / "s.md").read_text()
+
+
+def test_main_untrusted_strict_exits_non_zero(monkeypatch, tmp_path, capsys):
+    code, result, table = fake_run(monkeypatch, tmp_path, [PEAK, {"fp32": 40.0, "bf16": 400.0}],
+                                   [[1.9, 1.0, 0.5], [3.5, 2.0, 1.0]], busy_cpu_s=8.0, e2e_sps=590.0, strict=True)
+    assert code == speed.STRICT_EXIT
+    meta, (row,) = result["meta"], result["rows"]
+    assert meta["trusted"] is False and len(meta["warnings"]) == 4, meta["warnings"]
+    assert meta["peak_start"] == PEAK and meta["peak_end"]["fp32"] == 40.0 and meta["peak"] == PEAK
+    assert meta["load_avg_start"] == [1.9, 1.0, 0.5] and meta["others_cpu_share"] == pytest.approx(0.4)
+    assert row["efficiency"] == pytest.approx(590 / 500) and row["efficiency_artefact"] is True
+    assert table.splitlines()[0].startswith("WARNING: this run cannot be trusted:")
+    assert "118%*" in table
+    assert "error: --strict" in capsys.readouterr().err
+
+
+def test_main_untrusted_without_strict_still_records(monkeypatch, tmp_path):
+    code, result, table = fake_run(monkeypatch, tmp_path, [PEAK, PEAK], [[1.9, 1.0, 0.5], IDLE], busy_cpu_s=0.0,
+                                   e2e_sps=450.0, strict=False)
+    assert code == 0 and result["meta"]["trusted"] is False
+    (warning,) = result["meta"]["warnings"]
+    assert "1.90 at the start" in warning and table.startswith("WARNING:")
+
+
+def test_main_trusted_strict_exits_zero(monkeypatch, tmp_path):
+    code, result, table = fake_run(monkeypatch, tmp_path, [PEAK, {"fp32": 95.0, "bf16": 410.0}],
+                                   [IDLE, [1.9, 1.0, 0.5]], busy_cpu_s=0.5, e2e_sps=450.0, strict=True)
+    assert code == 0 and result["meta"]["trusted"] is True and result["meta"]["warnings"] == []
+    assert result["meta"]["peak"] == {"fp32": 100.0, "bf16": 410.0}  # % peak against the better of the two
+    assert result["rows"][0]["peak_share"] == pytest.approx(1e9 * 450 / 1e9 / 100.0)
+    assert table.startswith("Machine: fake machine.") and "| 90% |" in table
+
+
+def test_main_stopped_writes_what_it_measured(monkeypatch, tmp_path):
+    rows = ("pqn:hadamax:fp32", "pqn:nature:fp32", "pqn:hadamax:bf16")
+    code, result, table = fake_run(monkeypatch, tmp_path, [PEAK], [IDLE, IDLE], busy_cpu_s=0.0, e2e_sps=450.0,
+                                   strict=True, rows=rows, stop_at="learner_pqn")
+    assert code == speed.STRICT_EXIT
+    first, second, third = result["rows"]
+    assert first["efficiency"] == pytest.approx(0.9) and "stopped" in second["error"]
+    assert third["status"] == "not run (stopped)"
+    assert "stopped (SIGTERM) after 1 of 3 rows; the peak after the rows was not measured" in result["meta"]["warnings"][-1]
+    assert "| pqn_hadamax.py | hadamax | bf16 | not run (stopped) |" in table
+
+
+def test_cuda_flags_and_peak_lookup():
+    mod_args = speed.import_script("pqn_hadamax").Args()
+    flags, _ = speed.e2e_flags(speed.parse_row("pqn:hadamax:tf32+compile"), "Pong-v5", speed.QUICK, mod_args, "cuda")
+    assert "--cuda" in flags and "--no-cuda" not in flags and flags[flags.index("--precision") + 1] == "tf32"
+    flags, _ = speed.e2e_flags(speed.parse_row("pqn:hadamax:fp32"), "Pong-v5", speed.QUICK, mod_args)
+    assert "--no-cuda" in flags
+    assert speed.peak_for({"fp32": 100.0, "bf16": 400.0}, "tf32") == 100.0  # the CPU has no TF32
+    assert speed.peak_for({"fp32": 50.0, "tf32": 400.0, "bf16": 800.0}, "tf32") == 400.0
+    speed.sync("cpu")  # nothing to wait for on the CPU
+
+
+# --------------------------------------------------------------------------------------------------
+# benchmarks/gpu_check.sh here, where no GPU is visible.
+# --------------------------------------------------------------------------------------------------
+GPU_CHECK = ROOT / "benchmarks" / "gpu_check.sh"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is visible: the check would run")
+def test_gpu_check_refuses_without_a_gpu(tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.run(["bash", str(GPU_CHECK), str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and proc.stdout == ""
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("error: no CUDA GPU is visible to torch ") and "is_available() is False" in line
+    assert not out.exists()  # nothing written
+
+
+def test_gpu_check_names_a_missing_wheels_folder(tmp_path):
+    shadow = tmp_path / "shadow" / "gymnasium"  # this Python then lacks gymnasium, as the GPU image does
+    shadow.mkdir(parents=True)
+    (shadow / "__init__.py").write_text("raise ImportError('hidden by the test')\n")
+    env = dict(os.environ, PYTHONPATH=str(tmp_path / "shadow"), GPU_CHECK_WHEELS=str(tmp_path / "no_wheels"),
+               PYTHON=sys.executable)
+    proc = subprocess.run(["bash", str(GPU_CHECK), "--install-only", str(tmp_path / "out")], capture_output=True,
+                          text=True, timeout=120, env=env)
+    assert proc.returncode != 0 and proc.stdout == ""
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("error:") and f"no wheels folder at {tmp_path / 'no_wheels'}" in line
+    assert "header of benchmarks/gpu_check.sh" in line and f"Python {sys.version_info[0]}.{sys.version_info[1]}" in line
+
+
+def test_gpu_check_header_lists_every_dependency():
+    """Every distribution gymnasium, ale-py, tyro and tensorboard pull in here (extras aside) is named in
+    the header's download instructions, and so is every non-stdlib import of the scripts."""
+    from importlib import metadata
+
+    from packaging.requirements import Requirement
+
+    header = "\n".join(line for line in GPU_CHECK.read_text().splitlines() if line.startswith("#")).lower()
+    assert "pip download --only-binary=:all:" in header and "--python-version" in header
+    assert "--no-index" in header and "--find-links" in header
+    seen, todo = set(), ["gymnasium", "ale-py", "tyro", "tensorboard"]
+    while todo:
+        name = todo.pop()
+        key = re.sub(r"[-_.]+", "-", name).lower()
+        if key in seen:
+            continue
+        seen.add(key)
+        for text in metadata.requires(name) or []:
+            req = Requirement(text)
+            if req.marker is None or req.marker.evaluate({"extra": ""}):
+                todo.append(req.name)
+    missing = sorted(k for k in seen if k not in header and k.replace("-", "_") not in header)
+    assert not missing, f"not in gpu_check.sh's header: {missing}"
+    imports = set()
+    for script in ["pqn_hadamax.py", "dqn_hadamax.py", "c51_hadamax.py", "rainbow_hadamax.py", "benchmarks/speed.py"]:
+        imports |= set(re.findall(r"^\s*(?:import|from)\s+(\w+)", (ROOT / script).read_text(), re.M))
+    third_party = imports - set(sys.stdlib_module_names) - {"torch", "pqn_hadamax", "__future__"}
+    named = {"gymnasium", "ale_py", "tyro", "tensorboard", "numpy", "moviepy", "wandb"}
+    assert third_party <= named, third_party - named
