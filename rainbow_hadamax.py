@@ -57,11 +57,13 @@ class Args:
     wandb_entity: str | None = None
     """the Weights and Biases entity (team)"""
     capture_video: bool = False
-    """if toggled, save videos of the final greedy evaluation to `videos/{run_name}` (needs `pip install moviepy`)"""
+    """if toggled, save an RGB video of the first game of the final evaluation to `videos/{run_name}` (needs --save-model and `pip install moviepy`)"""
     save_model: bool = False
     """if toggled, save the weights and args to `runs/{run_name}` and evaluate them greedily"""
     eval_episodes: int = 10
-    """number of greedy games played by the evaluation after `--save-model`"""
+    """number of games played by the evaluation after `--save-model`"""
+    eval_epsilon: float = 0.01
+    """the epsilon of the eval envs and of the final evaluation (CleanRL evaluates at its end-e, 0.01)"""
 
     # Environment
     env_id: str = "Breakout-v5"
@@ -70,8 +72,8 @@ class Args:
     """total agent steps over all training envs (Atari frames = 4 x agent steps)"""
     num_envs: int = 1
     """the number of parallel training environments (each vector step adds num_envs transitions)"""
-    num_eval_envs: int = 4
-    """the number of extra environments played greedily alongside training (logged as eval/episodic_return)"""
+    num_eval_envs: int = 0
+    """the number of extra environments played at --eval-epsilon alongside training (logged as eval/episodic_return; CleanRL runs none)"""
 
     # Encoder
     encoder: Literal["hadamax", "nature", "impala"] = "hadamax"
@@ -84,8 +86,8 @@ class Args:
     """ablation switch: the Hadamax activation (tanh-approximated GELU, or ReLU)"""
     depth: Literal[3, 5, 7] = 3
     """Hadamax conv layers: 5 or 7 duplicate blocks 2 and 3 (without pooling the duplicates)"""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """the compute precision: bf16 runs the network under autocast (weights and optimizer stay fp32)"""
+    precision: Literal["tf32", "fp32", "bf16"] = "tf32"
+    """tf32: TensorFloat-32 matmuls and convs on a GPU (the paper's JAX default); fp32: strict IEEE; bf16: autocast (on the CPU tf32 is fp32)"""
     checkpoint_every: int = 0
     """agent steps between checkpoints to runs/{run_name}/checkpoint.pt, written atomically (0: none)"""
     resume: str | None = None
@@ -513,13 +515,23 @@ def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, acti
     return MLPEncoder(obs_shape[0], hadamard=hadamard, activation=activation)
 
 
-def check_encoder_args(args) -> None:
-    """The ablation switches shape Hadamax alone: refuse them with another encoder instead of ignoring them."""
+def check_shared_args(args) -> None:
+    """Refuse, in one line, flags that every script shares and that cannot work together."""
+    # The ablation switches shape Hadamax alone: refused with another encoder instead of being ignored.
     changed = [flag for flag, is_default in (("--no-hadamard", args.hadamard), ("--no-maxpool", args.maxpool),
                                              (f"--activation {args.activation}", args.activation == "gelu"),
                                              (f"--depth {args.depth}", args.depth == 3)) if not is_default]
     if args.encoder != "hadamax" and changed:
         raise SystemExit(f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax.")
+    if not 0.0 <= args.eval_epsilon <= 1.0:
+        raise SystemExit(f"error: --eval-epsilon must lie in [0, 1], got {args.eval_epsilon}.")
+    if args.capture_video and not args.save_model:
+        raise SystemExit("error: --capture-video records the final evaluation, which --save-model runs; add --save-model.")
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401
+        except ImportError:
+            raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
 
 
 def tune_malloc():
@@ -539,6 +551,22 @@ def pick_device(cuda: bool) -> torch.device:
     if cuda and not torch.cuda.is_available():
         print("warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)", file=sys.stderr)
     return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+
+
+def set_precision(precision: str, device: torch.device) -> str:
+    """Sets the float32 math of matmuls and convolutions; returns how the network computes, for the log.
+
+    On a GPU, tf32 and bf16 allow TensorFloat-32 (what JAX/XLA, which the paper's PQN ran on, uses by default
+    on A100-class GPUs), and fp32 asks for strict IEEE fp32. The CPU has no TF32: fp32 and tf32 are the same.
+    """
+    if device.type == "cuda":
+        mode = "ieee" if precision == "fp32" else "tf32"
+        torch.backends.cuda.matmul.fp32_precision = mode
+        torch.backends.cudnn.conv.fp32_precision = mode
+        float32 = "TF32 matmuls and convolutions" if mode == "tf32" else "strict IEEE fp32"
+    else:
+        float32 = "fp32 (no TF32 on the CPU)"
+    return f"{float32}, network under bf16 autocast" if precision == "bf16" else float32
 
 
 def save_atomically(obj, path: str):
@@ -1104,8 +1132,12 @@ class PrioritizedReplay:
             self.tree.update(np.asarray(indices)[finite], priorities[finite] ** self.alpha)
 
 
+RELAUNCH = "cleanrl"  # play after a life loss goes on as with CleanRL's wrappers: NOOP, FIRE, 2 (see VecEnv)
+
+
 def check_args(args: Args):
     """Refuse settings that cannot work before any env or network is built."""
+    check_shared_args(args)
     for name in ("total_timesteps", "num_envs", "buffer_size", "batch_size", "learning_starts", "train_frequency",
                  "target_network_frequency", "n_step", "eval_episodes"):
         if getattr(args, name) <= 0:
@@ -1154,24 +1186,81 @@ def compile_networks(q_network: RainbowNetwork, target_network: RainbowNetwork, 
             torch.compile(q_network.q_values, mode=mode))
 
 
-def evaluate(model: nn.Module, env_id: str, episodes: int, seed: int, device: torch.device,
-             autocast_dtype=None, capture_frames: bool = False):
-    """Greedy whole-game scores of `model` with the noise off; also the first game's frames when asked."""
+class GameRecorder:
+    """RGB frames of real play of env 0 of an Atari VecEnv, up to the end of its first game.
+
+    ale-py's vector env returns only the 84x84 network input, so an ALE emulator of the same ROM beside it
+    replays env 0's reset (FIRE where the game has it, then the no-ops its frame count shows) and every
+    executed action frame by frame. Without sticky actions the emulator is deterministic, so it plays the
+    same game; its rewards and lives are checked against the env's at every step, and recording stops with
+    a warning if they ever disagree.
+    """
+
+    def __init__(self, envs: VecEnv, rom: str):
+        from ale_py import ALEInterface, Action, LoggerMode, roms
+
+        ALEInterface.setLoggerMode(LoggerMode.Error)
+        self.ale = ALEInterface()
+        self.ale.setFloat("repeat_action_probability", ATARI_SETTINGS["repeat_action_probability"])
+        self.ale.loadROM(roms.get_rom_path(rom))
+        self.minimal_actions = list(self.ale.getMinimalActionSet())
+        self.ale.reset_game()
+        reset_frames = int(envs.episode_frame[0])
+        if ATARI_SETTINGS["use_fire_reset"] and Action.FIRE in self.minimal_actions:
+            self.ale.act(Action.FIRE)
+            reset_frames -= 1
+        for _ in range(reset_frames):
+            self.ale.act(Action.NOOP)
+        self.frames = [self.ale.getScreenRGB()]
+        self.recording = True
+
+    def step(self, action: int, reward: float, lives: int, game_over: bool):
+        """Plays env 0's executed action; reward, lives and game_over are what the env reported for it."""
+        if not self.recording:
+            return
+        played = 0.0
+        for _ in range(ATARI_SETTINGS["frameskip"]):
+            played += self.ale.act(self.minimal_actions[action])
+            if self.ale.game_over():
+                break
+        if played != reward or self.ale.game_over() != game_over or (not game_over and self.ale.lives() != lives):
+            print("warning: the video's emulator fell out of step with the env; the video stops here", file=sys.stderr)
+            self.recording = False
+            return
+        self.frames.append(self.ale.getScreenRGB())
+        self.recording = not game_over
+
+
+def evaluate(q_values, env_id: str, episodes: int, seed: int, device: torch.device, epsilon: float,
+             relaunch: str, bf16: bool = False, record: bool = False) -> tuple[list[float], list[np.ndarray]]:
+    """Whole-game scores of epsilon-greedy play on `q_values` (a batch of observations -> Q-values), and
+    with `record` the RGB frames of the first game of env 0 (Atari only).
+
+    Each of min(episodes, 8) envs plays a fixed share of the games and all of them are waited for: keeping
+    the first `episodes` games to end would favour short games (an env can end two or three short games
+    while another plays one long one).
+    """
     num_envs = min(episodes, 8)
-    envs = VecEnv(env_id, num_envs, seed, life_loss=False)
+    quota = np.full(num_envs, episodes // num_envs)
+    quota[: episodes % num_envs] += 1
+    envs = VecEnv(env_id, num_envs, seed, life_loss=False, relaunch=relaunch)
     obs = envs.reset()
-    scores, frames = [], []
-    model.eval()
-    while len(scores) < episodes:
-        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=autocast_dtype is not None):
-            actions = model.q_values(torch.as_tensor(obs, device=device)).argmax(1).cpu().numpy()
-        if capture_frames and not scores and envs.is_atari:
-            frames.append(obs[0, -1])
-        obs, _, _, _, _, (ended, game_scores, _) = envs.step(actions)
-        scores += game_scores.tolist()
+    recorder = GameRecorder(envs, atari_rom(env_id)) if record and envs.is_atari else None
+    rng = np.random.default_rng(seed)
+    scores = [[] for _ in range(num_envs)]
+    while any(len(env_scores) < n for env_scores, n in zip(scores, quota)):
+        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
+            actions = q_values(torch.as_tensor(obs, device=device)).argmax(1).cpu().numpy()
+        explore = rng.random(num_envs) < epsilon
+        actions = np.where(explore, rng.integers(0, envs.num_actions, num_envs), actions)
+        obs, reward, _, _, _, (ended, game_scores, _), executed = envs.step(actions)
+        if recorder:
+            recorder.step(int(executed[0]), float(reward[0]), int(envs.lives[0]), 0 in ended)
+        for env_index, score in zip(ended, game_scores):
+            if len(scores[env_index]) < quota[env_index]:
+                scores[env_index].append(float(score))
     envs.close()
-    model.train()
-    return scores[:episodes], frames
+    return [score for env_scores in scores for score in env_scores], recorder.frames if recorder else []
 
 
 def format_duration(seconds: float) -> str:
@@ -1200,12 +1289,8 @@ if __name__ == "__main__":
         checkpoint = load_checkpoint(args.resume, os.path.basename(__file__))
         args = Args(**(checkpoint["args"] | {"resume": args.resume}))
     check_args(args)
-    if args.capture_video:
-        try:
-            import moviepy  # noqa: F401
-        except ImportError:
-            raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
     device = pick_device(args.cuda)
+    precision_note = set_precision(args.precision, device)
     run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
     if checkpoint:
         run_name = checkpoint["run_name"]
@@ -1218,7 +1303,7 @@ if __name__ == "__main__":
 
     # Training and greedy (noise-off) eval envs share one vector (the eval ones are the last num_eval_envs).
     n = args.num_envs
-    envs = VecEnv(args.env_id, n + args.num_eval_envs, args.seed)
+    envs = VecEnv(args.env_id, n + args.num_eval_envs, args.seed, relaunch=RELAUNCH)
     obs_shape = envs.single_observation_space.shape
     if device.type == "cpu" and len(obs_shape) == 1:
         # The MLP's layers at batch 32 are too small to split across threads: one thread is several times
@@ -1246,7 +1331,7 @@ if __name__ == "__main__":
     num_params = sum(p.numel() for p in q_network.parameters())
     print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, replay memory "
           f"{replay_bytes(n * memory.ring, memory.frame_shape, memory.frames.dtype) / 1e9:.2f} GB, "
-          f"{args.total_timesteps:,} agent steps on {device}")
+          f"{args.total_timesteps:,} agent steps on {device}, {precision_note}")
 
     if args.track:
         import wandb
@@ -1301,7 +1386,10 @@ if __name__ == "__main__":
         iteration += 1
         with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
             actions = acting_pass(torch.as_tensor(obs, device=device), n).argmax(1).cpu().numpy()
-        next_obs, reward, terminated, truncated, final_obs, (ended, scores, lengths) = envs.step(actions)
+        if args.num_eval_envs and args.eval_epsilon:  # the noise explores for the training envs; epsilon for eval ones
+            explore = np.random.random(args.num_eval_envs) < args.eval_epsilon
+            actions[n:] = np.where(explore, np.random.randint(0, envs.num_actions, args.num_eval_envs), actions[n:])
+        next_obs, reward, terminated, truncated, final_obs, (ended, scores, lengths), actions = envs.step(actions)
         reset = np.zeros(n, dtype=bool)
         reset[ended[ended < n]] = True  # the envs that began a new game (final_obs holds their real last obs)
         train_reward = np.sign(reward[:n]) if envs.is_atari else reward[:n]
@@ -1400,16 +1488,17 @@ if __name__ == "__main__":
         save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": envs.num_actions,
                          "script": os.path.basename(__file__)}, model_path)
         print(f"model saved to {model_path}")
-        scores, frames = evaluate(q_network, args.env_id, args.eval_episodes, args.seed + 10_000, device,
-                                  torch.bfloat16 if use_bf16 else None, capture_frames=args.capture_video)
+        scores, frames = evaluate(lambda x: q_network.q_values(x, noise=False), args.env_id, args.eval_episodes,
+                                  args.seed + 10_000, device, args.eval_epsilon, RELAUNCH, use_bf16,
+                                  record=args.capture_video)
         for i, score in enumerate(scores):
             writer.add_scalar("eval/final_episodic_return", score, i)
         with open(f"runs/{run_name}/eval.json", "w") as f:
             json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
-        print(f"greedy evaluation over {len(scores)} games: mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
+        print(f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon} (noise off): "
+              f"mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
         if args.capture_video and frames:
             from gymnasium.utils.save_video import save_video
 
-            save_video([np.repeat(f[..., None], 3, axis=2) for f in frames], f"videos/{run_name}", fps=15,
-                       name_prefix="eval")
+            save_video(frames, f"videos/{run_name}", fps=15, name_prefix="eval")
     writer.close()

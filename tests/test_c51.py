@@ -153,7 +153,7 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
     assert (run_dir / "c51_hadamax.pt").exists() and (run_dir / "eval.json").exists()
     checkpoint = torch.load(run_dir / "c51_hadamax.pt", weights_only=False)
     assert checkpoint["args"]["n_atoms"] == 51 and checkpoint["script"] == "c51_hadamax.py"
-    assert "greedy evaluation over 1 games" in proc.stdout
+    assert "evaluation over 1 games at epsilon" in proc.stdout
 
 
 # The DQN test's setting (tests/test_dqn.py) with the support on [0, 100], the discounted returns of
@@ -161,7 +161,8 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
 CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--num-envs", "4", "--total-timesteps", "60000", "--buffer-size", "60000",
                   "--learning-starts", "1000", "--train-frequency", "2", "--target-network-frequency", "256",
                   "--batch-size", "64", "--learning-rate", "1e-3", "--anneal-lr", "--exploration-fraction", "0.16",
-                  "--end-e", "0.01", "--v-min", "0", "--v-max", "100", "--seed", "1", "--no-cuda"]
+                  "--end-e", "0.01", "--v-min", "0", "--v-max", "100", "--seed", "1", "--no-cuda",
+                  "--num-eval-envs", "4", "--eval-epsilon", "0"]  # greedy eval envs beside training
 
 
 @pytest.mark.slow

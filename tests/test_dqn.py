@@ -120,7 +120,7 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
     assert (run_dir / "dqn_hadamax.pt").exists() and (run_dir / "eval.json").exists()
     checkpoint = torch.load(run_dir / "dqn_hadamax.pt", weights_only=False)
     assert checkpoint["args"]["env_id"] == "Pong-v5" and checkpoint["script"] == "dqn_hadamax.py"
-    assert "greedy evaluation over 1 games" in proc.stdout
+    assert "evaluation over 1 games at epsilon" in proc.stdout
 
 
 # DQN on the Hadamard MLP (2 x 256), 60k agent steps from 4 envs. Rewards x 0.1 keep the Q-values near 10
@@ -130,7 +130,8 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
 CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--num-envs", "4", "--total-timesteps", "60000", "--buffer-size", "60000",
                   "--learning-starts", "1000", "--train-frequency", "2", "--target-network-frequency", "256",
                   "--batch-size", "64", "--learning-rate", "1e-3", "--anneal-lr", "--exploration-fraction", "0.16",
-                  "--end-e", "0.01", "--reward-scale", "0.1", "--seed", "1", "--no-cuda"]
+                  "--end-e", "0.01", "--reward-scale", "0.1", "--seed", "1", "--no-cuda",
+                  "--num-eval-envs", "4", "--eval-epsilon", "0"]  # greedy eval envs beside training
 
 
 @pytest.mark.slow

@@ -132,7 +132,7 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
     assert (run_dir / "pqn_hadamax.pt").exists() and (run_dir / "eval.json").exists()
     checkpoint = torch.load(run_dir / "pqn_hadamax.pt", weights_only=False)
     assert checkpoint["args"]["env_id"] == "Pong-v5"
-    assert "greedy evaluation over 1 games" in proc.stdout
+    assert "evaluation over 1 games at epsilon" in proc.stdout
 
 
 # The published PQN CartPole setting (SPEC 2) on the Hadamard MLP.

@@ -822,14 +822,15 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
     assert (run_dir / "rainbow_hadamax.pt").exists() and (run_dir / "eval.json").exists()
     checkpoint = torch.load(run_dir / "rainbow_hadamax.pt", weights_only=False)
     assert checkpoint["args"]["env_id"] == "Pong-v5" and checkpoint["num_actions"] == 6
-    assert "greedy evaluation over 1 games" in proc.stdout
+    assert "evaluation over 1 games at epsilon" in proc.stdout
 
 
 # CartPole-v1 on the Hadamard MLP. Discounted returns reach 1 / (1 - 0.99) = 100, hence the support [0, 100];
 # the rest is scaled down from Atari's defaults to a 30k-step task.
 CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--seed", "1", "--no-cuda", "--total-timesteps", "30000",
                   "--learning-starts", "1000", "--train-frequency", "2", "--target-network-frequency", "500",
-                  "--learning-rate", "1e-3", "--v-min", "0", "--v-max", "100", "--buffer-size", "30000"]
+                  "--learning-rate", "1e-3", "--v-min", "0", "--v-max", "100", "--buffer-size", "30000",
+                  "--num-eval-envs", "4", "--eval-epsilon", "0"]  # greedy eval envs beside training
 
 
 @pytest.mark.slow
