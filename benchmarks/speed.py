@@ -17,10 +17,15 @@ A row is script:encoder:switches (switches: fp32, tf32 or bf16, `+compile` for -
   (target forwards without gradient: one, two for Rainbow's double-Q; the online forward, backward,
   Adam step); their loss heads (projection, priorities) and replay sampling are left to end-to-end.
 - bound = 1 / (1/env-only + 1/learner-only): the rate of a loop that spends nothing beyond both.
-- end-to-end: the script run as a subprocess on a short real run (Breakout-v5). The rate is taken from
-  the wall times of its TensorBoard `charts/SPS` points: (last step - first step) / (last time -
-  first time). The first point is logged after the first update (PQN) or after learning starts plus
-  100 steps (DQN family), so start-up, compilation and warm-up fall before it and are excluded.
+- end-to-end: the script run as a subprocess on Breakout-v5.
+  PQN: the script as a user runs it, with its defaults (total steps, schedules, the 8 eval envs) and
+  only the row's encoder, precision, --compile and device set; the figure is the SPS of its own
+  progress line once at least 10 updates (40,960 agent steps) are done, the number a user sees
+  (start-up before the loop excluded, the first updates included), and the run is then stopped.
+  `steady` is the rate between its progress lines after the first update. --quick reads it after 2.
+  DQN family: a short run with learning starting early (the default 80,000 steps of acting would be
+  all it measured); the rate is taken from the wall times of its TensorBoard `charts/SPS` points after
+  learning starts plus 100 steps: (last step - first step) / (last time - first time).
 - efficiency = end-to-end / bound.
 - GFLOP/step: FlopCounterMode on one acting pass and one train step at the batch sizes used,
   per agent step; GFLOP/s = that x end-to-end rate; % peak is against a matmul measured in this run
@@ -60,6 +65,7 @@ import json
 import os
 import pathlib
 import platform
+import re
 import resource
 import signal
 import subprocess
@@ -85,7 +91,7 @@ class Sizes:
     --quick only shortens the rollout, so the bootstrap pass weighs a little more."""
     pqn_num_steps: int = 32
     pqn_updates_timed: int = 2  # learner-only, after one warm-up update
-    pqn_updates_e2e: int = 3  # end-to-end; the rate spans the updates after the first
+    pqn_updates_e2e: int = 10  # end-to-end: the script's progress line read once this many updates are done
     dqn_learning_starts: int = 200
     dqn_steps_after_start: int = 500  # SPS points every 100 iterations (Rainbow: every 100 gradient steps)
     rainbow_steps_after_start: int = 900
@@ -405,22 +411,60 @@ def run_worker(kind: str, spec: dict, env_id: str, quick: bool, timeout: float, 
 # --------------------------------------------------------------------------------------------------
 # End-to-end: the script itself on a short real run.
 # --------------------------------------------------------------------------------------------------
+def row_flags(spec: dict, env_id: str, device: str = "cpu") -> list[str]:
+    """The flags a row sets on its script: env, device, encoder, precision and --compile; nothing else."""
+    return (["--env-id", env_id, "--cuda" if device == "cuda" else "--no-cuda", "--encoder", spec["encoder"],
+             "--precision", spec["precision"]] + (["--compile"] if spec["compile"] else []))
+
+
 def e2e_flags(spec: dict, env_id: str, sizes: Sizes, mod_args, device: str = "cpu") -> tuple[list[str], int]:
-    """The script's flags for a short real run, and the agent step after which rates count."""
-    flags = ["--env-id", env_id, "--cuda" if device == "cuda" else "--no-cuda", "--encoder", spec["encoder"],
-             "--precision", spec["precision"]]
-    if spec["compile"]:
-        flags.append("--compile")
-    if spec["script"] == "pqn":
-        n, T = mod_args.num_envs, sizes.pqn_num_steps
-        flags += ["--num-steps", str(T), "--num-minibatches", str(T),
-                  "--total-timesteps", str(n * T * sizes.pqn_updates_e2e)]
-        return flags, n * T  # the first SPS point, at the end of the first update
+    """A DQN-family script's flags for a short real run in which learning starts early, and the agent step
+    after which rates count."""
     after = sizes.rainbow_steps_after_start if spec["script"] == "rainbow" else sizes.dqn_steps_after_start
     starts = max(sizes.dqn_learning_starts, mod_args.batch_size)
-    flags += ["--learning-starts", str(starts), "--buffer-size", str(max(1000, 2 * (starts + after))),
-              "--total-timesteps", str(starts + after)]
+    flags = row_flags(spec, env_id, device) + [
+        "--learning-starts", str(starts), "--buffer-size", str(max(1000, 2 * (starts + after))),
+        "--total-timesteps", str(starts + after)]
     return flags, starts + 1  # the first SPS point after learning starts
+
+
+PROGRESS = re.compile(r"^step\s+([\d,]+)/[\d,]+\s+SPS\s+([\d,]+)")
+
+
+def run_pqn_as_run(spec: dict, env_id: str, sizes: Sizes, timeout: float, device: str = "cpu") -> dict:
+    """The PQN script with its defaults: the SPS of its progress line once sizes.pqn_updates_e2e updates are
+    done (what a user reads), and the steady rate between its progress lines after the first update."""
+    mod_args = importlib.import_module(spec["module"]).Args()
+    flags = row_flags(spec, env_id, device)
+    per_update = mod_args.num_envs * mod_args.num_steps
+    target = sizes.pqn_updates_e2e * per_update
+    with tempfile.TemporaryDirectory(prefix="speed_") as tmp:
+        start = time.time()
+        proc = subprocess.Popen([sys.executable, "-u", str(ROOT / f"{spec['module']}.py"), *flags], cwd=tmp,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        lines, seen, usage = [], [], None
+        try:
+            for line in proc.stdout:
+                lines.append(line)
+                match = PROGRESS.match(line)
+                if match:
+                    step, sps = (int(g.replace(",", "")) for g in match.groups())
+                    seen.append((step, sps, time.time()))
+                    if step >= target:
+                        break
+                if time.time() - start > timeout:
+                    raise RuntimeError(f"end-to-end run timed out after {timeout:.0f} s")
+        finally:
+            proc.kill()
+            _, _, usage = os.wait4(proc.pid, 0)
+            proc.stdout.close()
+    if not seen or seen[-1][0] < target:
+        raise RuntimeError(f"the run ended before {target:,} steps: {''.join(lines[-3:]).strip()}")
+    after_first = [(step, t) for step, _, t in seen if step > per_update]
+    steady = ((after_first[-1][0] - after_first[0][0]) / (after_first[-1][1] - after_first[0][1])
+              if len(after_first) >= 2 else None)
+    return dict(e2e_sps=float(seen[-1][1]), e2e_steps=seen[-1][0], e2e_steady_sps=steady,
+                e2e_wall_s=time.time() - start, flags=" ".join(flags), peak_rss_mb=usage.ru_maxrss / 1024)
 
 
 def sps_points(run_dir: pathlib.Path) -> list[tuple[int, float]]:
@@ -433,6 +477,8 @@ def sps_points(run_dir: pathlib.Path) -> list[tuple[int, float]]:
 
 def run_e2e(spec: dict, env_id: str, sizes: Sizes, timeout: float, device: str = "cpu") -> dict:
     sys.path.insert(0, str(ROOT))
+    if spec["script"] == "pqn":
+        return run_pqn_as_run(spec, env_id, sizes, timeout, device)
     mod_args = importlib.import_module(spec["module"]).Args()
     flags, first_step = e2e_flags(spec, env_id, sizes, mod_args, device)
     with tempfile.TemporaryDirectory(prefix="speed_") as tmp:

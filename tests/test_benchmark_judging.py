@@ -205,11 +205,11 @@ def test_main_stopped_writes_what_it_measured(monkeypatch, tmp_path):
 
 
 def test_cuda_flags_and_peak_lookup():
-    mod_args = speed.import_script("pqn_hadamax").Args()
-    flags, _ = speed.e2e_flags(speed.parse_row("pqn:hadamax:tf32+compile"), "Pong-v5", speed.QUICK, mod_args, "cuda")
-    assert "--cuda" in flags and "--no-cuda" not in flags and flags[flags.index("--precision") + 1] == "tf32"
-    flags, _ = speed.e2e_flags(speed.parse_row("pqn:hadamax:fp32"), "Pong-v5", speed.QUICK, mod_args)
-    assert "--no-cuda" in flags
+    flags = speed.row_flags(speed.parse_row("pqn:hadamax:tf32+compile"), "Pong-v5", "cuda")
+    assert flags == ["--env-id", "Pong-v5", "--cuda", "--encoder", "hadamax", "--precision", "tf32", "--compile"]
+    mod_args = speed.import_script("dqn_hadamax").Args()
+    flags, first = speed.e2e_flags(speed.parse_row("dqn:nature:fp32"), "Pong-v5", speed.QUICK, mod_args)
+    assert "--no-cuda" in flags and first == 101 and flags[flags.index("--learning-starts") + 1] == "100"
     assert speed.peak_for({"fp32": 100.0, "bf16": 400.0}, "tf32") == 100.0  # the CPU has no TF32
     assert speed.peak_for({"fp32": 50.0, "tf32": 400.0, "bf16": 800.0}, "tf32") == 400.0
     speed.sync("cpu")  # nothing to wait for on the CPU
