@@ -41,12 +41,12 @@ def test_act_is_epsilon_greedy_for_training_envs_and_greedy_for_eval_envs():
     obs = torch.randn(40, 4)
     with torch.no_grad():
         q = net(obs)
-    actions, q_max = pqn.act(net, obs, 0.0, 32, 3, bf16=False)
+    actions, q_max = pqn.act(net, obs, 0.0, 0.0, 32, 3, bf16=False)
     assert torch.equal(actions, q.argmax(1)) and torch.allclose(q_max, q.max(1).values[:32])
     assert torch.allclose(pqn.max_q(net, obs, bf16=False), q.max(1).values)
     torch.manual_seed(0)
-    actions, _ = pqn.act(net, obs, 1.0, 32, 3, bf16=False)
-    assert torch.equal(actions[32:], q.argmax(1)[32:])  # the eval envs never explore
+    actions, _ = pqn.act(net, obs, 1.0, 0.0, 32, 3, bf16=False)
+    assert torch.equal(actions[32:], q.argmax(1)[32:])  # eval envs at eval epsilon 0 never explore
     assert (actions[:32] != q.argmax(1)[:32]).any()
 
 
@@ -67,12 +67,12 @@ def learns_cartpole(tmp_path, *flags):
     assert np.mean(greedy[-10:]) >= 300
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_pqn_learns_cartpole_in_bf16(tmp_path):
     learns_cartpole(tmp_path, "--precision", "bf16")
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_pqn_learns_cartpole_compiled(tmp_path):
     learns_cartpole(tmp_path, "--compile")
 
