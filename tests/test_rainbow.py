@@ -827,14 +827,15 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
 
 # CartPole-v1 on the Hadamard MLP. Discounted returns reach 1 / (1 - 0.99) = 100, hence the support [0, 100];
 # the rest is scaled down from Atari's defaults to a 30k-step task.
-CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--seed", "1", "--no-cuda", "--total-timesteps", "30000",
+CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--seed", "1", "--no-cuda", "--total-timesteps", "20000",
                   "--learning-starts", "1000", "--train-frequency", "2", "--target-network-frequency", "500",
-                  "--learning-rate", "1e-3", "--v-min", "0", "--v-max", "100", "--buffer-size", "30000",
+                  "--learning-rate", "1e-3", "--v-min", "0", "--v-max", "100", "--buffer-size", "20000",
                   "--num-eval-envs", "4", "--eval-epsilon", "0"]  # greedy eval envs beside training
 
 
 @pytest.mark.slow
-def test_rainbow_learns_cartpole(tmp_path):
+def test_rainbow_learns_cartpole(tmp_path, monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # small batches gain nothing from a second thread (as DQN, C51)
     train, greedy = cartpole_returns("rainbow_hadamax.py", CARTPOLE_FLAGS, tmp_path)
     print(f"Rainbow CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
           f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
