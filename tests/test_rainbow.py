@@ -98,22 +98,23 @@ def draw_noise(layer, draws, x):
             torch.stack(outputs).double().numpy())
 
 
-def unequal_sigmas(layer):
-    """Larger, unequal noise scales make the output statistics informative."""
+def noise_draws(noise: str, fan_in: int, fan_out: int, draws: int):
+    """A seeded NoisyLinear with larger, unequal noise scales (so the output statistics are informative), an
+    input x, and draw_noise's (weight noise, bias noise, outputs) over `draws` reset_noise calls."""
+    torch.manual_seed(1)
+    layer = rb.NoisyLinear(fan_in, fan_out, sigma0=0.5, noise=noise)
     with torch.no_grad():
         layer.weight_sigma.uniform_(0.05, 0.3)
         layer.bias_sigma.uniform_(0.05, 0.3)
     layer.requires_grad_(False)
+    x = torch.randn(fan_in)
+    return layer, x, *draw_noise(layer, draws, x)
 
 
 def test_independent_noise_draws_a_unit_normal_per_weight_and_bias():
     """CleanRL's NoisyLinear: weight_epsilon (out, in) and bias_epsilon (out,) are fresh unit normals, entry by entry."""
-    torch.manual_seed(1)
     fan_in, fan_out, draws = 24, 16, 4000
-    layer = rb.NoisyLinear(fan_in, fan_out, sigma0=0.5, noise="independent")
-    unequal_sigmas(layer)
-    x = torch.randn(fan_in)
-    weight_noise, bias_noise, outputs = draw_noise(layer, draws, x)
+    layer, x, weight_noise, bias_noise, outputs = noise_draws("independent", fan_in, fan_out, draws)
     # Every draw is a full-rank matrix (a factorised draw has rank 1).
     assert all(torch.linalg.matrix_rank(w).item() == min(fan_out, fan_in) for w in weight_noise[:100])
     weight_noise = weight_noise.double().numpy()
@@ -141,12 +142,8 @@ def test_independent_noise_draws_a_unit_normal_per_weight_and_bias():
 
 
 def test_factorised_noise_has_rank_one_and_the_papers_statistics():
-    torch.manual_seed(1)
     fan_in, fan_out, draws = 64, 48, 3000
-    layer = rb.NoisyLinear(fan_in, fan_out, sigma0=0.5, noise="factorised")
-    unequal_sigmas(layer)
-    x = torch.randn(fan_in)
-    weight_noise, bias_noise, outputs = draw_noise(layer, draws, x)
+    layer, x, weight_noise, bias_noise, outputs = noise_draws("factorised", fan_in, fan_out, draws)
     eps_in = []
     for w, b in zip(weight_noise, torch.tensor(bias_noise, dtype=torch.float32)):
         # W noise = f(eps_out) f(eps_in)^T, b noise = f(eps_out): rank 1, with the bias noise as its column factor
