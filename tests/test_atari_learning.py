@@ -44,6 +44,18 @@ def test_nature_pqn_learns_breakout_in_500k_steps(request, tmp_path):
     assert np.mean(returns["eval/final_episodic_return"]) >= 5
 
 
+def test_nature_pqn_learns_pong_in_2m_steps(request, tmp_path):
+    """About 31 minutes. Pong's scores run from -21 to 21, so the thresholds sit half-way between random
+    play and the measured scores rather than at half the scores."""
+    returns = atari_run(request, tmp_path, "pqn_hadamax.py",
+                        ["--env-id", "Pong-v5", "--encoder", "nature", "--precision", "bf16",
+                         "--total-timesteps", "2000000", "--exp-name", "pqn_2M"], hours=2)
+    # measured (seed 1): 14.8 over the last 100 training games, 18.8 over the 10 greedy games of the final
+    # evaluation; random play scores -20.7, and the run stayed below -19 until about 900k steps
+    assert np.mean(returns["charts/episodic_return"][-100:]) >= -3
+    assert np.mean(returns["eval/final_episodic_return"]) >= 0
+
+
 def test_hadamax_pqn_learns_breakout_in_500k_steps(request, tmp_path):
     """About 80 minutes: the Nature test's run with the Hadamax encoder."""
     returns = atari_run(request, tmp_path, "pqn_hadamax.py",
