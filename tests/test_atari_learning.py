@@ -34,7 +34,8 @@ def atari_run(request, tmp_path, script: str, flags: list[str], hours: float) ->
 def test_nature_pqn_learns_breakout_in_500k_steps(request, tmp_path):
     """About 9 minutes. This is a learning check, not a relaunch check: the trained network presses FIRE by
     itself (its greedy games score the same 9.9 with the relaunch switched off), so the relaunch is
-    guarded by tests/test_envs.py."""
+    guarded by tests/test_envs.py. A λ-return without its done mask fails it (3.2 and 4.5); one that
+    bootstraps from q_max[t] instead of q_max[t + 1] passes (9.9 and 11.1) and is left to test_pqn.py."""
     returns = atari_run(request, tmp_path, "pqn_hadamax.py",
                         ["--env-id", "Breakout-v5", "--encoder", "nature", "--precision", "bf16",
                          "--total-timesteps", "500000", "--exp-name", "pqn_500k"], hours=1)
@@ -46,7 +47,8 @@ def test_nature_pqn_learns_breakout_in_500k_steps(request, tmp_path):
 
 def test_nature_pqn_learns_pong_in_2m_steps(request, tmp_path):
     """About 31 minutes. Pong's scores run from -21 to 21, so the thresholds sit half-way between random
-    play and the measured scores rather than at half the scores."""
+    play and the measured scores rather than at half the scores. The q_max[t] λ-return bug passes it too
+    (12.8 and 9.3, taking off about 450k steps later)."""
     returns = atari_run(request, tmp_path, "pqn_hadamax.py",
                         ["--env-id", "Pong-v5", "--encoder", "nature", "--precision", "bf16",
                          "--total-timesteps", "2000000", "--exp-name", "pqn_2M"], hours=2)
