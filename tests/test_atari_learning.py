@@ -70,8 +70,9 @@ def test_hadamax_pqn_learns_breakout_in_500k_steps(request, tmp_path):
 
 
 def test_nature_dqn_learns_breakout_in_300k_steps(request, tmp_path):
-    """About 43 minutes. CleanRL's DQN and network; learning starts at 20,000 steps instead of 80,000, and
-    epsilon reaches 0.01 at 60,000 steps (20% of the run) instead of 10% of 10M."""
+    """About 36 minutes (the README's run took 43 with its replay checkpoints). CleanRL's DQN and network;
+    learning starts at 20,000 steps instead of 80,000, and epsilon reaches 0.01 at 60,000 steps (20% of
+    the run) instead of 10% of 10M."""
     returns = atari_run(request, tmp_path, "dqn_hadamax.py",
                         ["--env-id", "Breakout-v5", "--encoder", "nature", "--total-timesteps", "300000",
                          "--learning-starts", "20000", "--exploration-fraction", "0.2", "--exp-name", "dqn_300k"],
