@@ -53,7 +53,7 @@ def test_nature_pqn_learns_pong_in_2m_steps(request, tmp_path):
                         ["--env-id", "Pong-v5", "--encoder", "nature", "--precision", "bf16",
                          "--total-timesteps", "2000000", "--exp-name", "pqn_2M"], hours=2)
     # measured (seed 1): 14.8 over the last 100 training games, 18.8 over the 10 greedy games of the final
-    # evaluation; random play scores -20.7, and the run stayed below -19 until about 900k steps
+    # evaluation; random play scores -20.7, and the run stayed below -19 until about 950k steps
     assert np.mean(returns["charts/episodic_return"][-100:]) >= -3
     assert np.mean(returns["eval/final_episodic_return"]) >= 0
 
