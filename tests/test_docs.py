@@ -1,0 +1,119 @@
+"""The README and the pages under docs/: every relative link and image resolves, every #anchor into a
+Markdown file names one of its headings (GitHub's slugs), every repository path they name exists, every
+page is in the README's index, and the README stays short. Reads text only (no torch), in well under a
+second."""
+
+import pathlib
+import re
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+PAGES = sorted((ROOT / "docs").glob("*.md"))
+DOCS = [README, *PAGES]
+README_LIMIT = 13_000  # bytes: issue 19 asks for a README of at most about 12 KB
+
+FENCE = re.compile(r"^ {0,3}(```|~~~).*?^ {0,3}\1[^\n]*$", re.S | re.M)
+CODE_SPAN = re.compile(r"(`+)(?:(?!\1).)+?\1", re.S)
+INLINE_LINK = re.compile(r"!?\[(?:[^\[\]]|\[[^\]]*\])*\]\(\s*<?([^)\s>]*)>?(?:\s+\"[^\"]*\")?\s*\)")
+REFERENCE_DEF = re.compile(r"^ {0,3}\[[^\]]+\]:\s*<?(\S+?)>?(?:\s+\"[^\"]*\")?\s*$", re.M)
+HTML_ATTR = re.compile(r"<(?:a|img)\b[^>]*?\b(?:href|src)\s*=\s*[\"']([^\"']+)[\"']", re.I)
+HEADING = re.compile(r"^ {0,3}(#{1,6})[ \t]+(.*?)[ \t]*#*[ \t]*$", re.M)
+SCHEME = re.compile(r"^[a-z][a-z0-9+.-]*:", re.I)
+# paths into the repository named in prose or commands (`tests/test_x.py`, `python tools/sweep.py ...`)
+REPO_PATH = re.compile(r"(?<![\w./{}-])((?:tests|tools|benchmarks|results|docs)/[\w./-]*|\w+_hadamax\.py)(?![\w{}])")
+
+
+def without_code(text: str) -> str:
+    """The Markdown with its fenced blocks and code spans blanked, so `[x](y)` inside code is no link."""
+    text = FENCE.sub(lambda m: "\n" * m.group(0).count("\n"), text)
+    return CODE_SPAN.sub(" ", text)
+
+
+def slug(heading: str) -> str:
+    """GitHub's anchor for a heading: the rendered text, lower-cased, punctuation dropped, spaces to hyphens."""
+    text = re.sub(r"!?\[([^\]]*)\]\([^)]*\)", r"\1", heading)  # a link in a heading anchors on its text
+    text = re.sub(r"<[^>]+>", "", text).lower()
+    text = re.sub(r"[^\w\- ]", "", text)  # \w keeps letters, digits and _ of any script, as GitHub does
+    return text.replace(" ", "-")
+
+
+def anchors(path: pathlib.Path) -> set[str]:
+    """Every anchor GitHub gives the headings of a Markdown file, duplicates numbered -1, -2, ..."""
+    seen: dict[str, int] = {}
+    out = set()
+    for match in HEADING.finditer(FENCE.sub(lambda m: "\n" * m.group(0).count("\n"), path.read_text())):
+        base = slug(match.group(2))
+        n = seen.get(base, 0)
+        seen[base] = n + 1
+        out.add(base if n == 0 else f"{base}-{n}")
+    return out
+
+
+def links(path: pathlib.Path) -> list[str]:
+    text = without_code(path.read_text())
+    return [m.group(1) for pattern in (INLINE_LINK, REFERENCE_DEF, HTML_ATTR) for m in pattern.finditer(text)]
+
+
+def broken_links(path: pathlib.Path) -> list[str]:
+    """Each relative link or image of `path` that does not resolve, with the reason."""
+    problems = []
+    for target in links(path):
+        if not target or SCHEME.match(target) or target.startswith("//"):
+            continue
+        file_part, _, anchor = target.partition("#")
+        dest = (path.parent / file_part).resolve() if file_part else path
+        if not dest.is_relative_to(ROOT):
+            problems.append(f"{target}: leaves the repository")
+        elif not dest.exists():
+            problems.append(f"{target}: no such file {dest.relative_to(ROOT)}")
+        elif anchor and dest.suffix == ".md" and anchor not in anchors(dest):
+            problems.append(f"{target}: no heading #{anchor} in {dest.relative_to(ROOT)}")
+    return problems
+
+
+def test_there_are_docs_pages():
+    assert PAGES, "docs/*.md is empty"
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_relative_link_and_image_resolves(path):
+    problems = broken_links(path)
+    assert not problems, "broken in " + path.name + ":\n" + "\n".join(problems)
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_repository_path_named_exists(path):
+    """Paths in prose, code spans and commands (`tools/sweep.py`, `results/runs/pong_pqn_2M`) exist;
+    from docs/ a path is named from the repository root, as the commands run there."""
+    missing = sorted({m.group(1).rstrip(".") for m in REPO_PATH.finditer(path.read_text())
+                      if not (ROOT / m.group(1).rstrip(".")).exists()})
+    assert not missing, f"{path.name} names paths that do not exist: {missing}"
+
+
+def test_the_readme_indexes_every_page():
+    linked = {(README.parent / t.partition("#")[0]).resolve() for t in links(README)}
+    assert [p.name for p in PAGES if p.resolve() not in linked] == []
+
+
+def test_the_readme_stays_short():
+    size = README.stat().st_size
+    assert size <= README_LIMIT, f"README.md is {size} bytes; move detail into docs/ (limit {README_LIMIT})"
+
+
+def test_the_checker_finds_broken_links(tmp_path, monkeypatch):
+    """The checks above would fail: a missing file, a missing anchor, a link out of the repository."""
+    tmp_path = tmp_path.resolve()
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "img.png").write_bytes(b"")
+    page = tmp_path / "docs" / "page.md"
+    page.write_text("# A page\n\n## The `--save-model` flag (and more)\n\n"
+                    "[ok](#a-page) [ok](#the---save-model-flag-and-more) ![ok](../img.png) [ok](https://x.org/y)\n"
+                    "`[not a link](nowhere.md)`\n\n```\n[not a link](nowhere.md)\n```\n"
+                    "[gone](missing.md) ![gone](img.png) [gone](#no-such-heading) [out](../../outside.md)\n")
+    assert broken_links(page) == ["missing.md: no such file docs/missing.md", "img.png: no such file docs/img.png",
+                                  "#no-such-heading: no heading #no-such-heading in docs/page.md",
+                                  "../../outside.md: leaves the repository"]
