@@ -1,6 +1,6 @@
-"""Atari learning runs on the CPU (python -m pytest -m long): the README's Results runs, as tests.
+"""Atari learning runs on the CPU (python -m pytest -m long): the Atari runs of docs/results.md, as tests.
 
-Each test is the command of one run of the README's Results table, with the scripts' defaults (the
+Each test is the command of one run of docs/results.md's Atari table, with the scripts' defaults (the
 paper's settings) except the budget, and asserts that it learned: thresholds sit below the scores that
 run measured on this project's 2-core machine, with the margins written beside them. Their times are
 this machine's (one run at a time); set ATARI_RUNS_DIR to keep the runs, e.g. for
@@ -70,7 +70,7 @@ def test_hadamax_pqn_learns_breakout_in_500k_steps(request, tmp_path):
 
 
 def test_nature_dqn_learns_breakout_in_300k_steps(request, tmp_path):
-    """About 36 minutes (the README's run took 43 with its replay checkpoints). CleanRL's DQN and network;
+    """About 36 minutes (the run in docs/results.md took 43 with its replay checkpoints). CleanRL's DQN and network;
     learning starts at 20,000 steps instead of 80,000, and epsilon reaches 0.01 at 60,000 steps (20% of
     the run) instead of 10% of 10M."""
     returns = atari_run(request, tmp_path, "dqn_hadamax.py",

@@ -139,7 +139,7 @@ def test_play_is_relaunched_after_every_life_loss(relaunch, presses):
 
 def test_beam_rider_needs_cleanrl_s_second_press():
     """BeamRider resumes after a lost life on UP (action 2), not on FIRE: CleanRL's NOOP, FIRE, 2 relaunches
-    it; envpool's FIRE alone leaves it waiting for the agent, as in purejaxql (the README says so)."""
+    it; envpool's FIRE alone leaves it waiting for the agent, as in purejaxql (docs/envs-and-fidelity.md says so)."""
     cleanrl_losses, cleanrl_end, _ = noop_play("BeamRider-v5", "cleanrl", 3000)
     envpool_losses, envpool_end, _ = noop_play("BeamRider-v5", "envpool", 3000)
     assert cleanrl_end is not None and len(cleanrl_losses) == 2
