@@ -1,8 +1,10 @@
 """The README and the pages under docs/: every relative link and image resolves, every #anchor into a
 Markdown file names one of its headings (GitHub's slugs), every repository path they name exists, every
-page is in the README's index, and the README stays short. Reads text only (no torch), in well under a
-second."""
+`python SCRIPT.py --flag` command uses flags its script has, every page is in the README's index, and
+the README stays short. Reads text only (the scripts' flags through ast, no torch), in about a second."""
 
+import ast
+import functools
 import pathlib
 import re
 import sys
@@ -72,6 +74,72 @@ def broken_links(path: pathlib.Path) -> list[str]:
         elif anchor and dest.suffix == ".md" and anchor not in anchors(dest):
             problems.append(f"{target}: no heading #{anchor} in {dest.relative_to(ROOT)}")
     return problems
+
+
+SCRIPTS = sorted(p.name for p in ROOT.glob("*_hadamax.py"))
+COMMAND = re.compile(r"^(?:\w+=\S+\s+)*python\s+((?:[\w-]+/)*[\w-]+\.py)(?=\s|$)(.*)$")
+FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
+OTHER_PROGRAMS_FLAGS = {"--help", "--logdir"}  # argparse/tyro's own, and `tensorboard --logdir runs`
+
+
+@functools.cache
+def flags_of(script: str) -> frozenset[str]:
+    """The flags a script or tool takes, read from its source: tyro's `Args` fields (`--no-x` for a bool)
+    and argparse's add_argument options."""
+    out = {"--help"}
+    for node in ast.walk(ast.parse((ROOT / script).read_text())):
+        if isinstance(node, ast.ClassDef) and node.name == "Args":
+            for field in node.body:
+                if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name):
+                    name = field.target.id.replace("_", "-")
+                    out.add(f"--{name}")
+                    if isinstance(field.annotation, ast.Name) and field.annotation.id == "bool":
+                        out.add(f"--no-{name}")
+        elif isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "add_argument":
+            out.update(a.value for a in node.args if isinstance(a, ast.Constant) and str(a.value).startswith("--"))
+    return frozenset(out)
+
+
+def commands(path: pathlib.Path) -> list[str]:
+    """Every command of a page: the lines of its fenced blocks (joined across trailing backslashes,
+    comments dropped) and its code spans."""
+    text = path.read_text()
+    lines = []
+    for block in FENCE.finditer(text):
+        body = re.sub(r"\\\n\s*", " ", block.group(0))
+        lines += [re.sub(r"\s#\s.*$", "", line).strip() for line in body.split("\n")[1:-1]]
+    return lines + [m.group(0).strip("`").strip() for m in CODE_SPAN.finditer(FENCE.sub("", text))]
+
+
+def unknown_flags(path: pathlib.Path) -> list[str]:
+    """`script: --flag` for each flag a `python script.py ...` command passes that the script does not
+    take; after a bare `--` (tools/sweep.py passing flags on to the runs) the flags are the scripts'."""
+    problems = []
+    for command in commands(path):
+        match = COMMAND.match(command)
+        if not match or not (ROOT / match.group(1)).is_file():
+            continue  # a missing script is reported by test_every_repository_path_named_exists
+        own, _, passed_on = f" {match.group(2)} ".partition(" -- ")
+        known = flags_of(match.group(1))
+        problems += [f"{match.group(1)}: {f}" for f in FLAG.findall(own) if f not in known]
+        on = set().union(*(flags_of(s) for s in SCRIPTS))
+        problems += [f"{match.group(1)} -- (the runs): {f}" for f in FLAG.findall(passed_on) if f not in on]
+    return problems
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_command_passes_flags_its_script_takes(path):
+    problems = unknown_flags(path)
+    assert not problems, "unknown flags in " + path.name + ":\n" + "\n".join(problems)
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_flag_named_exists_in_some_script_or_tool(path):
+    """A flag named in prose or a table (`--checkpoint-every STEPS`) is one that some script or tool takes."""
+    programs = [*SCRIPTS, *(str(p.relative_to(ROOT)) for p in [*ROOT.glob("tools/*.py"), *ROOT.glob("benchmarks/*.py")])]
+    known = set(OTHER_PROGRAMS_FLAGS).union(*(flags_of(p) for p in programs))
+    named = {f for f in FLAG.findall(path.read_text()) if not (f.endswith("-") and any(k.startswith(f) for k in known))}
+    assert sorted(named - known) == []
 
 
 def test_there_are_docs_pages():
