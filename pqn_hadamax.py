@@ -19,7 +19,7 @@ import random
 import re
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Literal
 
 import gymnasium as gym
@@ -48,11 +48,13 @@ class Args:
     wandb_entity: str | None = None
     """the Weights and Biases entity (team)"""
     capture_video: bool = False
-    """if toggled, save an RGB video of the first game of the final evaluation to `videos/{run_name}` (needs --save-model and `pip install moviepy`)"""
+    """if toggled, save an RGB video of the first game of the final evaluation to `videos/{run_name}` (Atari; needs --save-model or --eval-model, and `pip install moviepy`)"""
     save_model: bool = False
     """if toggled, save the weights and args to `runs/{run_name}` and evaluate them greedily"""
+    eval_model: str | None = None
+    """only evaluate this --save-model file or checkpoint of this script (its game, network and seed unless --seed), no training"""
     eval_episodes: int = 10
-    """number of games played by the evaluation after `--save-model`"""
+    """number of games played by the evaluation after `--save-model` and by `--eval-model`"""
     eval_epsilon: float = 0.0
     """the epsilon of the eval envs and of the final evaluation (purejaxql's EPS_TEST: greedy)"""
 
@@ -502,8 +504,9 @@ def check_shared_args(args) -> None:
         raise SystemExit(f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax.")
     if not 0.0 <= args.eval_epsilon <= 1.0:
         raise SystemExit(f"error: --eval-epsilon must lie in [0, 1], got {args.eval_epsilon}.")
-    if args.capture_video and not args.save_model:
-        raise SystemExit("error: --capture-video records the final evaluation, which --save-model runs; add --save-model.")
+    if args.capture_video and not (args.save_model or args.eval_model):
+        raise SystemExit("error: --capture-video records the final evaluation, which --save-model runs; add --save-model "
+                         "(or evaluate a saved model with --eval-model).")
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
@@ -561,19 +564,48 @@ def save_atomically(obj, path: str):
         raise
 
 
-def load_checkpoint(path: str, script: str) -> dict:
-    """A checkpoint written by `script`; a missing, corrupt or foreign file exits with one line."""
+def load_checkpoint(path: str, script: str, flag: str = "--resume") -> dict:
+    """A checkpoint or saved model written by `script`; a missing, corrupt or foreign file exits with one line."""
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     except FileNotFoundError:
-        raise SystemExit(f"error: --resume {path}: no such file.")
+        raise SystemExit(f"error: {flag} {path}: no such file.")
     except Exception as e:
-        raise SystemExit(f"error: --resume {path} is not a readable checkpoint ({type(e).__name__}); pick an intact one.")
+        raise SystemExit(f"error: {flag} {path} is not a readable checkpoint ({type(e).__name__}); pick an intact one.")
     if not isinstance(checkpoint, dict) or "script" not in checkpoint:
-        raise SystemExit(f"error: --resume {path} is not a checkpoint of these scripts.")
+        raise SystemExit(f"error: {flag} {path} is not a checkpoint of these scripts.")
     if checkpoint["script"] != script:
-        raise SystemExit(f"error: --resume {path} was written by {checkpoint['script']}, not {script}.")
+        raise SystemExit(f"error: {flag} {path} was written by {checkpoint['script']}, not {script}.")
     return checkpoint
+
+
+# What --eval-model takes from the command line; the game, the network and every other flag come from the file.
+EVAL_FLAGS = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
+              "capture_video", "eval_episodes", "eval_epsilon", "eval_model", "precision")
+
+
+def load_saved_model(cli, argv: list[str], script: str):
+    """For --eval-model: (args, file) of a --save-model file or a checkpoint of `script`. The args are the run's,
+    with the evaluation flags of the command line `argv` over them (those not given keep the run's values, so
+    the same seed replays the run's final evaluation); a flag that would change the game or the network exits."""
+    path = cli.eval_model
+    if cli.resume:
+        raise SystemExit("error: --eval-model only evaluates a saved model and --resume trains on; give one of them.")
+    saved = load_checkpoint(path, script, "--eval-model")
+    if not isinstance(saved.get("args"), dict) or "model" not in saved:
+        raise SystemExit(f"error: --eval-model {path} holds no weights and args of a run.")
+    names = {field.name for field in fields(cli)}
+    run = type(cli)(**({k: v for k, v in saved["args"].items() if k in names} | {"resume": None, "eval_model": None}))
+    args = tyro.cli(type(cli), args=argv, default=run)
+    for name in sorted(names - set(EVAL_FLAGS)):
+        given, trained = getattr(args, name), getattr(run, name)
+        if name == "env_id" and given.removeprefix("ALE/") != trained.removeprefix("ALE/"):
+            raise SystemExit(f"error: --eval-model {path} holds a model of {trained}, not of {given}.")
+        if name != "env_id" and given != trained:
+            raise SystemExit(f"error: --eval-model {path} was trained with --{name.replace('_', '-')} {trained}; an "
+                             f"evaluation takes the game and the network from its file, drop --{name.replace('_', '-')}.")
+    return args, saved
+
 
 
 def rng_states() -> dict:
@@ -822,10 +854,31 @@ def evaluate(q_values, env_id: str, episodes: int, seed: int, device: torch.devi
     return [score for env_scores in scores for score in env_scores], recorder.frames if recorder else []
 
 
+def final_evaluation(q_values, args, run_name: str, writer, device: torch.device, relaunch: str, note: str = ""):
+    """The evaluation of --save-model and --eval-model: --eval-episodes games at --eval-epsilon from seed
+    --seed + 10,000, logged as eval/final_episodic_return and to runs/{run_name}/eval.json, and with
+    --capture-video the first game (Atari only) saved to videos/{run_name}. Returns the scores."""
+    scores, frames = evaluate(q_values, args.env_id, args.eval_episodes, args.seed + 10_000, device, args.eval_epsilon,
+                              relaunch, args.precision == "bf16", record=args.capture_video)
+    for i, score in enumerate(scores):
+        writer.add_scalar("eval/final_episodic_return", score, i)
+    with open(f"runs/{run_name}/eval.json", "w") as f:
+        json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
+    print(f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon}{note}: {', '.join(f'{s:g}' for s in scores)}; "
+          f"mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
+    if args.capture_video and frames:
+        from gymnasium.utils.save_video import save_video
+
+        save_video(frames, f"videos/{run_name}", fps=15, name_prefix="eval")
+    return scores
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    checkpoint = None
-    if args.resume:
+    checkpoint = saved = None
+    if args.eval_model:
+        args, saved = load_saved_model(args, sys.argv[1:], os.path.basename(__file__))
+    elif args.resume:
         checkpoint = load_checkpoint(args.resume, os.path.basename(__file__))
         args = Args(**(checkpoint["args"] | {"resume": args.resume}))
     check_args(args)
@@ -843,6 +896,36 @@ if __name__ == "__main__":
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
+
+    if saved:
+        # --eval-model: the network of the file and the eval envs only; no training envs, no replay memory.
+        run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}-eval__{args.seed}__{int(time.time())}"
+        probe = VecEnv(args.env_id, 1, args.seed)  # the observation shape and the number of actions of the game
+        obs_shape, num_actions = probe.single_observation_space.shape, probe.num_actions
+        probe.close()
+        q_network = QNetwork(make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth),
+                             num_actions)
+        try:
+            q_network.load_state_dict(saved["model"])
+        except RuntimeError as e:
+            raise SystemExit(f"error: --eval-model {args.eval_model}: its weights do not fit the network of its args "
+                             f"({str(e).splitlines()[0]})")
+        q_network.to(device, memory_format=torch.channels_last)
+        what = f"checkpoint at step {saved['global_step']:,}" if "global_step" in saved else "final model"
+        print(f"{run_name}: evaluating the {what} of a {args.total_timesteps:,}-step run ({args.eval_model}), "
+              f"{args.encoder} encoder, on {device}, {precision_note}")
+        if args.track:
+            import wandb
+
+            wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                       config=vars(args), name=run_name, save_code=True)
+        writer = SummaryWriter(f"runs/{run_name}")
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+        with open(f"runs/{run_name}/args.json", "w") as f:
+            json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
+        final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
+        writer.close()
+        sys.exit()
 
     # Training and greedy eval envs share one vector (the eval ones are the last num_eval_envs).
     envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed, relaunch=RELAUNCH)
@@ -961,18 +1044,8 @@ if __name__ == "__main__":
     envs.close()
     if args.save_model:
         model_path = f"runs/{run_name}/{args.exp_name}.pt"
-        save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": envs.num_actions}, model_path)
+        save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": envs.num_actions,
+                         "script": os.path.basename(__file__)}, model_path)
         print(f"model saved to {model_path}")
-        scores, frames = evaluate(q_network, args.env_id, args.eval_episodes, args.seed + 10_000, device,
-                                  args.eval_epsilon, RELAUNCH, use_bf16, record=args.capture_video)
-        for i, score in enumerate(scores):
-            writer.add_scalar("eval/final_episodic_return", score, i)
-        with open(f"runs/{run_name}/eval.json", "w") as f:
-            json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
-        print(f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon}: mean {np.mean(scores):.2f}, "
-              f"std {np.std(scores):.2f}")
-        if args.capture_video and frames:
-            from gymnasium.utils.save_video import save_video
-
-            save_video(frames, f"videos/{run_name}", fps=15, name_prefix="eval")
+        final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
     writer.close()
