@@ -39,12 +39,14 @@ def load_args(run_dir: pathlib.Path) -> dict:
 # `python -m pytest -m quick` proves an install in under 5 minutes: every unit test against its reference,
 # one Atari smoke run per script and one short learning run (PQN on CartPole). It leaves out the slow
 # tests, the reliability runs (kill and resume, reproducibility, divergence, refusals: subprocess runs of
-# every script), the speed-switch and sweep runs, and the copy-alone runs, which the full suite has.
+# every script), the speed-switch and sweep runs, the --eval-model replays and the copy-alone runs, which
+# the full suite has.
 QUICK_LEARNING_RUN = "tests/test_pqn.py::test_pqn_learns_cartpole"
 NOT_QUICK_FILES = {"test_reliability.py", "test_speed_switches.py"}
 NOT_QUICK_TESTS = {"test_script_runs_alone_in_an_empty_folder", "test_sweep_with_pqn_hadamax_on_cartpole",
                    "test_atari_games_end_and_are_logged_as_whole_games", "test_several_envs_give_the_same_number_of_updates",
-                   "test_a_killed_run_resumes_to_the_same_weights_and_replay_memory"}
+                   "test_a_killed_run_resumes_to_the_same_weights_and_replay_memory",
+                   "test_a_reloaded_model_and_checkpoint_replay_the_runs_final_evaluation"}
 
 
 def pytest_collection_modifyitems(config, items):

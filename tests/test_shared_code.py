@@ -10,9 +10,10 @@ from conftest import ROOT, SCRIPTS
 SHARED = ["ATARI_SETTINGS", "atari_rom", "check_env_id", "VecEnv", "variance_scaling_", "same_padding", "pad_same",
           "ChannelLayerNorm", "HadamaxBlock", "Hadamax", "NatureEncoder", "ImpalaEncoder", "MLPEncoder", "make_encoder",
           "check_shared_args", "tune_malloc", "pick_device", "set_precision", "save_atomically", "load_checkpoint", "rng_states",
-          "set_rng_states", "srank", "representation_metrics", "GameRecorder", "evaluate"]
+          "set_rng_states", "srank", "representation_metrics", "GameRecorder", "evaluate", "EVAL_FLAGS", "load_saved_model",
+          "final_evaluation"]
 SHARED_ARGS = ["exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
-               "capture_video", "save_model", "eval_episodes", "env_id", "encoder", "hadamard",
+               "capture_video", "save_model", "eval_model", "eval_episodes", "env_id", "encoder", "hadamard",
                "maxpool", "activation", "depth", "precision", "checkpoint_every", "resume", "track_representation",
                "representation_every"]
 
