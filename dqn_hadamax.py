@@ -53,7 +53,7 @@ class Args:
     capture_video: bool = False
     """if toggled, save an RGB video of the first game of the final evaluation to `videos/{run_name}` (Atari; needs --save-model or --eval-model, and `pip install moviepy`)"""
     save_model: bool = False
-    """if toggled, save the weights and args to `runs/{run_name}` and evaluate them greedily"""
+    """if toggled, save the weights and args to `runs/{run_name}` and evaluate them (at --eval-epsilon)"""
     eval_model: str | None = None
     """only evaluate this --save-model file or checkpoint of this script (its game, network and seed unless --seed), no training"""
     eval_episodes: int = 10

@@ -147,6 +147,16 @@ def test_weights_that_do_not_fit_the_network_are_refused_in_one_line(tmp_path):
     assert line.startswith("error: --eval-model m.pt: its weights do not fit the network of its args")
 
 
+def test_an_evaluation_allocates_no_replay_memory(tmp_path):
+    """A run's 10^10-transition replay memory would be refused for want of memory; evaluating its model builds none."""
+    run = dqn.Args(env_id="CartPole-v1", buffer_size=10**10, eval_episodes=2)
+    dqn.check_args(run)
+    network = dqn.QNetwork(dqn.make_encoder((4,), "hadamax", depth=3, nature_layer_norm=False), 2)
+    torch.save({"model": network.state_dict(), "args": asdict(run), "script": "dqn_hadamax.py"}, tmp_path / "m.pt")
+    proc = run_script("dqn_hadamax.py", "--no-cuda", "--eval-model", "m.pt", cwd=tmp_path, timeout=120)
+    assert "evaluation over 2 games at epsilon 0.01" in proc.stdout and "replay memory" not in proc.stdout
+
+
 @pytest.mark.parametrize("script", ["dqn_hadamax.py", "c51_hadamax.py"])
 def test_the_eval_epsilon_follows_end_e_unless_given(script):
     """CleanRL evaluates at its end-e: --eval-epsilon defaults to --end-e, and an explicit one wins."""
