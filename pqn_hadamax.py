@@ -607,7 +607,6 @@ def load_saved_model(cli, argv: list[str], script: str):
     return args, saved
 
 
-
 def rng_states() -> dict:
     """Every random generator a run draws from, for checkpoints that resume bit for bit."""
     states = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
