@@ -42,7 +42,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (envs, exploration and weights)"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True` (cuDNN picks deterministic conv algorithms; other GPU kernels may still vary)"""
+    """if toggled, cuDNN uses deterministic conv algorithms, not autotuned ones (cudnn.benchmark); a seed repeats a run exactly on the CPU, not on a GPU (atomic adds in gather's and max-pool's backward, index_add_)"""
     cuda: bool = True
     """if toggled, use the GPU when one is visible (a warning, then the CPU, when none is)"""
     track: bool = False
@@ -544,17 +544,24 @@ def pick_device(cuda: bool) -> torch.device:
     return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
 
 
-def set_precision(precision: str, device: torch.device) -> str:
-    """Sets the float32 math of matmuls and convolutions; returns how the network computes, for the log.
+def set_precision(precision: str, device: torch.device, deterministic: bool) -> str:
+    """Sets the float32 math of matmuls and convolutions and how cuDNN picks its convolution algorithms;
+    returns how the network computes, for the log.
 
     On a GPU, tf32 and bf16 allow TensorFloat-32 (what JAX/XLA, which the paper's PQN ran on, uses by default
     on A100-class GPUs), and fp32 asks for strict IEEE fp32. The CPU has no TF32: fp32 and tf32 are the same.
+    cuDNN times its algorithms for each new conv shape and keeps the fastest (cudnn.benchmark; Hadamax's
+    8x8 stride-1 convs at 84x84 hold most of its FLOPs) unless `deterministic`: the timings can pick
+    another algorithm, with other rounding or atomics, in another run.
     """
+    torch.backends.cudnn.deterministic = deterministic
+    torch.backends.cudnn.benchmark = device.type == "cuda" and not deterministic
     if device.type == "cuda":
         mode = "ieee" if precision == "fp32" else "tf32"
         torch.backends.cuda.matmul.fp32_precision = mode
         torch.backends.cudnn.conv.fp32_precision = mode
         float32 = "TF32 matmuls and convolutions" if mode == "tf32" else "strict IEEE fp32"
+        float32 += ", deterministic cuDNN" if deterministic else ", cuDNN autotuned (cudnn.benchmark)"
     else:
         float32 = "fp32 (no TF32 on the CPU)"
     return f"{float32}, network under bf16 autocast" if precision == "bf16" else float32
@@ -987,7 +994,7 @@ if __name__ == "__main__":
         args = Args(**(checkpoint["args"] | {"resume": args.resume}))
     check_args(args)
     device = pick_device(args.cuda)
-    precision_note = set_precision(args.precision, device)
+    precision_note = set_precision(args.precision, device, args.torch_deterministic)
     num_iterations = args.total_timesteps // args.num_envs
     run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
     if checkpoint:
@@ -997,7 +1004,6 @@ if __name__ == "__main__":
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
 
     # Training and greedy eval envs share one vector (the eval ones are the last num_eval_envs).
     envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed, relaunch=RELAUNCH)
@@ -1089,7 +1095,9 @@ if __name__ == "__main__":
         actions = rng.integers(0, envs.num_actions, envs.num_envs)
         greedy = rng.random(envs.num_envs) >= np.where(np.arange(envs.num_envs) < n, epsilon, args.eval_epsilon)
         if greedy.any():  # only the envs that exploit need the network
-            with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+            # no_grad, not inference_mode: a compiled network run under inference_mode, then for training
+            # with CUDA graphs, fails (pytorch/pytorch#135892)
+            with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
                 q_values = acting_network(torch.as_tensor(obs[greedy], device=device))
             actions[greedy] = q_values.argmax(1).cpu().numpy()
 

@@ -248,17 +248,25 @@ def test_a_bad_resume_file_is_refused_in_one_line(tmp_path, script, kind):
 
 def test_precision_sets_tf32_on_a_gpu_and_leaves_the_cpu_alone():
     """tf32 (the default) and bf16 allow TensorFloat-32 matmuls and convs on CUDA, fp32 asks for strict IEEE;
-    on the CPU nothing is set. The flags are global, so they are read back and restored here."""
-    matmul, conv = torch.backends.cuda.matmul, torch.backends.cudnn.conv
-    saved = matmul.fp32_precision, conv.fp32_precision
+    on the CPU nothing is set. cuDNN autotunes (cudnn.benchmark) only on a GPU without --torch-deterministic.
+    The flags are global (and can be set without a GPU), so they are read back and restored here."""
+    matmul, conv, cudnn = torch.backends.cuda.matmul, torch.backends.cudnn.conv, torch.backends.cudnn
+    saved = matmul.fp32_precision, conv.fp32_precision, cudnn.deterministic, cudnn.benchmark
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
     try:
-        assert pqn.Args().precision == "tf32"
-        assert pqn.set_precision("tf32", torch.device("cpu")) == "fp32 (no TF32 on the CPU)"
-        assert (matmul.fp32_precision, conv.fp32_precision) == saved
-        assert pqn.set_precision("fp32", torch.device("cuda")) == "strict IEEE fp32"
+        assert pqn.Args().precision == "tf32" and pqn.Args().torch_deterministic
+        assert pqn.set_precision("tf32", cpu, True) == "fp32 (no TF32 on the CPU)"
+        assert (matmul.fp32_precision, conv.fp32_precision) == saved[:2]
+        assert (cudnn.deterministic, cudnn.benchmark) == (True, False)
+        assert pqn.set_precision("tf32", cpu, False) == "fp32 (no TF32 on the CPU)"
+        assert (cudnn.deterministic, cudnn.benchmark) == (False, False)  # no cuDNN on the CPU
+        assert pqn.set_precision("fp32", cuda, True) == "strict IEEE fp32, deterministic cuDNN"
         assert (matmul.fp32_precision, conv.fp32_precision) == ("ieee", "ieee")
-        assert pqn.set_precision("tf32", torch.device("cuda")) == "TF32 matmuls and convolutions"
+        assert (cudnn.deterministic, cudnn.benchmark) == (True, False)
+        assert pqn.set_precision("tf32", cuda, False) == "TF32 matmuls and convolutions, cuDNN autotuned (cudnn.benchmark)"
         assert (matmul.fp32_precision, conv.fp32_precision) == ("tf32", "tf32")
-        assert pqn.set_precision("bf16", torch.device("cuda")).endswith("network under bf16 autocast")
+        assert (cudnn.deterministic, cudnn.benchmark) == (False, True)
+        assert pqn.set_precision("bf16", cuda, True).endswith("deterministic cuDNN, network under bf16 autocast")
+        assert (cudnn.deterministic, cudnn.benchmark) == (True, False)
     finally:
-        matmul.fp32_precision, conv.fp32_precision = saved
+        matmul.fp32_precision, conv.fp32_precision, cudnn.deterministic, cudnn.benchmark = saved

@@ -50,13 +50,26 @@ def test_act_is_epsilon_greedy_for_training_envs_and_greedy_for_eval_envs():
     assert (actions[:32] != q.argmax(1)[:32]).any()
 
 
-def test_compiled_acting_matches_eager():
+def test_compiled_acting_matches_eager_and_training_follows_acting():
+    """The compiled acting network equals the eager one; trained after acting (the script's order), it acts
+    with the new weights. The GPU's case, one compiled network for both, is run here too: acting no longer
+    runs under inference_mode, which breaks training with CUDA graphs (pytorch/pytorch#135892)."""
     net = small_q_network()
     acting, training = pqn.compile_networks(net, torch.device("cpu"))
     assert training is net  # on the CPU only acting is compiled
     obs = torch.randn(40, 4)
     compiled, eager = pqn.max_q(acting, obs, bf16=False), pqn.max_q(net, obs, bf16=False)
     torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+    _, q_max = pqn.act(acting, obs, 0.0, 0.0, 32, 3, bf16=False)
+    assert not q_max.is_inference()  # what the CUDA graphs would hold
+    optimizer = pqn.make_optimizer(net, 1e-2)
+    for network in (training, acting):  # the CPU's pair, then the GPU's: the compiled acting network trains
+        before = pqn.max_q(acting, obs, bf16=False)
+        pqn.train_step(network, optimizer, obs, torch.zeros(40, dtype=torch.long), torch.full((40,), 5.0), 10.0,
+                       bf16=False)
+        after = pqn.max_q(acting, obs, bf16=False)
+        torch.testing.assert_close(after, pqn.max_q(net, obs, bf16=False), rtol=1e-5, atol=1e-5)
+        assert not torch.allclose(before, after)
 
 
 def learns_cartpole(tmp_path, *flags):
