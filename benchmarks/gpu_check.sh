@@ -3,71 +3,90 @@
 #
 #     bash benchmarks/gpu_check.sh OUTDIR                  # the check (refuses when no GPU is visible)
 #     bash benchmarks/gpu_check.sh --install-only OUTDIR   # only step 1: install the wheels, log to OUTDIR
+#     GPU_CHECK_DRY_RUN=1 bash benchmarks/gpu_check.sh OUTDIR   # the plan: every step and speed row in
+#                                                          # order with its limit; runs and writes nothing
 #
-# For a CUDA machine with a CUDA build of torch preinstalled (2.11 or later) but none of gymnasium,
-# ale-py, tyro or tensorboard, and no network. It
+# For a CUDA machine with a CUDA build of torch preinstalled (2.11 or later), numpy and tensorboard, but
+# none of gymnasium, ale-py or tyro, and no network (this workplace's GPU image: Python 3.12). It
 #   0. refuses, in one line and before writing anything, when torch sees no GPU;
-#   1. installs gymnasium, ale-py, tyro and tensorboard from the wheels folder beside this script
-#      (benchmarks/wheels/, or $GPU_CHECK_WHEELS) with `pip install --no-index --find-links`
-#      (skipped when they are importable and no folder is there);
+#   1. installs the wheels benchmarks/gpu_wheels.txt names from the wheels folder beside this script
+#      (benchmarks/wheels/, or $GPU_CHECK_WHEELS) with `pip install --no-index --find-links`; where pip
+#      may not write into the interpreter's environment, with `--target OUTDIR/site --no-deps` instead,
+#      and PYTHONPATH=OUTDIR/site for every later step (skipped when they import and no folder is there);
 #   2. writes the card, driver and versions to OUTDIR/gpu.txt;
-#   3. runs `benchmarks/speed.py --quick --device cuda` for Hadamax-PQN at TF32 and bf16, each with and
-#      without --compile, and Nature-PQN at TF32 (fp32 where the scripts have no --precision tf32 yet):
-#      OUTDIR/speed.md (the table), speed.json, speed.log. A row not reached in its time is listed as
-#      "not run (stopped)";
-#   4. runs Hadamax-PQN on Pong for 3 minutes (`timeout` stops it if it is slower than the target of
+#   3. runs `benchmarks/speed.py --quick --device cuda`, the --compile rows (the riskiest) first, each row
+#      under its own limit (ROWS and ROW_S below) and started only if it can end within the step:
+#      OUTDIR/speed.md (the table), speed.json, speed.log. Rows the time did not allow are listed as
+#      "not run"; a row over its limit as timed out;
+#   4. runs Hadamax-PQN on Pong for 2 minutes (`timeout` stops it if it is slower than the target of
 #      7,400 agent steps/s): OUTDIR/pong.log and the TensorBoard run under OUTDIR/pong/runs;
 #   5. writes OUTDIR/summary.txt: each step's wall time and exit status, the table and Pong's last
 #      progress line.
 # Every step runs under `timeout`, sized so that the whole check ends within 470 s (8 minutes less a
-# margin). Each step's wall time is printed as it ends.
+# margin). Each step's wall time is printed as it ends. The dry run prints the same arithmetic with
+# DRY_SETUP_S seconds counted for steps 0-2 (10-30 s on a GPU machine; the check itself uses the time
+# actually left), so that it shows which rows fit the budget.
 #
 # THE WHEELS FOLDER. On a machine WITH network (any OS), from the repo root:
 #   a. Find the GPU image's Python version, on the GPU machine:
 #          python -c 'import sys; print("%d.%d" % sys.version_info[:2])'
-#      The wheels must be built for exactly that version (ale-py, numpy, grpcio, pillow, protobuf,
-#      markupsafe, tensorboard-data-server are compiled per version). The GPU image's glibc must be 2.28
-#      or later, as it is wherever a CUDA torch wheel from PyPI (2.6 or later) runs.
-#   b. Download, with X.Y that version (3.11 here):
-#          pip download --only-binary=:all: --implementation cp --python-version 3.11 \
+#      The wheels must be built for exactly that version (ale-py is compiled per version). The GPU
+#      image's glibc must be 2.28 or later, as it is wherever a CUDA torch wheel from PyPI (2.6 or
+#      later) runs.
+#   b. Download, with X.Y that version (3.12 on this workplace's GPU image):
+#          pip download --only-binary=:all: --implementation cp --python-version 3.12 \
 #              --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
 #              --platform manylinux2014_x86_64 \
-#              -d benchmarks/wheels gymnasium ale-py tyro tensorboard numpy
+#              -d benchmarks/wheels -r benchmarks/gpu_wheels.txt
 #      (several --platform flags because numpy 2.3 and later ship manylinux_2_28 wheels only, and pip
-#      does not widen manylinux_2_28 to the older tags by itself). pip resolves every dependency:
+#      does not widen manylinux_2_28 to the older tags by itself). benchmarks/gpu_wheels.txt names what
+#      the image lacks: gymnasium, farama-notifications, ale-py, tyro, docstring-parser, typeguard.
+#      pip also fetches what they need beyond that, which the image already has (numpy, cloudpickle,
+#      typing-extensions) and pip leaves alone there:
 #          gymnasium: numpy, cloudpickle, typing-extensions, farama-notifications
 #          ale-py:    numpy (its ROMs are inside the wheel)
 #          tyro:      docstring-parser, typeguard, typing-extensions
-#          tensorboard (torch.utils.tensorboard in every script, the event reader in speed.py):
-#                     absl-py, grpcio, markdown, numpy, packaging, pillow, protobuf, setuptools,
-#                     tensorboard-data-server, werkzeug -> markupsafe
+#      About 20 MB (4 MB without numpy). A machine without tensorboard (torch.utils.tensorboard in every
+#      script, the event reader in speed.py) needs it too: add `tensorboard` to the download line and to
+#      gpu_wheels.txt; it pulls absl-py, grpcio, markdown, numpy, packaging, pillow, protobuf, setuptools,
+#      tensorboard-data-server, werkzeug -> markupsafe (grpcio, pillow, protobuf, markupsafe and
+#      tensorboard-data-server are compiled per Python version too).
 #      That is every import of the four scripts and of speed.py beyond the standard library and torch;
-#      moviepy (--capture-video) and wandb (--track) are optional and not used here. Wheels the image
-#      already satisfies (numpy, typing-extensions, setuptools, pillow, ...) are left alone by pip.
-#      Not sure of the version? Run b. once per candidate version into the same folder: pip install
-#      picks the wheels that fit. About 60 MB.
+#      moviepy (--capture-video) and wandb (--track) are optional and not used here. Not sure of the
+#      version? Run b. once per candidate version into the same folder: pip install picks the wheels
+#      that fit.
 #   c. Copy the repo with benchmarks/wheels/ to the GPU machine (the folder is in .gitignore).
 #
 # Environment: PYTHON (the interpreter; default python, else python3), GPU_CHECK_WHEELS (the wheels
 # folder), PIP_EXTRA (more pip install flags, e.g. --user or --break-system-packages);
-# GPU_CHECK_BUDGET_S and GPU_CHECK_PONG_S (470 and 180: the whole check's and the Pong run's seconds)
-# only to shorten a dry run of the script's own logic.
+# GPU_CHECK_DRY_RUN=1 (the plan above); GPU_CHECK_BUDGET_S and GPU_CHECK_PONG_S (470 and 120: the whole
+# check's and the Pong run's seconds), e.g. to see in a dry run what a longer or shorter check fits.
 
 set -uo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 PY="${PYTHON:-$(command -v python || command -v python3 || echo python)}"
 WHEELS="${GPU_CHECK_WHEELS:-$ROOT/benchmarks/wheels}"
-PACKAGES=(gymnasium ale-py tyro tensorboard)
+WHEEL_LIST="$ROOT/benchmarks/gpu_wheels.txt"
+PACKAGES="gymnasium, ale-py, tyro and tensorboard"
 IMPORTS="import gymnasium, ale_py, tyro, tensorboard; from ale_py.vector_env import AtariVectorEnv; \
 from torch.utils.tensorboard import SummaryWriter; \
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator"
 BUDGET_S=${GPU_CHECK_BUDGET_S:-470}  # the whole check, under 8 minutes
-INSTALL_S=90              # step 1's own limit (a wheel install takes 10-30 s)
-PONG_S=${GPU_CHECK_PONG_S:-180}      # step 4: a 3-minute run, start-up included
-PONG_STEPS=1220608        # 298 updates of 128 envs x 32 steps: about 165 s of training at 7,400 steps/s
+DRY_RUN=${GPU_CHECK_DRY_RUN:-0}
+DRY_SETUP_S=40            # what a dry run counts for steps 0-2 (10-30 s on a GPU machine)
+INSTALL_S=60              # each pip try of step 1 (a wheel install takes 5-20 s)
+PONG_S=${GPU_CHECK_PONG_S:-120}      # step 4: a 2-minute run, start-up (20-50 s) included
+PONG_STEPS=778240         # 190 updates of 128 envs x 32 steps: about 105 s of training at 7,400 steps/s
 TARGET_SPS=7400           # twice the paper's A100 figure for Hadamax-PQN
 GRACE_S=10                # `timeout -k`: from SIGTERM (speed.py then writes its table) to SIGKILL
+# Step 3's rows, riskiest first, and each row's seconds (speed.py --row-timeout): the first row's also
+# holds the env-only measurement (136 ale-py envs built serially, 20-30 s), a --compile row's holds
+# Inductor's compilation (in learner-only; the end-to-end run then finds most of it in Inductor's cache)
+# and the CUDA graphs' recording. A row that cannot end within the step is not started, so rows 4-5 run
+# only when the ones before them end early.
+ROWS=(pqn:hadamax:tf32+compile pqn:hadamax:bf16+compile pqn:hadamax:tf32 pqn:hadamax:bf16 pqn:nature:tf32)
+ROW_S=(105 85 50 45 40)
 START=$SECONDS
 
 die() { echo "error: $*" >&2; exit 2; }
@@ -76,9 +95,14 @@ INSTALL_ONLY=0
 if [ "${1:-}" = "--install-only" ]; then INSTALL_ONLY=1; shift; fi
 [ $# -eq 1 ] && [ -n "$1" ] || die "usage: bash benchmarks/gpu_check.sh [--install-only] OUTDIR"
 OUT="$1"
+[ "$DRY_RUN" = 1 ] && [ $INSTALL_ONLY -eq 1 ] && die "GPU_CHECK_DRY_RUN=1 plans the whole check; drop --install-only"
 
 # 0. A GPU, before anything is written.
-if [ $INSTALL_ONLY -eq 0 ]; then
+if [ "$DRY_RUN" = 1 ]; then
+    echo "dry run (GPU_CHECK_DRY_RUN=1): nothing runs and nothing is written; budget ${BUDGET_S} s"
+    echo "0-2 GPU probe, wheels install, gpu.txt: counted as ${DRY_SETUP_S} s (the check uses the time actually left)"
+    DRY_ELAPSED=$DRY_SETUP_S  # the dry run's clock: each step counts as its limit
+elif [ $INSTALL_ONLY -eq 0 ]; then
     probe="$(timeout 60 "$PY" -c 'import torch; print(torch.__version__, torch.cuda.is_available())' 2>&1 | tail -n 1)"
     case "$probe" in
         *" True") ;;
@@ -87,14 +111,22 @@ if [ $INSTALL_ONLY -eq 0 ]; then
     esac
 fi
 
-mkdir -p "$OUT" || die "cannot create $OUT"
-OUT="$(cd "$OUT" && pwd)"
-SUMMARY="$OUT/summary.txt"
-: > "$SUMMARY"
+if [ "$DRY_RUN" != 1 ]; then
+    mkdir -p "$OUT" || die "cannot create $OUT"
+    OUT="$(cd "$OUT" && pwd)"
+    SUMMARY="$OUT/summary.txt"
+    : > "$SUMMARY"
+fi
 
-# One step: name, its timeout in seconds, its log, the command. Prints and records its wall time.
+# One step: name, its timeout in seconds, its log, the command. Prints and records its wall time. A dry
+# run prints the step with its limit and its latest end, and counts it as having run to its limit.
 step() {
     local name="$1" limit="$2" log="$3"; shift 3
+    if [ "$DRY_RUN" = 1 ]; then
+        DRY_ELAPSED=$((DRY_ELAPSED + limit))
+        echo "$name: limit ${limit} s, ends by ${DRY_ELAPSED} s"
+        return 0
+    fi
     local began=$SECONDS rc
     echo "[$(date +%T)] $name (limit ${limit} s) ..."
     timeout -k "$GRACE_S" "$limit" "$@" > "$log" 2>&1
@@ -104,26 +136,36 @@ step() {
     echo "$line" >> "$SUMMARY"
     return $rc
 }
-left() { echo $((BUDGET_S - (SECONDS - START))); }
+elapsed() { if [ "$DRY_RUN" = 1 ]; then echo "$DRY_ELAPSED"; else echo $((SECONDS - START)); fi; }
+left() { echo $((BUDGET_S - $(elapsed))); }
+pyver() { "$PY" -c 'import sys; print("%d.%d" % sys.version_info[:2])' 2>/dev/null; }
 
-# 1. The wheels.
-if [ -d "$WHEELS" ]; then
-    step "1 install wheels from $WHEELS" "$INSTALL_S" "$OUT/install.log" \
-        "$PY" -m pip install --no-index --find-links "$WHEELS" ${PIP_EXTRA:-} "${PACKAGES[@]}" \
-        || die "pip could not install ${PACKAGES[*]} from $WHEELS (last line of $OUT/install.log: $(tail -n 1 "$OUT/install.log")); the wheels must be for this Python ($("$PY" -c 'import sys; print("%d.%d" % sys.version_info[:2])' 2>/dev/null)) on manylinux x86_64: download them again as the header of benchmarks/gpu_check.sh says."
-elif "$PY" -c "$IMPORTS" > /dev/null 2>&1; then
-    echo "1 install wheels: no folder $WHEELS, and ${PACKAGES[*]} are importable already: skipped" | tee -a "$SUMMARY"
-else
-    die "gymnasium, ale-py, tyro or tensorboard is not importable and there is no wheels folder at $WHEELS: download it on a machine with network as the header of benchmarks/gpu_check.sh says (Python $("$PY" -c 'import sys; print("%d.%d" % sys.version_info[:2])' 2>/dev/null))."
-fi
-timeout 60 "$PY" -c "$IMPORTS" > "$OUT/imports.log" 2>&1 \
-    || die "after the install, ${PACKAGES[*]} still do not import: $(tail -n 1 "$OUT/imports.log")"
-[ $INSTALL_ONLY -eq 1 ] && { echo "installed: ${PACKAGES[*]} import with $PY"; exit 0; }
+# 1. The wheels: into the interpreter's environment, else (an image pip may not write into) into
+#    OUTDIR/site, which PYTHONPATH then puts before the environment for every later step.
+if [ "$DRY_RUN" != 1 ]; then
+    if [ -d "$WHEELS" ]; then
+        if ! step "1 install wheels from $WHEELS" "$INSTALL_S" "$OUT/install.log" \
+            "$PY" -m pip install --no-index --find-links "$WHEELS" ${PIP_EXTRA:-} -r "$WHEEL_LIST"; then
+            echo "1 pip could not install into the environment of $PY ($(tail -n 1 "$OUT/install.log")): trying --target $OUT/site --no-deps" | tee -a "$SUMMARY"
+            step "1 install wheels into $OUT/site" "$INSTALL_S" "$OUT/install-target.log" \
+                "$PY" -m pip install --no-index --find-links "$WHEELS" --no-deps --target "$OUT/site" -r "$WHEEL_LIST" \
+                || die "pip could not install the wheels $WHEEL_LIST names from $WHEELS (last line of $OUT/install-target.log: $(tail -n 1 "$OUT/install-target.log")); the wheels must be for this Python ($(pyver)) on manylinux x86_64: download them again as the header of benchmarks/gpu_check.sh says."
+            export PYTHONPATH="$OUT/site${PYTHONPATH:+:$PYTHONPATH}"
+            echo "1 PYTHONPATH=$PYTHONPATH for the steps below" | tee -a "$SUMMARY"
+        fi
+    elif "$PY" -c "$IMPORTS" > /dev/null 2>&1; then
+        echo "1 install wheels: no folder $WHEELS, and $PACKAGES import already: skipped" | tee -a "$SUMMARY"
+    else
+        die "gymnasium, ale-py, tyro or tensorboard is not importable and there is no wheels folder at $WHEELS: download it on a machine with network as the header of benchmarks/gpu_check.sh says (Python $(pyver))."
+    fi
+    timeout 60 "$PY" -c "$IMPORTS" > "$OUT/imports.log" 2>&1 \
+        || die "after the install, $PACKAGES still do not import: $(tail -n 1 "$OUT/imports.log")"
+    [ $INSTALL_ONLY -eq 1 ] && { echo "installed: $PACKAGES import with $PY${PYTHONPATH:+ (PYTHONPATH=$PYTHONPATH)}"; exit 0; }
 
-# 2. The card and the versions.
-{
-    command -v nvidia-smi > /dev/null && timeout 30 nvidia-smi
-    timeout 60 "$PY" - <<'EOF'
+    # 2. The card and the versions.
+    {
+        command -v nvidia-smi > /dev/null && timeout 30 nvidia-smi
+        timeout 60 "$PY" - <<'EOF'
 import platform, sys, torch, gymnasium, ale_py, tyro
 p = torch.cuda.get_device_properties(0)
 print(f"python {platform.python_version()}, torch {torch.__version__}, CUDA {torch.version.cuda}, "
@@ -132,25 +174,35 @@ print(f"python {platform.python_version()}, torch {torch.__version__}, CUDA {tor
 print(f"GPU: {p.name}, {p.total_memory / 2**30:.0f} GiB, {p.multi_processor_count} SMs, capability {p.major}.{p.minor}; "
       f"{torch.get_num_threads()} CPU threads")
 EOF
-} > "$OUT/gpu.txt" 2>&1
-grep -E '^(python|GPU:)' "$OUT/gpu.txt" | tee -a "$SUMMARY"
+    } > "$OUT/gpu.txt" 2>&1
+    grep -E '^(python|GPU:)' "$OUT/gpu.txt" | tee -a "$SUMMARY"
+fi
 
 # 3. The speed table. TF32 rows where the scripts have --precision tf32, fp32 (plain) ones before that.
-if grep -Eq 'precision: Literal\[[^]]*"tf32"' "$ROOT/pqn_hadamax.py"; then F32=tf32; else
-    F32=fp32; echo "note: pqn_hadamax.py has no --precision tf32 yet: the rows use fp32" | tee -a "$SUMMARY"; fi
-ROWS=(pqn:hadamax:$F32 pqn:hadamax:bf16 pqn:nature:$F32 pqn:hadamax:$F32+compile pqn:hadamax:bf16+compile)
+if ! grep -Eq 'precision: Literal\[[^]]*"tf32"' "$ROOT/pqn_hadamax.py"; then
+    ROWS=("${ROWS[@]//tf32/fp32}"); echo "note: pqn_hadamax.py has no --precision tf32 yet: the rows use fp32"
+fi
 speed_s=$(( $(left) - PONG_S - 2 * GRACE_S ))
 if [ "$speed_s" -lt 60 ]; then
-    echo "3 speed.py: skipped, only ${speed_s} s left before the Pong run" | tee -a "$SUMMARY"
+    echo "3 speed.py: skipped, only ${speed_s} s left before the Pong run"
+    [ "$DRY_RUN" = 1 ] || echo "3 speed.py: skipped, only ${speed_s} s left before the Pong run" >> "$SUMMARY"
 else
-    step "3 speed.py --quick (${ROWS[*]})" "$speed_s" "$OUT/speed.log" \
-        "$PY" "$ROOT/benchmarks/speed.py" --quick --device cuda --rows "${ROWS[@]}" --timeout 200 \
+    # speed.py's own budget ends 5 s before the step's timeout: the time to write its table.
+    speed_args=(--quick --device cuda --rows "${ROWS[@]}" --row-timeout "${ROW_S[@]}" --budget $((speed_s - 5)))
+    [ "$DRY_RUN" = 1 ] && "$PY" "$ROOT/benchmarks/speed.py" "${speed_args[@]}" --plan | sed 's/^/    /'
+    step "3 speed.py --quick (${ROWS[*]})" "$speed_s" "${OUT}/speed.log" \
+        "$PY" "$ROOT/benchmarks/speed.py" "${speed_args[@]}" --timeout 200 \
         --json "$OUT/speed.json" --markdown "$OUT/speed.md"
 fi
 
-# 4. Three minutes of Pong, as a user runs it (the script's default precision on CUDA).
+# 4. Two minutes of Pong, as a user runs it (the script's defaults on CUDA).
 pong_s=$(( $(left) - GRACE_S ))
 [ "$pong_s" -gt "$PONG_S" ] && pong_s=$PONG_S
+if [ "$DRY_RUN" = 1 ]; then
+    step "4 pqn_hadamax.py Pong-v5, $PONG_STEPS steps" "$pong_s" -
+    echo "5 summary: the check ends by $(( $(elapsed) + GRACE_S )) s at the latest, budget ${BUDGET_S} s (the last step's ${GRACE_S} s from SIGTERM to SIGKILL included)"
+    exit 0
+fi
 mkdir -p "$OUT/pong"
 (cd "$OUT/pong" && step "4 pqn_hadamax.py Pong-v5, $PONG_STEPS steps" "$pong_s" "$OUT/pong.log" \
     "$PY" "$ROOT/pqn_hadamax.py" --env-id Pong-v5 --total-timesteps "$PONG_STEPS" --seed 1)

@@ -22,10 +22,14 @@ A row is script:encoder:switches (switches: fp32, tf32 or bf16, `+compile` for -
   only the row's encoder, precision, --compile and device set; the figure is the SPS of its own
   progress line once at least 10 updates (40,960 agent steps) are done, the number a user sees
   (start-up before the loop excluded, the first updates included), and the run is then stopped.
-  `steady` is the rate between its progress lines after the first update. --quick reads it after 2.
+  --quick reads it after 2. That figure is cumulative: under --compile it includes the compilation, which
+  happens in the first update. `steady` beside it is the rate from the first update's progress line to
+  that last one (the script prints a line after the first update, then every 10 s), compilation left out.
   DQN family: a short run with learning starting early (the default 80,000 steps of acting would be
   all it measured); the rate is taken from the wall times of its TensorBoard `charts/SPS` points after
-  learning starts plus 100 steps: (last step - first step) / (last time - first time).
+  learning starts plus 100 steps: (last step - first step) / (last time - first time); the acting and
+  training graphs of --compile are compiled before that first point, so this rate is already steady and
+  the `steady` column stays empty.
 - efficiency = end-to-end / bound.
 - GFLOP/step: FlopCounterMode on one acting pass and one train step at the batch sizes used,
   per agent step; GFLOP/s = that x end-to-end rate; % peak is against a matmul measured in this run
@@ -33,6 +37,13 @@ A row is script:encoder:switches (switches: fp32, tf32 or bf16, `+compile` for -
 - peak RSS: ru_maxrss of the end-to-end subprocess (os.wait4 on that child).
 
 Every measurement runs in its own fresh process (allocator settings and threads as in the script).
+
+Time limits: --timeout caps any one measurement; --row-timeout caps a row's measurements together (its
+env-only one where its env layout is new, learner-only and end-to-end): a row over it is recorded as
+timed out and the next row starts. With --budget (seconds for the whole run) the peaks get at most
+PEAK_S each, and a row that could not end within the budget (its limit, then the closing peak) is not
+started but listed as not run; --plan prints that arithmetic for the worst case, every measurement
+running to its limit, and exits without measuring (benchmarks/gpu_check.sh's dry run uses it).
 Timings on a shared machine are noisy: compare rows of one run.
 
 The run judges its own conditions (judge_conditions, judge_rows): it measures the matmul peak before
@@ -71,6 +82,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -145,7 +157,7 @@ def apply_precision(precision: str, device) -> None:
     """The float32 math of matmuls and convolutions as the scripts' set_precision() sets it on CUDA:
     TF32 unless the precision is fp32 (strict IEEE); bf16 runs the network under autocast on top. On
     the CPU, where there is no TF32, nothing changes. The peak worker uses it; the learner workers call
-    the script's own set_precision() where it has one."""
+    the script's own set_precision()."""
     import torch
 
     if torch.device(device).type != "cuda":
@@ -228,8 +240,7 @@ def learner_setup(spec, env_id, sizes):
     args = script_args(mod, spec, env_id, sizes)
     device = torch.device(spec.get("device", "cpu"))
     mod.tune_malloc()
-    getattr(mod, "set_precision", apply_precision)(args.precision, device)
-    torch.backends.cudnn.deterministic = args.torch_deterministic  # as the script sets it (cuDNN's algorithms)
+    mod.set_precision(args.precision, device, args.torch_deterministic)  # TF32 and cuDNN's algorithms
     torch.manual_seed(0)
     envs = mod.VecEnv(env_id, 1, 0)
     obs_shape, num_actions = envs.single_observation_space.shape, envs.num_actions
@@ -352,7 +363,8 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
     acting, training, next_obs_passes = network_passes(net, target)
 
     def act(acting=acting):
-        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
+        # no_grad as in the scripts: inference_mode, then training, fails with CUDA graphs (pytorch#135892)
+        with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             out = acting(acting_obs).float()
         out.reshape(total, -1).argmax(1).cpu().numpy()
 
@@ -400,7 +412,10 @@ def run_worker(kind: str, spec: dict, env_id: str, quick: bool, timeout: float, 
            "--device", device]
     if quick:
         cmd.append("--quick")
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    except subprocess.TimeoutExpired:  # run() has killed the worker
+        raise RuntimeError(f"{kind} worker for {spec.get('row', 'the peak')} timed out after {timeout:.0f} s") from None
     for line in reversed(proc.stdout.splitlines()):
         if line.startswith("RESULT "):
             return json.loads(line[len("RESULT "):])
@@ -433,7 +448,8 @@ PROGRESS = re.compile(r"^step\s+([\d,]+)/[\d,]+\s+SPS\s+([\d,]+)")
 
 def run_pqn_as_run(spec: dict, env_id: str, sizes: Sizes, timeout: float, device: str = "cpu") -> dict:
     """The PQN script with its defaults: the SPS of its progress line once sizes.pqn_updates_e2e updates are
-    done (what a user reads), and the steady rate between its progress lines after the first update."""
+    done (what a user reads, cumulative since the loop began), and the steady rate from the first update's
+    progress line to that one (the compilation of --compile, in the first update, left out)."""
     mod_args = importlib.import_module(spec["module"]).Args()
     flags = row_flags(spec, env_id, device)
     per_update = mod_args.num_envs * mod_args.num_steps
@@ -443,6 +459,11 @@ def run_pqn_as_run(spec: dict, env_id: str, sizes: Sizes, timeout: float, device
         proc = subprocess.Popen([sys.executable, "-u", str(ROOT / f"{spec['module']}.py"), *flags], cwd=tmp,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         lines, seen, usage = [], [], None
+        # A run that stops printing is killed all the same. os.kill, not proc.kill(): that reaps a dead child
+        # first, and os.wait4 below must be the one to reap it (its peak RSS).
+        expired = threading.Event()
+        watchdog = threading.Timer(timeout, lambda: (expired.set(), os.kill(proc.pid, signal.SIGKILL)))
+        watchdog.start()
         try:
             for line in proc.stdout:
                 lines.append(line)
@@ -452,17 +473,17 @@ def run_pqn_as_run(spec: dict, env_id: str, sizes: Sizes, timeout: float, device
                     seen.append((step, sps, time.time()))
                     if step >= target:
                         break
-                if time.time() - start > timeout:
-                    raise RuntimeError(f"end-to-end run timed out after {timeout:.0f} s")
         finally:
-            proc.kill()
+            watchdog.cancel()
+            os.kill(proc.pid, signal.SIGKILL)
             _, _, usage = os.wait4(proc.pid, 0)
             proc.stdout.close()
+    if expired.is_set():
+        raise RuntimeError(f"end-to-end run timed out after {timeout:.0f} s")
     if not seen or seen[-1][0] < target:
         raise RuntimeError(f"the run ended before {target:,} steps: {''.join(lines[-3:]).strip()}")
-    after_first = [(step, t) for step, _, t in seen if step > per_update]
-    steady = ((after_first[-1][0] - after_first[0][0]) / (after_first[-1][1] - after_first[0][1])
-              if len(after_first) >= 2 else None)
+    first, last = seen[0], seen[-1]  # the first line comes after update 1
+    steady = (last[0] - first[0]) / (last[2] - first[2]) if len(seen) >= 2 and first[0] <= per_update else None
     return dict(e2e_sps=float(seen[-1][1]), e2e_steps=seen[-1][0], e2e_steady_sps=steady,
                 e2e_wall_s=time.time() - start, flags=" ".join(flags), peak_rss_mb=usage.ru_maxrss / 1024)
 
@@ -523,6 +544,7 @@ BUSY_LOAD_PER_CORE = 0.5  # a 1-minute load average above this x cores at the st
 BUSY_CPU_SHARE = 0.15  # other processes' share of all CPU time during the rows above this: a busy machine
 ARTEFACT_EFFICIENCY = 1.10  # end-to-end above this x its bound: a measurement artefact
 STRICT_EXIT = 3  # the exit status of --strict on any warning
+PEAK_S = 20  # under --budget, each matmul peak's limit (a fresh process: about 10 s on a GPU, 5-10 on 2 cores)
 
 
 class Stopped(BaseException):
@@ -668,21 +690,23 @@ def markdown(meta: dict, rows: list[dict]) -> str:
     others = f" Other processes' share of the CPU during the rows: {share:.0%}." if isinstance(share, float) else ""
     lines += [f"Machine: {meta['machine']}. {peaks} Load average (1/5/15 min) at start {fmt_load(meta['load_start'])}, "
               f"at end {fmt_load(meta['load_end'])}.{others} Mode: {meta['mode']}, {meta['env_id']}, {meta['date']}.", "",
-              "| script | encoder | switches | env-only | learner-only | bound | end-to-end | efficiency "
+              "| script | encoder | switches | env-only | learner-only | bound | end-to-end | steady | efficiency "
               "| GFLOP/step | GFLOP/s | % peak | peak RSS MB |",
-              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         head = f"| {r['module']}.py | {r['encoder']} | {r['switches']} "
         if r.get("status"):
-            lines.append(head + f"| {r['status']} |" + " |" * 8)  # 12 columns
+            lines.append(head + f"| {r['status']} |" + " |" * 9)  # 13 columns
             continue
         lines.append(head + f"| {fmt(r.get('env_sps'))} | {fmt(r.get('learner_sps'))} | {fmt(r.get('bound_sps'))} "
-                     f"| {fmt(r.get('e2e_sps'))} | {efficiency_text(r.get('efficiency'))} "
+                     f"| {fmt(r.get('e2e_sps'))} | {fmt(r.get('e2e_steady_sps'))} | {efficiency_text(r.get('efficiency'))} "
                      f"| {fmt(r.get('flops_per_step', 0) / 1e9, '{:.3f}')} "
                      f"| {fmt(r.get('gflops'), '{:,.1f}')} | {fmt(r.get('peak_share'), '{:.0%}')} "
                      f"| {fmt(r.get('peak_rss_mb'))} |")
     lines += ["", "Agent steps/s (Atari frames/s = 4x). bound = 1 / (1/env-only + 1/learner-only); efficiency = "
-              "end-to-end / bound; GFLOP/s and % peak from end-to-end. Errors, where any, follow the table."]
+              "end-to-end / bound; GFLOP/s and % peak from end-to-end. PQN's end-to-end is cumulative from the "
+              "loop's start (with --compile, compilation included); steady leaves the first update out. Errors, "
+              "where any, follow the table."]
     if any(is_artefact(r.get("efficiency")) for r in rows):
         lines.append(f"\n\\* Above {ARTEFACT_EFFICIENCY:.0%}: end-to-end beat the bound of its own parts, which a "
                      "loop doing both cannot; a measurement artefact (the parts and the run were timed under "
@@ -692,10 +716,49 @@ def markdown(meta: dict, rows: list[dict]) -> str:
 
 
 def progress(row: dict) -> str:
-    return (f"{row['row']}: " + ", ".join(f"{k} {row[k]:,.1f}" for k in ("env_sps", "learner_sps", "bound_sps", "e2e_sps")
-                                          if k in row)
+    return (f"{row['row']}: " + ", ".join(f"{k} {row[k]:,.1f}" for k in ("env_sps", "learner_sps", "bound_sps", "e2e_sps",
+                                                                        "e2e_steady_sps") if row.get(k) is not None)
             + (f", efficiency {efficiency_text(row['efficiency'])}" if "efficiency" in row else "")
             + (f"  [{row['error']}]" if "error" in row else ""))
+
+
+def row_limits(rows: list[str], row_timeout: list[float] | None) -> list[float | None]:
+    """Each row's --row-timeout: one value for every row, or one per row (None: no limit of its own)."""
+    if not row_timeout:
+        return [None] * len(rows)
+    if len(row_timeout) not in (1, len(rows)):
+        raise SystemExit(f"error: --row-timeout takes one value or one per row ({len(rows)}), not {len(row_timeout)}")
+    return list(row_timeout) * len(rows) if len(row_timeout) == 1 else list(row_timeout)
+
+
+def plan(rows: list[str], limits: list[float | None], budget: float | None) -> list[dict]:
+    """The run's measurements in order, each with its limit and its latest end (seconds from the start) in
+    the worst case, every measurement running to its limit: the peak before the rows, the rows, the peak
+    after. A row fits when its end still leaves the closing peak its PEAK_S within the budget; main() starts
+    a row only then, on the time actually left, so a row that does not fit here is skipped in the worst
+    case (its end is when it would have ended) and runs when the ones before it end early."""
+    peak = PEAK_S if budget is not None else None
+    steps, end = [], 0.0
+    for name, limit in [("matmul peak before the rows", peak)] + list(zip(rows, limits)) + [("matmul peak after the rows", peak)]:
+        step = dict(name=name, limit=limit, end=end + limit if limit is not None and end is not None else None)
+        if name in rows and budget is not None:
+            step["fits"] = step["end"] + PEAK_S <= budget
+        if step.get("fits") is not False:
+            end = step["end"]
+        steps.append(step)
+    return steps
+
+
+def plan_text(steps: list[dict], budget: float | None) -> str:
+    lines = [f"speed.py plan: {len(steps) - 2} rows, budget {budget:.0f} s" if budget is not None
+             else f"speed.py plan: {len(steps) - 2} rows, no budget"]
+    for step in steps:
+        limit = f"limit {step['limit']:>4.0f} s" if step["limit"] is not None else "no limit"
+        end = f"ends by {step['end']:>4.0f} s" if step["end"] is not None else "ends when done"
+        fits = {True: ", fits", False: ": does not fit, so skipped unless the rows before it end early",
+                None: ""}[step.get("fits")]
+        lines.append(f"  {step['name']:<34} {limit}, {end}{fits}")
+    return "\n".join(lines)
 
 
 def resolve_device(choice: str) -> str:
@@ -725,10 +788,21 @@ def main():
     parser.add_argument("--json", default=str(ROOT / "benchmarks" / "speed.json"), help="where the results go")
     parser.add_argument("--markdown", default=str(ROOT / "benchmarks" / "speed.md"), help="where the table goes")
     parser.add_argument("--timeout", type=float, default=1200, help="seconds for any one measurement")
+    parser.add_argument("--row-timeout", type=float, nargs="+",
+                        help="seconds for each row's measurements together: one value, or one per row")
+    parser.add_argument("--budget", type=float, help="seconds for the whole run: rows that cannot end within it are not run")
+    parser.add_argument("--plan", action="store_true", help="print the order, the limits and what fits the budget; measure nothing")
     parser.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     parser.add_argument("--spec", default="{}", help=argparse.SUPPRESS)
     opts = parser.parse_args()
     sizes = QUICK if opts.quick else Sizes()
+    row_names = opts.rows or (QUICK_ROWS if opts.quick else FULL_ROWS)
+    limits = row_limits(row_names, opts.row_timeout)
+    if opts.budget is not None and None in limits:
+        raise SystemExit("error: --budget needs --row-timeout (what each row may take)")
+    if opts.plan:
+        print(plan_text(plan(row_names, limits, opts.budget), opts.budget))
+        return
 
     if opts.worker:
         result = WORKERS[opts.worker](dict(json.loads(opts.spec), device=opts.device), opts.env_id, sizes)
@@ -740,7 +814,12 @@ def main():
     cpu_start, load_start = cpu_sample(), load_average()
     sys.path.insert(0, str(ROOT))
     device = resolve_device(opts.device)
-    specs = [parse_row(r) for r in (opts.rows or (QUICK_ROWS if opts.quick else FULL_ROWS))]
+    specs = [parse_row(r) for r in row_names]
+
+    def left() -> float:  # seconds of the budget left
+        return opts.budget - (time.time() - started) if opts.budget is not None else float("inf")
+
+    peak_timeout = min(opts.timeout, PEAK_S) if opts.budget is not None else opts.timeout
     cores = os.cpu_count() or 1
     meta = dict(machine=machine(device), device=device, load_start=fmt_load(load_start), load_avg_start=load_start,
                 mode="quick" if opts.quick else "full", env_id=opts.env_id, date=time.strftime("%Y-%m-%d %H:%M"),
@@ -750,34 +829,45 @@ def main():
         print(f"warning: {early[0]}", flush=True)
     rows, stopped = [], None
     try:
-        meta["peak_start"] = run_worker("peak", {}, opts.env_id, opts.quick, opts.timeout, device)
+        meta["peak_start"] = run_worker("peak", {}, opts.env_id, opts.quick, peak_timeout, device)
         print(f"matmul peak before the rows: {fmt_peak(meta['peak_start'])} GFLOP/s", flush=True)
         env_cache = {}
-        for spec in specs:
+        for spec, limit in zip(specs, limits):
             row = dict(spec, switches=spec["row"].split(":", 2)[2])
             rows.append(row)
             if not (ROOT / f"{spec['module']}.py").exists():
                 row["status"] = "not present"
                 print(f"{spec['row']}: not present", flush=True)
                 continue
+            if limit is not None and left() < limit + PEAK_S:
+                row["status"] = f"not run (time: {max(left(), 0):.0f} s of the budget left, the row's limit is {limit:.0f} s)"
+                print(f"{spec['row']}: {row['status']}", flush=True)
+                continue
+            row_end = time.time() + limit if limit is not None else float("inf")
+
+            def timeout() -> float:  # for the row's next measurement
+                if row_end - time.time() <= 0:
+                    raise RuntimeError(f"the row's limit of {limit:.0f} s was reached")
+                return min(opts.timeout, row_end - time.time())
+
             try:
                 # The VecEnv is one shared class: measure each (training envs, eval envs) layout once.
                 args = importlib.import_module(spec["module"]).Args()
                 layout = (args.num_envs, args.num_eval_envs)
                 if layout not in env_cache:
-                    env_cache[layout] = run_worker("env", spec, opts.env_id, opts.quick, opts.timeout, device)
+                    env_cache[layout] = run_worker("env", spec, opts.env_id, opts.quick, timeout(), device)
                 row.update(env_cache[layout])
                 kind = "learner_pqn" if spec["script"] == "pqn" else "learner_dqn"
-                row.update(run_worker(kind, spec, opts.env_id, opts.quick, opts.timeout, device))
+                row.update(run_worker(kind, spec, opts.env_id, opts.quick, timeout(), device))
                 row["bound_sps"] = 1.0 / (1.0 / row["env_sps"] + 1.0 / row["learner_sps"])
-                row.update(run_e2e(spec, opts.env_id, sizes, opts.timeout, device))
+                row.update(run_e2e(spec, opts.env_id, sizes, timeout(), device))
                 row["efficiency"] = row["e2e_sps"] / row["bound_sps"]
                 row["efficiency_artefact"] = is_artefact(row["efficiency"])
                 row["gflops"] = row["flops_per_step"] * row["e2e_sps"] / 1e9
             except Exception as e:  # keep measuring the other rows
                 row["error"] = f"{type(e).__name__}: {e}"
             print(progress(row), flush=True)
-        meta["peak_end"] = run_worker("peak", {}, opts.env_id, opts.quick, opts.timeout, device)
+        meta["peak_end"] = run_worker("peak", {}, opts.env_id, opts.quick, peak_timeout, device)
         print(f"matmul peak after the rows: {fmt_peak(meta['peak_end'])} GFLOP/s", flush=True)
     except Stopped:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # write what was measured

@@ -11,6 +11,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
@@ -91,7 +92,7 @@ def test_strict_exit_code():
 
 def table_row(**extra):
     row = dict(speed.parse_row("pqn:hadamax:fp32"), switches="fp32", env_sps=3000.0, learner_sps=1000.0,
-               bound_sps=750.0, e2e_sps=700.0, efficiency=0.93, flops_per_step=2.2e9, gflops=198.0, peak_share=0.4,
+               bound_sps=750.0, e2e_sps=700.0, e2e_steady_sps=720.0, efficiency=0.93, flops_per_step=2.2e9, gflops=198.0, peak_share=0.4,
                peak_rss_mb=1500.0)
     return row | extra
 
@@ -107,8 +108,8 @@ def test_the_table_says_so_in_its_first_line():
     assert lines[0].startswith("WARNING: this run cannot be trusted: the fp32 matmul peak was 100 GFLOP/s before")
     assert "1.95 at the start" in lines[0] and "30% of the CPU time" in lines[0] and "(118%)" in lines[0]
     assert "before the rows: fp32 100, bf16 400; after: fp32 40, bf16 390" in lines[2]
-    assert "| 750 | 700 | 118%* | 2.200 |" in "\n".join(lines)  # flagged in the cell, not a plain result
-    assert "| 750 | 700 | 93% | 2.200 |" in "\n".join(lines)
+    assert "| 750 | 700 | 720 | 118%* | 2.200 |" in "\n".join(lines)  # flagged in the cell, not a plain result
+    assert "| 750 | 700 | 720 | 93% | 2.200 |" in "\n".join(lines)
     assert any(line.startswith("\\* Above 110%") and "artefact" in line for line in lines)
 
 
@@ -116,25 +117,33 @@ def test_a_trusted_table_keeps_its_format():
     meta = dict(machine="test machine", peak_start=PEAK, peak_end=PEAK, peak=PEAK, load_start="0.10 0.20 0.20",
                 load_end="1.90 1.00 0.50", others_cpu_share=0.01, mode="quick", env_id="Breakout-v5", date="today",
                 warnings=[])
-    table = speed.markdown(meta, [table_row()])
+    table = speed.markdown(meta, [table_row(), table_row(row="dqn:nature:fp32", module="dqn_hadamax", encoder="nature",
+                                                         e2e_steady_sps=None), table_row(status="not run (time)")])
     assert table.startswith("Machine: test machine.") and "WARNING" not in table and "Above 110%" not in table
-    assert "| pqn_hadamax.py | hadamax | fp32 | 3,000 | 1,000 | 750 | 700 | 93% | 2.200 | 198.0 | 40% | 1,500 |" in table
+    assert "| pqn_hadamax.py | hadamax | fp32 | 3,000 | 1,000 | 750 | 700 | 720 | 93% | 2.200 | 198.0 | 40% | 1,500 |" in table
+    assert "| dqn_hadamax.py | nature | fp32 | 3,000 | 1,000 | 750 | 700 | – | 93% |" in table  # already steady
+    header, rule, *_ = [line for line in table.splitlines() if line.startswith("|")]
+    assert "| end-to-end | steady | efficiency |" in header
+    not_run = next(line for line in table.splitlines() if "not run (time)" in line)
+    assert header.count("|") == rule.count("|") == not_run.count("|") == 14  # 13 columns
 
 
 # --------------------------------------------------------------------------------------------------
 # main() with fake workers: the warnings reach the JSON and --strict's exit status.
 # --------------------------------------------------------------------------------------------------
 def fake_run(monkeypatch, tmp_path, peaks, loads, busy_cpu_s, e2e_sps, strict, rows=("pqn:hadamax:fp32",),
-             stop_at=None):
+             stop_at=None, more_argv=(), timeouts=None):
     """speed.main() over fake measurements. peaks/loads: before and after; busy_cpu_s: CPU seconds the
     machine spent beyond this run's own over the 10 fake seconds of the run (2 CPUs); stop_at: the kind of
-    worker call that gets SIGTERM. Returns (exit status, the JSON, the table)."""
+    worker call that gets SIGTERM; timeouts: a list that gets (kind, timeout) of every measurement.
+    Returns (exit status, the JSON, the table)."""
     peaks, loads = iter(peaks), iter(loads)
     samples = iter([dict(wall=0.0, machine=0.0, cpus=2, own=0.0), dict(wall=10.0, machine=busy_cpu_s, cpus=2, own=0.0)])
-    calls = []
+    calls, timeouts = [], [] if timeouts is None else timeouts
 
     def worker(kind, spec, env_id, quick, timeout, device="cpu"):
         calls.append(kind)
+        timeouts.append((kind, timeout))
         if kind == stop_at and calls.count(kind) == 2:
             raise speed.Stopped()
         if kind == "peak":
@@ -144,13 +153,17 @@ def fake_run(monkeypatch, tmp_path, peaks, loads, busy_cpu_s, e2e_sps, strict, r
         return dict(learner_sps=1000.0, flops_per_step=1e9, act_share=0.5)
 
     monkeypatch.setattr(speed, "run_worker", worker)
-    monkeypatch.setattr(speed, "run_e2e", lambda *a, **k: dict(e2e_sps=e2e_sps, e2e_steps=512, e2e_wall_s=1.0))
+    def e2e(spec, env_id, sizes, timeout, device="cpu"):
+        timeouts.append(("e2e", timeout))
+        return dict(e2e_sps=e2e_sps, e2e_steps=512, e2e_wall_s=1.0)
+
+    monkeypatch.setattr(speed, "run_e2e", e2e)
     monkeypatch.setattr(speed, "load_average", lambda: next(loads))
     monkeypatch.setattr(speed, "cpu_sample", lambda: next(samples))
     monkeypatch.setattr(speed, "machine", lambda device="cpu": "fake machine")
     monkeypatch.setattr(speed.os, "cpu_count", lambda: 2)
     argv = ["speed.py", "--quick", "--device", "cpu", "--rows", *rows, "--json", str(tmp_path / "s.json"),
-            "--markdown", str(tmp_path / "s.md")] + (["--strict"] if strict else [])
+            "--markdown", str(tmp_path / "s.md")] + (["--strict"] if strict else []) + list(more_argv)
     monkeypatch.setattr(sys, "argv", argv)
     handler = signal.getsignal(signal.SIGTERM)  # main() installs its own (and ignores SIGTERM once stopped)
     try:
@@ -204,6 +217,78 @@ def test_main_stopped_writes_what_it_measured(monkeypatch, tmp_path):
     assert "| pqn_hadamax.py | hadamax | bf16 | not run (stopped) |" in table
 
 
+def test_main_under_a_budget_gives_each_row_its_limit_and_skips_what_cannot_end(monkeypatch, tmp_path):
+    """--row-timeout caps each row's measurements, --budget the peaks (PEAK_S) and which rows start: here
+    the fake measurements take no time, so 65 s leave room for the first two rows (limit + closing peak)."""
+    rows = ("pqn:hadamax:fp32", "pqn:nature:fp32", "pqn:hadamax:bf16")
+    timeouts = []
+    code, result, table = fake_run(monkeypatch, tmp_path, [PEAK, PEAK], [IDLE, IDLE], busy_cpu_s=0.0, e2e_sps=450.0,
+                                   strict=False, rows=rows, timeouts=timeouts,
+                                   more_argv=["--row-timeout", "30", "40", "50", "--budget", "65", "--timeout", "35"])
+    assert code == 0
+    first, second, third = result["rows"]
+    assert first["efficiency"] == pytest.approx(0.9) and second["efficiency"] == pytest.approx(0.9)
+    assert third["status"].startswith("not run (time: 65 s of the budget left, the row's limit is 50 s)")
+    assert "| pqn_hadamax.py | hadamax | bf16 | not run (time: 65 s" in table
+    peaks = [t for kind, t in timeouts if kind == "peak"]
+    assert len(peaks) == 2 and all(t == speed.PEAK_S for t in peaks)
+    row_parts = [(kind, t) for kind, t in timeouts if kind != "peak"]
+    assert [kind for kind, _ in row_parts] == ["env", "learner_pqn", "e2e", "learner_pqn", "e2e"]
+    assert all(28 < t <= 30 for _, t in row_parts[:3])  # the first row's 30 s
+    assert all(t == 35 for _, t in row_parts[3:])  # --timeout, under the second row's 40 s
+
+
+def test_plan_and_row_limits():
+    steps = speed.plan(["a", "b", "c", "d"], [100.0, 50.0, 50.0, 10.0], budget=200.0)
+    assert [s["name"] for s in steps] == ["matmul peak before the rows", "a", "b", "c", "d", "matmul peak after the rows"]
+    # c would end at 220: skipped in the worst case, so d starts at 170 and the closing peak ends at 200, the budget
+    assert [s["end"] for s in steps] == [20.0, 120.0, 170.0, 220.0, 180.0, 200.0]
+    assert [s.get("fits") for s in steps] == [None, True, True, False, True, None]
+    text = speed.plan_text(steps, 200.0)
+    assert "budget 200 s" in text and "a" in text and "does not fit, so skipped unless the rows before it end early" in text
+    assert [s["end"] for s in speed.plan(["a"], [None], budget=None)] == [None, None, None]
+    assert speed.row_limits(["a", "b"], [30.0]) == [30.0, 30.0]
+    assert speed.row_limits(["a", "b"], [30.0, 40.0]) == [30.0, 40.0] and speed.row_limits(["a"], None) == [None]
+    with pytest.raises(SystemExit, match="one value or one per row"):
+        speed.row_limits(["a", "b", "c"], [30.0, 40.0])
+
+
+FAKE_PQN = """
+import dataclasses, sys, time
+
+
+@dataclasses.dataclass
+class Args:
+    num_envs: int = 4
+    num_steps: int = 2
+
+
+if __name__ == "__main__":
+    mode = sys.argv[sys.argv.index("--env-id") + 1]
+    print("fake_pqn: 2 updates", flush=True)
+    print("step          8/80  SPS      2  return(100)      n/a", flush=True)  # update 1, with its compilation
+    time.sleep(60 if mode == "hang" else 0.5)
+    print("step         16/80  SPS     10  return(100)      n/a", flush=True)
+    time.sleep(60)  # the benchmark stops the run once it has read enough
+"""
+
+
+def test_pqn_end_to_end_reads_the_cumulative_and_the_steady_rate(monkeypatch, tmp_path):
+    """run_pqn_as_run on a fake script: the progress line's own SPS (cumulative, compilation included) and the
+    rate from the first update's line on; a run that stops printing is killed at its timeout."""
+    (tmp_path / "fake_pqn.py").write_text(FAKE_PQN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(speed, "ROOT", tmp_path)
+    spec = dict(speed.parse_row("pqn:hadamax:fp32"), module="fake_pqn")
+    result = speed.run_pqn_as_run(spec, "steady", speed.QUICK, timeout=30)
+    assert result["e2e_sps"] == 10.0 and result["e2e_steps"] == 16
+    assert 8 / 5 < result["e2e_steady_sps"] < 8 / 0.5  # 8 steps in about 0.5 s
+    started = time.time()
+    with pytest.raises(RuntimeError, match="timed out after 2 s"):
+        speed.run_pqn_as_run(spec, "hang", speed.QUICK, timeout=2)
+    assert time.time() - started < 20
+
+
 def test_cuda_flags_and_peak_lookup():
     flags = speed.row_flags(speed.parse_row("pqn:hadamax:tf32+compile"), "Pong-v5", "cuda")
     assert flags == ["--env-id", "Pong-v5", "--cuda", "--encoder", "hadamax", "--precision", "tf32", "--compile"]
@@ -224,7 +309,9 @@ GPU_CHECK = ROOT / "benchmarks" / "gpu_check.sh"
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is visible: the check would run")
 def test_gpu_check_refuses_without_a_gpu(tmp_path):
     out = tmp_path / "out"
-    proc = subprocess.run(["bash", str(GPU_CHECK), str(out)], capture_output=True, text=True, timeout=120)
+    # The tests' own interpreter: `python` on PATH may be another one (an unactivated venv's tests).
+    proc = subprocess.run(["bash", str(GPU_CHECK), str(out)], capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PYTHON=sys.executable))
     assert proc.returncode != 0 and proc.stdout == ""
     (line,) = proc.stderr.strip().splitlines()
     assert line.startswith("error: no CUDA GPU is visible to torch ") and "is_available() is False" in line
@@ -274,3 +361,63 @@ def test_gpu_check_header_lists_every_dependency():
     third_party = imports - set(sys.stdlib_module_names) - {"torch", "pqn_hadamax", "__future__"}
     named = {"gymnasium", "ale_py", "tyro", "tensorboard", "numpy", "moviepy", "wandb"}
     assert third_party <= named, third_party - named
+
+
+def dry_run(tmp_path, **env):
+    proc = subprocess.run(["bash", str(GPU_CHECK), str(tmp_path / "out")], capture_output=True, text=True, timeout=60,
+                          env=dict(os.environ, PYTHON=sys.executable, GPU_CHECK_DRY_RUN="1", **env))
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    assert not (tmp_path / "out").exists()  # nothing written
+    rows = re.findall(r"^ +(pqn:\S+) +limit +(\d+) s, ends by +(\d+) s(.*)$", proc.stdout, re.M)
+    (budget,) = re.findall(r"budget (\d+) s$", proc.stdout.splitlines()[0])
+    (speed_budget,) = re.findall(r"speed.py plan: \d+ rows, budget (\d+) s", proc.stdout)
+    (end,) = re.findall(r"the check ends by (\d+) s at the latest", proc.stdout)
+    return proc.stdout, rows, int(budget), int(speed_budget), int(end)
+
+
+def test_gpu_check_dry_run_plans_the_compile_rows_first_within_the_budget(tmp_path):
+    out, rows, budget, speed_budget, end = dry_run(tmp_path)
+    assert budget == 470 and end <= budget
+    assert [r[0] for r in rows] == ["pqn:hadamax:tf32+compile", "pqn:hadamax:bf16+compile", "pqn:hadamax:tf32",
+                                    "pqn:hadamax:bf16", "pqn:nature:tf32"]
+    fits = [r[3] == ", fits" for r in rows]
+    assert fits == [True, True, True, False, False]  # the last two run only if the others end early
+    assert all(int(r[2]) + speed.PEAK_S <= speed_budget for r, f in zip(rows, fits) if f)
+    # steps 0-2 counted, then the speed step (its budget 5 s inside its limit), then Pong and its grace
+    (speed_limit, speed_end), (pong_limit, pong_end) = re.findall(r"^[34] .*: limit (\d+) s, ends by (\d+) s$", out, re.M)
+    assert int(speed_limit) == speed_budget + 5 and int(pong_end) + 10 == end
+    _, rows, budget, _, end = dry_run(tmp_path, GPU_CHECK_BUDGET_S="560")
+    assert all(r[3] == ", fits" for r in rows) and end <= budget == 560
+
+
+def test_gpu_wheels_are_what_the_gpu_image_lacks():
+    """benchmarks/gpu_wheels.txt: every distribution gymnasium, ale-py and tyro need (extras aside) beyond
+    what the GPU image has (torch, numpy, tensorboard, cloudpickle, typing-extensions), each pinned to a
+    version that requirements.txt allows."""
+    from importlib import metadata
+
+    from packaging.requirements import Requirement
+    from packaging.version import Version
+
+    def key(name):
+        return re.sub(r"[-_.]+", "-", name).lower()
+
+    pinned = [Requirement(line) for line in (ROOT / "benchmarks" / "gpu_wheels.txt").read_text().splitlines()
+              if line.strip() and not line.startswith("#")]
+    versions = {key(r.name): Version(next(iter(r.specifier)).version) for r in pinned}
+    assert all(str(next(iter(r.specifier)).operator) == "==" for r in pinned)
+    seen, todo = set(), ["gymnasium", "ale-py", "tyro"]
+    while todo:
+        name = key(todo.pop())
+        if name in seen:
+            continue
+        seen.add(name)
+        for text in metadata.requires(name) or []:
+            req = Requirement(text)
+            if req.marker is None or req.marker.evaluate({"extra": "", "python_version": "3.12"}):
+                todo.append(req.name)
+    assert set(versions) == seen - {"numpy", "cloudpickle", "typing-extensions"}
+    for line in (ROOT / "requirements.txt").read_text().splitlines():
+        req = Requirement(line)
+        if key(req.name) in versions:
+            assert req.specifier.contains(versions[key(req.name)]), (line, versions[key(req.name)])

@@ -104,10 +104,11 @@ def test_benchmark_rows_and_table():
     meta = dict(machine="test machine", peak={"fp32": 100.0, "bf16": 500.0}, load_start="1", load_end="1",
                 mode="quick", env_id="Breakout-v5", date="today")
     measured = dict(row, switches="bf16+compile", env_sps=3000.0, learner_sps=100.0, bound_sps=96.8, e2e_sps=90.0,
-                    efficiency=0.93, flops_per_step=2.2e9, gflops=198.0, peak_share=0.4, peak_rss_mb=1500.0)
+                    e2e_steady_sps=99.0, efficiency=0.93, flops_per_step=2.2e9, gflops=198.0, peak_share=0.4,
+                    peak_rss_mb=1500.0)
     missing = dict(speed.parse_row("dqn:nature:fp32"), switches="fp32", status="not present")
     table = speed.markdown(meta, [measured, missing])
-    assert ("| pqn_hadamax.py | hadamax | bf16+compile | 3,000 | 100 | 97 | 90 | 93% | 2.200 | 198.0 | 40% "
+    assert ("| pqn_hadamax.py | hadamax | bf16+compile | 3,000 | 100 | 97 | 90 | 99 | 93% | 2.200 | 198.0 | 40% "
             "| 1,500 |") in table
     assert "| dqn_hadamax.py | nature | fp32 | not present |" in table
     assert "test machine" in table
