@@ -47,7 +47,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (envs, exploration and weights)"""
     torch_deterministic: bool = True
-    """if toggled, cuDNN uses deterministic conv algorithms, not autotuned ones (cudnn.benchmark); a seed repeats a run exactly on the CPU, not on a GPU (atomic adds in gather's and max-pool's backward, index_add_)"""
+    """if toggled, cuDNN uses deterministic conv algorithms, not autotuned ones (cudnn.benchmark); a seed repeats a run exactly on the CPU, not on a GPU (CUDA adds with atomics in gather's and indexing's backward, index_add_, scatter_add_)"""
     cuda: bool = True
     """if toggled, use the GPU when one is visible (a warning, then the CPU, when none is)"""
     track: bool = False
@@ -559,9 +559,9 @@ def set_precision(precision: str, device: torch.device, deterministic: bool) -> 
 
     On a GPU, tf32 and bf16 allow TensorFloat-32 (what JAX/XLA, which the paper's PQN ran on, uses by default
     on A100-class GPUs), and fp32 asks for strict IEEE fp32. The CPU has no TF32: fp32 and tf32 are the same.
-    cuDNN times its algorithms for each new conv shape and keeps the fastest (cudnn.benchmark; Hadamax's
-    8x8 stride-1 convs at 84x84 hold most of its FLOPs) unless `deterministic`: the timings can pick
-    another algorithm, with other rounding or atomics, in another run.
+    cuDNN times its algorithms for each new conv shape and keeps the fastest (cudnn.benchmark; convolutions,
+    8x8 stride-1 ones at 84x84 first, are nearly all of Hadamax's FLOPs) unless `deterministic`: the
+    timings can pick another algorithm, with other rounding or atomics, in another run.
     """
     torch.backends.cudnn.deterministic = deterministic
     torch.backends.cudnn.benchmark = device.type == "cuda" and not deterministic
