@@ -14,8 +14,9 @@
 #      may not write into the interpreter's environment, with `--target OUTDIR/site --no-deps` instead,
 #      and PYTHONPATH=OUTDIR/site for every later step (skipped when they import and no folder is there);
 #   2. writes the card, driver and versions to OUTDIR/gpu.txt;
-#   3. runs `benchmarks/speed.py --quick --device cuda`, the --compile rows (the riskiest) first, each row
-#      under its own limit (ROWS and ROW_S below) and started only if it can end within the step:
+#   3. runs `benchmarks/speed.py --quick --device cuda` for Hadamax-PQN (tf32 and bf16 with --compile, the
+#      riskiest, first; then tf32, tf32 with cuDNN autotuned, bf16) and Nature-PQN tf32, each row under
+#      its own limit (ROWS and ROW_S below) and started only if it can end within the step:
 #      OUTDIR/speed.md (the table), speed.json, speed.log. Rows the time did not allow are listed as
 #      "not run"; a row over its limit as timed out;
 #   4. runs Hadamax-PQN on Pong for 2 minutes (`timeout` stops it if it is slower than the target of
@@ -83,10 +84,11 @@ GRACE_S=10                # `timeout -k`: from SIGTERM (speed.py then writes its
 # Step 3's rows, riskiest first, and each row's seconds (speed.py --row-timeout): the first row's also
 # holds the env-only measurement (136 ale-py envs built serially, 20-30 s), a --compile row's holds
 # Inductor's compilation (in learner-only; the end-to-end run then finds most of it in Inductor's cache)
-# and the CUDA graphs' recording. A row that cannot end within the step is not started, so rows 4-5 run
-# only when the ones before them end early.
-ROWS=(pqn:hadamax:tf32+compile pqn:hadamax:bf16+compile pqn:hadamax:tf32 pqn:hadamax:bf16 pqn:nature:tf32)
-ROW_S=(105 85 50 45 40)
+# and the CUDA graphs' recording. A row that cannot end within the step is not started, so rows 4-6 run
+# only when the ones before them end early. +autotune: --no-torch-deterministic, cuDNN's autotuned convs.
+ROWS=(pqn:hadamax:tf32+compile pqn:hadamax:bf16+compile pqn:hadamax:tf32 pqn:hadamax:tf32+autotune pqn:hadamax:bf16
+      pqn:nature:tf32)
+ROW_S=(105 85 50 45 45 40)
 START=$SECONDS
 
 die() { echo "error: $*" >&2; exit 2; }

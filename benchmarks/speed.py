@@ -4,7 +4,8 @@
     python benchmarks/speed.py --quick      # under 3 minutes: fewer rows, shorter rollouts and runs
     python benchmarks/speed.py --rows pqn:hadamax:bf16+compile pqn:nature:fp32
 
-A row is script:encoder:switches (switches: fp32, tf32 or bf16, `+compile` for --compile). For each row:
+A row is script:encoder:switches (switches: fp32, tf32 or bf16, `+compile` for --compile, `+autotune` for
+--no-torch-deterministic: cuDNN's autotuned convolutions on a GPU). For each row:
 
 - env-only: the script's VecEnv (its training and eval envs) stepped with random actions, counted in
   training agent steps/s (the eval envs ride along, as in the script).
@@ -118,8 +119,11 @@ QUICK = Sizes(pqn_num_steps=4, pqn_updates_timed=1, pqn_updates_e2e=2, dqn_learn
 def parse_row(row: str) -> dict:
     script, encoder, switches = row.split(":")
     parts = switches.split("+")
+    unknown = set(parts[1:]) - {"compile", "autotune"}
+    if unknown:
+        raise SystemExit(f"error: row {row}: unknown switch {', '.join(sorted(unknown))} (+compile, +autotune)")
     return dict(row=row, script=script, module=SCRIPTS[script], encoder=encoder, precision=parts[0],
-                compile="compile" in parts[1:])
+                compile="compile" in parts[1:], autotune="autotune" in parts[1:])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -139,6 +143,8 @@ def script_args(mod, spec: dict, env_id: str, sizes: Sizes):
         if "compile" not in fields:
             raise SystemExit(f"{spec['module']} has no --compile")
         kwargs["compile"] = True
+    if spec.get("autotune"):
+        kwargs["torch_deterministic"] = False
     if spec["script"] == "pqn":
         kwargs.update(num_steps=sizes.pqn_num_steps, num_minibatches=sizes.pqn_num_steps)  # minibatches of num_envs
     return mod.Args(**kwargs)
@@ -427,9 +433,11 @@ def run_worker(kind: str, spec: dict, env_id: str, quick: bool, timeout: float, 
 # End-to-end: the script itself on a short real run.
 # --------------------------------------------------------------------------------------------------
 def row_flags(spec: dict, env_id: str, device: str = "cpu") -> list[str]:
-    """The flags a row sets on its script: env, device, encoder, precision and --compile; nothing else."""
+    """The flags a row sets on its script: env, device, encoder, precision, --compile and
+    --no-torch-deterministic; nothing else."""
     return (["--env-id", env_id, "--cuda" if device == "cuda" else "--no-cuda", "--encoder", spec["encoder"],
-             "--precision", spec["precision"]] + (["--compile"] if spec["compile"] else []))
+             "--precision", spec["precision"]] + (["--compile"] if spec["compile"] else [])
+            + (["--no-torch-deterministic"] if spec.get("autotune") else []))
 
 
 def e2e_flags(spec: dict, env_id: str, sizes: Sizes, mod_args, device: str = "cpu") -> tuple[list[str], int]:

@@ -292,6 +292,14 @@ def test_pqn_end_to_end_reads_the_cumulative_and_the_steady_rate(monkeypatch, tm
 def test_cuda_flags_and_peak_lookup():
     flags = speed.row_flags(speed.parse_row("pqn:hadamax:tf32+compile"), "Pong-v5", "cuda")
     assert flags == ["--env-id", "Pong-v5", "--cuda", "--encoder", "hadamax", "--precision", "tf32", "--compile"]
+    autotuned = speed.parse_row("pqn:hadamax:tf32+autotune")
+    assert autotuned["autotune"] and not autotuned["compile"]
+    assert speed.row_flags(autotuned, "Pong-v5", "cuda")[-1] == "--no-torch-deterministic"
+    assert speed.script_args(speed.import_script("pqn_hadamax"), autotuned, "Pong-v5", speed.QUICK).torch_deterministic is False
+    assert speed.script_args(speed.import_script("pqn_hadamax"), speed.parse_row("pqn:nature:bf16"), "Pong-v5",
+                             speed.QUICK).torch_deterministic is True
+    with pytest.raises(SystemExit, match="unknown switch fast"):
+        speed.parse_row("pqn:hadamax:tf32+fast")
     mod_args = speed.import_script("dqn_hadamax").Args()
     flags, first = speed.e2e_flags(speed.parse_row("dqn:nature:fp32"), "Pong-v5", speed.QUICK, mod_args)
     assert "--no-cuda" in flags and first == 101 and flags[flags.index("--learning-starts") + 1] == "100"
@@ -379,15 +387,15 @@ def test_gpu_check_dry_run_plans_the_compile_rows_first_within_the_budget(tmp_pa
     out, rows, budget, speed_budget, end = dry_run(tmp_path)
     assert budget == 470 and end <= budget
     assert [r[0] for r in rows] == ["pqn:hadamax:tf32+compile", "pqn:hadamax:bf16+compile", "pqn:hadamax:tf32",
-                                    "pqn:hadamax:bf16", "pqn:nature:tf32"]
+                                    "pqn:hadamax:tf32+autotune", "pqn:hadamax:bf16", "pqn:nature:tf32"]
     fits = [r[3] == ", fits" for r in rows]
-    assert fits == [True, True, True, False, False]  # the last two run only if the others end early
+    assert fits == [True, True, True, False, False, False]  # the last three run only if the others end early
     assert all(int(r[2]) + speed.PEAK_S <= speed_budget for r, f in zip(rows, fits) if f)
     # steps 0-2 counted, then the speed step (its budget 5 s inside its limit), then Pong and its grace
     (speed_limit, speed_end), (pong_limit, pong_end) = re.findall(r"^[34] .*: limit (\d+) s, ends by (\d+) s$", out, re.M)
     assert int(speed_limit) == speed_budget + 5 and int(pong_end) + 10 == end
-    _, rows, budget, _, end = dry_run(tmp_path, GPU_CHECK_BUDGET_S="560")
-    assert all(r[3] == ", fits" for r in rows) and end <= budget == 560
+    _, rows, budget, _, end = dry_run(tmp_path, GPU_CHECK_BUDGET_S="600")
+    assert all(r[3] == ", fits" for r in rows) and end <= budget == 600
 
 
 def test_gpu_wheels_are_what_the_gpu_image_lacks():
