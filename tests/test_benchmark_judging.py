@@ -372,8 +372,9 @@ def test_gpu_check_header_lists_every_dependency():
 
 
 def dry_run(tmp_path, **env):
+    base = {k: v for k, v in os.environ.items() if not k.startswith("GPU_CHECK_")}  # the check's defaults
     proc = subprocess.run(["bash", str(GPU_CHECK), str(tmp_path / "out")], capture_output=True, text=True, timeout=60,
-                          env=dict(os.environ, PYTHON=sys.executable, GPU_CHECK_DRY_RUN="1", **env))
+                          env=dict(base, PYTHON=sys.executable, GPU_CHECK_DRY_RUN="1", **env))
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
     assert not (tmp_path / "out").exists()  # nothing written
     rows = re.findall(r"^ +(pqn:\S+) +limit +(\d+) s, ends by +(\d+) s(.*)$", proc.stdout, re.M)
