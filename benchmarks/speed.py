@@ -38,6 +38,7 @@ A row is script:encoder:switches (switches: fp32, tf32 or bf16, `+compile` for -
 - peak RSS: ru_maxrss of the end-to-end subprocess (os.wait4 on that child).
 
 Every measurement runs in its own fresh process (allocator settings and threads as in the script).
+Timings on a shared machine are noisy: compare rows of one run.
 
 Time limits: --timeout caps any one measurement; --row-timeout caps a row's measurements together (its
 env-only one where its env layout is new, learner-only and end-to-end): a row over it is recorded as
@@ -45,7 +46,6 @@ timed out and the next row starts. With --budget (seconds for the whole run) the
 PEAK_S each, and a row that could not end within the budget (its limit, then the closing peak) is not
 started but listed as not run; --plan prints that arithmetic for the worst case, every measurement
 running to its limit, and exits without measuring (benchmarks/gpu_check.sh's dry run uses it).
-Timings on a shared machine are noisy: compare rows of one run.
 
 The run judges its own conditions (judge_conditions, judge_rows): it measures the matmul peak before
 and after the rows, the load average at start and end, and the share of the machine's CPU time that
@@ -828,6 +828,15 @@ def main():
         return opts.budget - (time.time() - started) if opts.budget is not None else float("inf")
 
     peak_timeout = min(opts.timeout, PEAK_S) if opts.budget is not None else opts.timeout
+    peak_errors = []
+
+    def measure_peak(when: str) -> dict:  # a peak that fails (e.g. over PEAK_S) leaves the rows measured
+        try:
+            return run_worker("peak", {}, opts.env_id, opts.quick, peak_timeout, device)
+        except RuntimeError as e:
+            peak_errors.append(f"the matmul peak {when} the rows was not measured ({e})")
+            print(f"warning: {peak_errors[-1]}", flush=True)
+            return {}
     cores = os.cpu_count() or 1
     meta = dict(machine=machine(device), device=device, load_start=fmt_load(load_start), load_avg_start=load_start,
                 mode="quick" if opts.quick else "full", env_id=opts.env_id, date=time.strftime("%Y-%m-%d %H:%M"),
@@ -837,7 +846,7 @@ def main():
         print(f"warning: {early[0]}", flush=True)
     rows, stopped = [], None
     try:
-        meta["peak_start"] = run_worker("peak", {}, opts.env_id, opts.quick, peak_timeout, device)
+        meta["peak_start"] = measure_peak("before")
         print(f"matmul peak before the rows: {fmt_peak(meta['peak_start'])} GFLOP/s", flush=True)
         env_cache = {}
         for spec, limit in zip(specs, limits):
@@ -875,7 +884,7 @@ def main():
             except Exception as e:  # keep measuring the other rows
                 row["error"] = f"{type(e).__name__}: {e}"
             print(progress(row), flush=True)
-        meta["peak_end"] = run_worker("peak", {}, opts.env_id, opts.quick, peak_timeout, device)
+        meta["peak_end"] = measure_peak("after")
         print(f"matmul peak after the rows: {fmt_peak(meta['peak_end'])} GFLOP/s", flush=True)
     except Stopped:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # write what was measured
@@ -896,7 +905,8 @@ def main():
     meta.update(load_end=fmt_load(load_end), load_avg_end=load_end,
                 others_cpu_share=others_cpu_share(cpu_start, cpu_sample()))
     meta["warnings"] = (judge_conditions(meta["peak_start"], meta.get("peak_end"), load_start, load_end, cores,
-                                         meta["others_cpu_share"]) + judge_rows(rows) + ([stopped] if stopped else []))
+                                         meta["others_cpu_share"]) + judge_rows(rows) + ([stopped] if stopped else [])
+                        + peak_errors)
     meta["trusted"] = not meta["warnings"]
     meta["duration_s"] = time.time() - started
     table = markdown(meta, rows)

@@ -147,7 +147,10 @@ def fake_run(monkeypatch, tmp_path, peaks, loads, busy_cpu_s, e2e_sps, strict, r
         if kind == stop_at and calls.count(kind) == 2:
             raise speed.Stopped()
         if kind == "peak":
-            return next(peaks)
+            peak = next(peaks)
+            if isinstance(peak, Exception):
+                raise peak
+            return peak
         if kind == "env":
             return dict(env_sps=1000.0, num_envs=128, num_eval_envs=8)
         return dict(learner_sps=1000.0, flops_per_step=1e9, act_share=0.5)
@@ -236,6 +239,15 @@ def test_main_under_a_budget_gives_each_row_its_limit_and_skips_what_cannot_end(
     assert [kind for kind, _ in row_parts] == ["env", "learner_pqn", "e2e", "learner_pqn", "e2e"]
     assert all(28 < t <= 30 for _, t in row_parts[:3])  # the first row's 30 s
     assert all(t == 35 for _, t in row_parts[3:])  # --timeout, under the second row's 40 s
+
+
+def test_a_peak_that_fails_leaves_the_rows_measured(monkeypatch, tmp_path):
+    code, result, table = fake_run(monkeypatch, tmp_path, [RuntimeError("peak worker for the peak timed out after 20 s"),
+                                                          PEAK], [IDLE, IDLE], busy_cpu_s=0.0, e2e_sps=450.0, strict=True)
+    assert code == speed.STRICT_EXIT and result["rows"][0]["efficiency"] == pytest.approx(0.9)
+    assert result["meta"]["warnings"] == ["the matmul peak before the rows was not measured (peak worker for the peak "
+                                          "timed out after 20 s)"]
+    assert "before the rows: not measured; after: fp32 100, bf16 400" in table
 
 
 def test_plan_and_row_limits():
