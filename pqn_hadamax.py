@@ -116,7 +116,7 @@ class Args:
     reward_scale: float = 1.0
     """training rewards are multiplied by this (after sign-clipping on Atari); logged returns are raw"""
     compile: bool = False
-    """if toggled, torch.compile the acting network (on a GPU also training, with CUDA graphs); slower to start"""
+    """if toggled, the fast path: on the CPU the Hadamax blocks fused and compiled (else acting compiled); on a GPU acting and training compiled with CUDA graphs; slower to start"""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -511,9 +511,9 @@ FUSED_INDUCTOR_OPTIONS = {"realize_reads_threshold": 64, "realize_cpu_opcount_th
 def _norm_gelu(v: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float):
     """LayerNorm over the last (channel) axis, then the tanh GELU's sigmoid, in fp32: (x_hat, rstd, z, sigmoid)."""
     mean = v.mean(-1, keepdim=True)
-    var = (v * v).mean(-1, keepdim=True) - mean * mean
-    rstd = torch.rsqrt(var.clamp_min(0) + eps)
-    x_hat = (v - mean) * rstd
+    centered = v - mean
+    rstd = torch.rsqrt((centered * centered).mean(-1, keepdim=True) + eps)
+    x_hat = centered * rstd
     z = x_hat * weight + bias
     return x_hat, rstd, z, torch.sigmoid(GELU_SIGMOID_SCALE * (z + 0.044715 * z * z * z))
 
@@ -648,23 +648,23 @@ class FusedHadamaxBlock(nn.Module):
                                  self.pool_stride, pad, self.kernels)
 
 
-def fuse_hadamax_blocks(network: nn.Module, compile_kernels: bool = True) -> str:
-    """Swaps each HadamaxBlock of `network` for a FusedHadamaxBlock on the same parameters, in place, and says
-    what it did. Blocks without two GELU branches (--no-hadamard, --activation relu) stay the reference."""
+def fuse_hadamax_blocks(network: nn.Module) -> tuple[bool, str]:
+    """Swaps, in place, each HadamaxBlock of `network` for a FusedHadamaxBlock on the same parameters, with
+    compiled kernels; returns whether it did and what for the run's first line. Blocks without two GELU
+    branches (--no-hadamard, --activation relu) stay the reference."""
     blocks = [(parent, name, child) for parent in network.modules() for name, child in parent.named_children()
               if isinstance(child, HadamaxBlock)]
     if not blocks:
-        return "no Hadamax block to fuse"
+        return False, ""
     if any(len(block.convs) != 2 or not isinstance(block.act, nn.GELU) for _, _, block in blocks):
-        return "the fused Hadamax block needs two GELU branches: the reference block runs"
-    kernels = (hadamax_pool_forward, hadamax_pool_backward)
-    if compile_kernels:
-        # One compiled graph per block, batch size and device: more than dynamo's default limit of 8.
-        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-        kernels = tuple(torch.compile(kernel, dynamic=False, options=FUSED_INDUCTOR_OPTIONS) for kernel in kernels)
+        return False, "the fused Hadamax block needs two GELU branches, so the reference blocks run; "
+    # One graph per block, batch size and grad mode is more than dynamo's default limit of 8 recompilations.
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+    kernels = tuple(torch.compile(kernel, dynamic=False, options=FUSED_INDUCTOR_OPTIONS)
+                    for kernel in (hadamax_pool_forward, hadamax_pool_backward))
     for parent, name, block in blocks:
         setattr(parent, name, FusedHadamaxBlock(block, kernels))
-    return f"{len(blocks)} Hadamax blocks fused" + (" and compiled" if compile_kernels else "")
+    return True, f"{len(blocks)} Hadamax blocks fused"
 
 
 def check_shared_args(args) -> None:
@@ -926,16 +926,19 @@ def train_on_rollout(q_network: nn.Module, optimizer: torch.optim.Optimizer, b_o
     return torch.stack(losses).mean(), torch.stack(q_taken).mean()
 
 
-def compile_networks(q_network: nn.Module, device: torch.device) -> tuple[nn.Module, nn.Module]:
-    """The networks for acting and for training under --compile. On a GPU one module compiled with CUDA
-    graphs ("reduce-overhead") does both: acting runs under no_grad (not inference_mode, see act()), so its
-    graph and the training one are two entries of the same cache. On the CPU only acting is compiled:
-    Inductor's fused backward of this network ran slower than the eager one there (benchmarks/speed.py
-    measures both)."""
+def compile_networks(q_network: nn.Module, device: torch.device) -> tuple[nn.Module, nn.Module, str]:
+    """The networks for acting and for training under --compile, and what --compile did. On a GPU one module
+    compiled with CUDA graphs ("reduce-overhead") does both: acting runs under no_grad (not inference_mode,
+    see act()), so its graph and the training one are two entries of the same cache. On the CPU the Hadamax
+    blocks are fused for both (fuse_hadamax_blocks); with another encoder only acting is compiled, since
+    Inductor's backward of a whole network ran slower than the eager one there (benchmarks/speed.py)."""
     if device.type == "cuda":
         compiled = torch.compile(q_network, mode="reduce-overhead", dynamic=False)
-        return compiled, compiled
-    return torch.compile(q_network, dynamic=False), q_network
+        return compiled, compiled, "--compile: compiled with CUDA graphs"
+    fused, note = fuse_hadamax_blocks(q_network)
+    if fused:
+        return q_network, q_network, f"--compile: {note}"
+    return torch.compile(q_network, dynamic=False), q_network, f"--compile: {note}acting compiled"
 
 
 def check_args(args: Args):
@@ -1119,10 +1122,12 @@ if __name__ == "__main__":
         q_network.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
     # --compile: separate compiled networks for acting and training (sharing q_network's parameters).
-    acting_network, training_network = compile_networks(q_network, device) if args.compile else (q_network,) * 2
+    acting_network, training_network, compile_note = (compile_networks(q_network, device) if args.compile
+                                                      else (q_network, q_network, ""))
     num_params = sum(p.numel() for p in q_network.parameters())
     print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
-          f"{num_updates} updates on {device}, {precision_note}")
+          f"{num_updates} updates on {device}, {precision_note}"
+          + (f", {compile_note}" if compile_note else ""))
 
     if args.track:
         import wandb

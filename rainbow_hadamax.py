@@ -139,7 +139,7 @@ class Args:
     noise: Literal["independent", "factorised"] = "independent"
     """the noisy layers' noise: a Gaussian per weight and bias (CleanRL's code), or factorised Gaussian (Fortunato et al.)"""
     compile: bool = False
-    """if toggled, torch.compile the acting and target passes (on a GPU also training, with CUDA graphs); slower to start"""
+    """if toggled, the fast path: on the CPU the Hadamax blocks fused and compiled (else the acting and target passes compiled); on a GPU every pass compiled with CUDA graphs; slower to start"""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -515,6 +515,179 @@ def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, acti
     if encoder == "nature":  # PQN's LayerNorm + ReLU MLP
         return MLPEncoder(obs_shape[0], hadamard=False, activation="relu")
     return MLPEncoder(obs_shape[0], hadamard=hadamard, activation=activation)
+
+
+# --------------------------------------------------------------------------------------------------
+# --compile's fast path on the CPU. A Hadamax block spends most of its time in element-wise work at full
+# resolution (LayerNorm, GELU, the product, the pool), which eager PyTorch reads and writes many times.
+# FusedHadamaxBlock holds the same parameters as HadamaxBlock, which stays the reference: one convolution
+# for both branches, then one autograd function whose forward and backward are each compiled by Inductor
+# into a pass or two over the map. It saves the conv output and the argmax of each window, and recomputes
+# the rest in the backward. tests/test_fused_hadamax.py holds it equal to HadamaxBlock.
+# --------------------------------------------------------------------------------------------------
+GELU_SIGMOID_SCALE = 2 * math.sqrt(2 / math.pi)  # 0.5 (1 + tanh u) = sigmoid(2u): the tanh GELU as z sigmoid(...)
+# Inductor writes a value with several readers to memory; recomputing it is cheaper than a trip through memory.
+FUSED_INDUCTOR_OPTIONS = {"realize_reads_threshold": 64, "realize_cpu_opcount_threshold": 1000,
+                          "realize_cpu_acc_reads_threshold": 64}
+
+
+def _norm_gelu(v: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float):
+    """LayerNorm over the last (channel) axis, then the tanh GELU's sigmoid, in fp32: (x_hat, rstd, z, sigmoid)."""
+    mean = v.mean(-1, keepdim=True)
+    centered = v - mean
+    rstd = torch.rsqrt((centered * centered).mean(-1, keepdim=True) + eps)
+    x_hat = centered * rstd
+    z = x_hat * weight + bias
+    return x_hat, rstd, z, torch.sigmoid(GELU_SIGMOID_SCALE * (z + 0.044715 * z * z * z))
+
+
+def _tiles(y: torch.Tensor, pool: int, pad: tuple[int, int, int, int]) -> torch.Tensor:
+    """An NCHW map (in channels_last memory) as NHWC pooling windows (B, Ho, pool, Wo, pool, C): a view, but
+    for the padding of a SAME pool and the rows and columns a VALID pool leaves out."""
+    v = F.pad(y.permute(0, 2, 3, 1), (0, 0, pad[0], pad[1], pad[2], pad[3]))
+    rows, cols = v.shape[1] // pool, v.shape[2] // pool
+    return v[:, :rows * pool, :cols * pool].reshape(v.shape[0], rows, pool, cols, pool, v.shape[3])
+
+
+def _halves(v: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float):
+    """_norm_gelu of each branch: v holds the two branches' channels one after the other on its last axis."""
+    c = v.shape[-1] // 2
+    return [_norm_gelu(v[..., h * c:(h + 1) * c].float(), weight[h * c:(h + 1) * c].float(),
+                       bias[h * c:(h + 1) * c].float(), eps) for h in (0, 1)]
+
+
+def hadamax_pool_forward(y, weight, bias, eps: float, pool: int, stride: int, pad: tuple[int, int, int, int]):
+    """MaxPool(GELU(LN(y_a)) * GELU(LN(y_b))) of y = [y_a, y_b] (the two branches' conv outputs, concatenated on
+    the channels), and the argmax of each window as uint8 (None without a pool)."""
+    tiled = pool > 0 and pool == stride
+    v = _tiles(y, pool, pad) if tiled else y.permute(0, 2, 3, 1)
+    (_, _, z_a, s_a), (_, _, z_b, s_b) = _halves(v, weight, bias, eps)
+    product = (z_a * s_a) * (z_b * s_b)
+    if not pool:
+        return product.to(y.dtype).permute(0, 3, 1, 2), None
+    if tiled:
+        if any(pad):  # the padding of a SAME pool is -inf, as in HadamaxBlock
+            _, rows, _, cols, _, _ = v.shape
+            row = torch.arange(rows * pool, device=y.device).view(1, rows, pool, 1, 1, 1) - pad[2]
+            col = torch.arange(cols * pool, device=y.device).view(1, 1, 1, cols, pool, 1) - pad[0]
+            inside = (row >= 0) & (row < y.shape[2]) & (col >= 0) & (col < y.shape[3])
+            product = torch.where(inside, product, float("-inf"))
+        windows = product.permute(0, 1, 3, 5, 2, 4).flatten(4)  # B, Ho, Wo, C, pool * pool
+    else:  # overlapping windows (3x3/1 SAME)
+        product = F.pad(product.permute(0, 3, 1, 2), pad, value=float("-inf"))
+        windows = product.unfold(2, pool, stride).unfold(3, pool, stride).permute(0, 2, 3, 1, 4, 5).flatten(4)
+    out, index = windows.max(-1)  # the first maximum of a window in row-major order, as max_pool2d picks
+    return out.to(y.dtype).permute(0, 3, 1, 2), index.to(torch.uint8).permute(0, 3, 1, 2)
+
+
+def hadamax_pool_backward(grad_out, y, index, weight, bias, eps: float, pool: int, stride: int,
+                          pad: tuple[int, int, int, int]):
+    """The gradients of hadamax_pool_forward's output with respect to y, weight and bias."""
+    batch, channels, height, width = y.shape
+    half = channels // 2
+    grad = grad_out.permute(0, 2, 3, 1).float()
+    tiled = pool > 0 and pool == stride
+    if tiled:  # every window pixel takes the gradient where it was the window's argmax
+        v = _tiles(y, pool, pad)
+        rows, cols = grad.shape[1:3]
+        offsets = torch.arange(pool * pool, device=y.device, dtype=torch.float32).view(1, 1, pool, 1, pool, 1)
+        # Compared in fp32: Inductor fuses a masked select of floats, not an integer gather.
+        argmax = index.permute(0, 2, 3, 1).float().view(batch, rows, 1, cols, 1, half)
+        grad = torch.where(argmax == offsets, grad.view(batch, rows, 1, cols, 1, half), 0.0)
+    else:
+        v = y.permute(0, 2, 3, 1)
+        if pool:  # overlapping windows: each offset of the window adds the gradients it routes
+            rows, cols = grad.shape[1:3]
+            padded_h, padded_w = height + pad[2] + pad[3], width + pad[0] + pad[1]
+            offsets = torch.arange(pool * pool, device=y.device, dtype=torch.float32)
+            routed = torch.where(index.permute(0, 2, 3, 1).float()[..., None] == offsets, grad[..., None], 0.0)
+            routed = routed.view(batch, rows, cols, half, pool, pool)
+            grad = sum(F.pad(routed[..., i, j], (0, 0, j, padded_w - j - (cols - 1) * stride - 1,
+                                                 i, padded_h - i - (rows - 1) * stride - 1))
+                       for i in range(pool) for j in range(pool))
+            grad = grad[:, pad[2]:pad[2] + height, pad[0]:pad[0] + width]
+    halves = _halves(v, weight, bias, eps)
+    sum_dims = tuple(range(v.dim() - 1))
+    grad_v, grad_weight, grad_bias = [], [], []
+    for h, (x_hat, rstd, z, s) in enumerate(halves):
+        _, _, z_other, s_other = halves[1 - h]
+        d_gelu = s + z * s * (1 - s) * GELU_SIGMOID_SCALE * (1 + 3 * 0.044715 * z * z)
+        grad_z = grad * (z_other * s_other) * d_gelu
+        grad_x_hat = grad_z * weight[h * half:(h + 1) * half].float()
+        grad_v.append((rstd * (grad_x_hat - grad_x_hat.mean(-1, keepdim=True)
+                               - x_hat * (grad_x_hat * x_hat).mean(-1, keepdim=True))).to(y.dtype))
+        grad_weight.append((grad_z * x_hat).sum(sum_dims))
+        grad_bias.append(grad_z.sum(sum_dims))
+    grad_v = torch.cat(grad_v, -1)
+    if tiled:  # back from windows to the map: zeros for the rows a VALID pool left out, the SAME padding cut off
+        grad_v = grad_v.flatten(3, 4).flatten(1, 2)
+        padded_h, padded_w = height + pad[2] + pad[3], width + pad[0] + pad[1]
+        grad_v = F.pad(grad_v, (0, 0, 0, padded_w - grad_v.shape[2], 0, padded_h - grad_v.shape[1]))
+        grad_v = grad_v[:, pad[2]:pad[2] + height, pad[0]:pad[0] + width]
+    return grad_v.permute(0, 3, 1, 2), torch.cat(grad_weight).to(weight.dtype), torch.cat(grad_bias).to(bias.dtype)
+
+
+class HadamaxPool(torch.autograd.Function):
+    """hadamax_pool_forward with its hand-written backward; `kernels` is the (forward, backward) pair to run,
+    compiled or not."""
+
+    @staticmethod
+    def forward(ctx, y, weight, bias, eps, pool, stride, pad, kernels):
+        out, index = kernels[0](y, weight, bias, eps, pool, stride, pad)
+        ctx.save_for_backward(y, weight, bias, *([] if index is None else [index]))
+        ctx.settings = eps, pool, stride, pad, kernels
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        y, weight, bias, *index = ctx.saved_tensors
+        eps, pool, stride, pad, kernels = ctx.settings
+        grads = kernels[1](grad_out.contiguous(memory_format=torch.channels_last), y, index[0] if index else None,
+                           weight, bias, eps, pool, stride, pad)
+        return *grads, None, None, None, None, None
+
+
+class FusedHadamaxBlock(nn.Module):
+    """HadamaxBlock's function on HadamaxBlock's own parameters (and state_dict keys), for two GELU branches:
+    both convolutions as one, then HadamaxPool."""
+
+    def __init__(self, block: HadamaxBlock, kernels):
+        super().__init__()
+        self.convs, self.norms = block.convs, block.norms
+        self.kernel, self.stride = block.kernel, block.stride
+        self.pool, self.pool_stride, self.pool_same = block.pool, block.pool_stride, block.pool_same
+        self.kernels = kernels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = pad_same(x, self.kernel, self.stride)
+        weight = torch.cat([conv.weight for conv in self.convs])
+        bias = torch.cat([conv.bias for conv in self.convs])
+        y = F.conv2d(x, weight, bias, self.stride).contiguous(memory_format=torch.channels_last)
+        pad = (0, 0, 0, 0)
+        if self.pool and self.pool_same:
+            pad = (*same_padding(y.shape[3], self.pool, self.pool_stride), *same_padding(y.shape[2], self.pool, self.pool_stride))
+        return HadamaxPool.apply(y, torch.cat([norm.weight for norm in self.norms]),
+                                 torch.cat([norm.bias for norm in self.norms]), self.norms[0].eps, self.pool,
+                                 self.pool_stride, pad, self.kernels)
+
+
+def fuse_hadamax_blocks(network: nn.Module) -> tuple[bool, str]:
+    """Swaps, in place, each HadamaxBlock of `network` for a FusedHadamaxBlock on the same parameters, with
+    compiled kernels; returns whether it did and what for the run's first line. Blocks without two GELU
+    branches (--no-hadamard, --activation relu) stay the reference."""
+    blocks = [(parent, name, child) for parent in network.modules() for name, child in parent.named_children()
+              if isinstance(child, HadamaxBlock)]
+    if not blocks:
+        return False, ""
+    if any(len(block.convs) != 2 or not isinstance(block.act, nn.GELU) for _, _, block in blocks):
+        return False, "the fused Hadamax block needs two GELU branches, so the reference blocks run; "
+    # One graph per block, batch size and grad mode is more than dynamo's default limit of 8 recompilations.
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+    kernels = tuple(torch.compile(kernel, dynamic=False, options=FUSED_INDUCTOR_OPTIONS)
+                    for kernel in (hadamax_pool_forward, hadamax_pool_backward))
+    for parent, name, block in blocks:
+        setattr(parent, name, FusedHadamaxBlock(block, kernels))
+    return True, f"{len(blocks)} Hadamax blocks fused"
 
 
 def check_shared_args(args) -> None:
@@ -1216,12 +1389,21 @@ def make_optimizer(q_network: nn.Module, learning_rate: float, eps: float = 1e-8
 
 def compile_networks(q_network: RainbowNetwork, target_network: RainbowNetwork, device: torch.device):
     """The (acting, training, target, online next-Q) passes under --compile, sharing the eager networks'
-    parameters. On a GPU all four are compiled with CUDA graphs ("reduce-overhead"). On the CPU only the
-    no-grad passes are: as in pqn_hadamax.py, Inductor's backward of the Hadamax encoder ran slower than eager."""
-    mode = "reduce-overhead" if device.type == "cuda" else None
-    training = torch.compile(q_network, mode=mode) if device.type == "cuda" else q_network
-    return (torch.compile(q_network.act, mode=mode), training, torch.compile(target_network, mode=mode),
-            torch.compile(q_network.q_values, mode=mode))
+    parameters, and what --compile did. On a GPU all four are compiled with CUDA graphs ("reduce-overhead").
+    On the CPU the Hadamax blocks of both networks are fused (fuse_hadamax_blocks); with another encoder
+    only the no-grad passes are compiled, since Inductor's backward of a whole network ran slower than eager."""
+    if device.type == "cuda":
+        mode = "reduce-overhead"
+        return (torch.compile(q_network.act, mode=mode), torch.compile(q_network, mode=mode),
+                torch.compile(target_network, mode=mode), torch.compile(q_network.q_values, mode=mode),
+                "--compile: compiled with CUDA graphs")
+    fused, note = fuse_hadamax_blocks(q_network)
+    if fused:
+        fuse_hadamax_blocks(target_network)
+        return (q_network.act, q_network, target_network, q_network.q_values,
+                f"--compile: {note} in both networks")
+    return (torch.compile(q_network.act), q_network, torch.compile(target_network), torch.compile(q_network.q_values),
+            f"--compile: {note}no-grad passes compiled")
 
 
 class GameRecorder:
@@ -1415,13 +1597,14 @@ if __name__ == "__main__":
         target_network.load_state_dict(checkpoint["target_network"])
         optimizer.load_state_dict(checkpoint["optimizer"])
     # The networks' passes: compiled ones share the eager networks' parameters (state_dict keeps its keys).
-    acting_pass, training_network, target_pass, online_q_values = (
+    acting_pass, training_network, target_pass, online_q_values, compile_note = (
         compile_networks(q_network, target_network, device) if args.compile
-        else (q_network.act, q_network, target_network, q_network.q_values))
+        else (q_network.act, q_network, target_network, q_network.q_values, ""))
     num_params = sum(p.numel() for p in q_network.parameters())
     print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, replay memory "
           f"{replay_bytes(n * memory.ring, memory.frame_shape, memory.frames.dtype) / 1e9:.2f} GB, "
-          f"{args.total_timesteps:,} agent steps on {device}, {precision_note}")
+          f"{args.total_timesteps:,} agent steps on {device}, {precision_note}"
+          + (f", {compile_note}" if compile_note else ""))
 
     if args.track:
         import wandb

@@ -274,7 +274,7 @@ def worker_learner_pqn(spec, env_id, sizes) -> dict:
     encoder = mod.make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
     q_network = mod.QNetwork(encoder, num_actions).to(device, memory_format=torch.channels_last)
     optimizer = mod.make_optimizer(q_network, args.learning_rate)
-    acting, training = mod.compile_networks(q_network, device) if args.compile else (q_network, q_network)
+    acting, training, _ = mod.compile_networks(q_network, device) if args.compile else (q_network, q_network, "")
 
     obs = torch.randint(0, 256, (total,) + obs_shape, dtype=torch.uint8, device=device)
     rollout_obs = torch.zeros((T, n) + obs_shape, dtype=torch.uint8, device=device)
@@ -356,14 +356,15 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
     def network_passes(online, tgt):
         """(acting, training, no-grad passes on next obs) as the script calls them, compiled under --compile."""
         if spec["script"] == "rainbow":  # acting: noisy rows then greedy ones; next obs: target and online nets
-            acting, training, target_pass, online_q = (mod.compile_networks(online, tgt, device) if args.compile
-                                                       else (online.act, online, tgt, online.q_values))
+            acting, training, target_pass, online_q, _ = (mod.compile_networks(online, tgt, device) if args.compile
+                                                          else (online.act, online, tgt, online.q_values, ""))
             return (lambda x: acting(x, args.num_envs)), training, [target_pass, online_q]
         if spec["script"] == "c51":
-            acting, training, target_pass = (mod.compile_networks(online, tgt, device) if args.compile
-                                             else (online, online.logits, tgt.logits))
+            acting, training, target_pass, _ = (mod.compile_networks(online, tgt, device) if args.compile
+                                                else (online, online.logits, tgt.logits, ""))
             return acting, training, [target_pass]
-        acting, training, target_pass = mod.compile_networks(online, tgt, device) if args.compile else (online, online, tgt)
+        acting, training, target_pass, _ = (mod.compile_networks(online, tgt, device) if args.compile
+                                            else (online, online, tgt, ""))
         return acting, training, [target_pass]
 
     acting, training, next_obs_passes = network_passes(net, target)

@@ -55,7 +55,8 @@ def test_compiled_acting_matches_eager_and_training_follows_acting():
     with the new weights. The GPU's case, one compiled network for both, is run here too: acting no longer
     runs under inference_mode, which breaks training with CUDA graphs (pytorch/pytorch#135892)."""
     net = small_q_network()
-    acting, training = pqn.compile_networks(net, torch.device("cpu"))
+    acting, training, note = pqn.compile_networks(net, torch.device("cpu"))
+    assert note == "--compile: acting compiled"  # no Hadamax block to fuse in the MLP
     assert training is net  # on the CPU only acting is compiled
     obs = torch.randn(40, 4)
     compiled, eager = pqn.max_q(acting, obs, bf16=False), pqn.max_q(net, obs, bf16=False)
@@ -137,7 +138,8 @@ def replay_agent_networks(module):
 @pytest.mark.parametrize("module", [dqn, c51, rainbow], ids=["dqn", "c51", "rainbow"])
 def test_dqn_family_compiled_passes_match_eager(module):
     online, target = replay_agent_networks(module)
-    passes = module.compile_networks(online, target, torch.device("cpu"))
+    *passes, note = module.compile_networks(online, target, torch.device("cpu"))
+    assert note == "--compile: no-grad passes compiled"
     eager = {dqn: lambda: (online, online, target), c51: lambda: (online, online.logits, target.logits),
              rainbow: lambda: (online.act, online, target, online.q_values)}[module]()
     assert passes[1] == eager[1]  # on the CPU training stays eager (bound methods compare equal)
