@@ -92,6 +92,7 @@ FULL_ROWS = ["pqn:hadamax:fp32", "pqn:hadamax:bf16", "pqn:hadamax:fp32+compile",
              "pqn:nature:fp32", "pqn:nature:bf16",
              "dqn:hadamax:fp32", "dqn:nature:fp32", "c51:hadamax:fp32", "c51:nature:fp32",
              "rainbow:hadamax:fp32", "rainbow:nature:fp32",
+             "dqn:hadamax:fp32+compile", "c51:hadamax:fp32+compile", "rainbow:hadamax:fp32+compile",
              "dqn:nature:fp32+compile", "c51:nature:fp32+compile", "rainbow:nature:fp32+compile"]
 # One row per script under 3 minutes: ale-py builds its 132 PQN envs serially (about 20 s per process),
 # and the Hadamax rows of the DQN family act at batch 1 + 4 eval envs (slow per step), so full runs only.
