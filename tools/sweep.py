@@ -10,8 +10,9 @@ working directory, so its `runs/{run_name}/` lands there and no two runs can be 
 run_id is deterministic, `{script}__{env}__{encoder}__{seed}__{hash of the extra flags}`, so
 the same command finds the same folders again. A run that exited 0 leaves `done.json` (its
 settings, its TensorBoard run folder and its final score, see atari_report.py); rerunning the
-sweep skips those runs and starts every other one afresh (their partial `runs/` is deleted).
-The script's output goes to `{run_id}/log.txt`.
+sweep skips those runs. Every other run continues from its checkpoint where it left one (pass the
+scripts' --checkpoint-every among the flags) and starts afresh otherwise (its partial `runs/` is
+deleted). The script's output is appended to `{run_id}/log.txt`.
 
 --games takes a preset (atari10, atari3, atari57) or a comma list: game names become
 `--env-id-format` ids (`Pong` -> `Pong-v5`); entries that already look like env ids
@@ -22,6 +23,13 @@ array job through submitit (one task per unfinished run, --slurm-* options) and 
 `submitit-local` uses submitit's LocalExecutor, which starts every run at once on this machine
 (for testing the cluster path). Interrupting the wait leaves Slurm jobs running; rerun the same
 command once they have ended to retry failures, or `collect` at any time.
+
+On Slurm, a run whose job is requeued (preemption, `scontrol requeue`, a node failure) or whose
+training process is killed (SIGKILL, the OOM killer: the job then requeues itself, at most
+MAX_REQUEUES times) continues from its last checkpoint when Slurm runs the job again, into the same
+TensorBoard run, so its curves are those of an uninterrupted run; the steps since that checkpoint
+are trained again. A run that hits --timeout-min is reported failed and resumes when the sweep is
+rerun. The sweep folder must be on a file system that the nodes share.
 """
 from __future__ import annotations
 
@@ -41,6 +49,8 @@ sys.path.insert(0, str(TOOLS))
 import atari_report  # noqa: E402
 
 REPO = TOOLS.parent
+MAX_REQUEUES = 3  # a run killed again and again (say by the OOM killer) is reported failed after this many restarts
+REQUEUE_WAIT_S = 300  # longer than any KillWait or preemption GraceTime we know of
 PRESETS = {"atari10": list(atari_report.ATARI10), "atari3": list(atari_report.ATARI3),
            "atari57": list(atari_report.RANDOM_HUMAN)}
 
@@ -74,19 +84,39 @@ def command(spec: dict) -> list[str]:
             "--encoder", spec["encoder"], *spec["extra"]]
 
 
+def last_line(path: Path) -> str:
+    """The last line of a log that says something (tyro's error boxes end in a line of box drawing)."""
+    lines = [ln.strip(" \t│╭╮╰╯─") for ln in path.read_text(errors="replace").splitlines()] if path.exists() else []
+    return next((ln for ln in reversed(lines) if any(c.isalnum() for c in ln)), "(empty log)")
+
+
 def run_one(spec: dict) -> dict:
-    """Train one run in its own folder and leave done.json; raises if the script failed."""
+    """Train one run in its own folder and leave done.json; raises if the script failed.
+
+    A run folder with a checkpoint (a run stopped mid-way, by Slurm or by hand) continues from it with
+    --resume, into the same TensorBoard run; without one the run starts afresh."""
     run_dir = Path(spec["run_dir"])
     marker = run_dir / "done.json"
     if marker.exists():  # a resubmitted job whose run finished meanwhile
         return json.loads(marker.read_text())
-    shutil.rmtree(run_dir / "runs", ignore_errors=True)  # leftovers of an interrupted attempt
     run_dir.mkdir(parents=True, exist_ok=True)
+    checkpoints = sorted((run_dir / "runs").glob("*/checkpoint.pt"))
+    if len(checkpoints) > 1:
+        raise RuntimeError(f"{spec['run_id']}: {len(checkpoints)} checkpoints in {run_dir / 'runs'}, expected one")
+    if checkpoints:
+        cmd = [sys.executable, spec["script"], "--resume", str(checkpoints[0].relative_to(run_dir))]
+    else:
+        shutil.rmtree(run_dir / "runs", ignore_errors=True)  # leftovers of an attempt killed before its first checkpoint
+        cmd = command(spec)
     start = time.time()
-    with open(run_dir / "log.txt", "w") as log:
-        rc = subprocess.run(command(spec), cwd=run_dir, stdout=log, stderr=subprocess.STDOUT).returncode
+    with open(run_dir / "log.txt", "a") as log:  # appended: the log of a resumed run keeps its earlier attempts
+        log.write(f"sweep.py: {'resuming from ' + str(checkpoints[0]) if checkpoints else 'starting'}\n")
+        log.flush()
+        rc = subprocess.run(cmd, cwd=run_dir, stdout=log, stderr=subprocess.STDOUT).returncode
+    if rc < 0 and os.environ.get("SUBMITIT_EXECUTOR") == "slurm":
+        requeue_and_wait(spec, -rc)
     if rc != 0:
-        raise RuntimeError(f"{spec['run_id']} exited with {rc}, see {run_dir / 'log.txt'}")
+        raise RuntimeError(f"{spec['run_id']} exited with {rc}: {last_line(run_dir / 'log.txt')} (log: {run_dir / 'log.txt'})")
     tb_runs = sorted({p.parent for p in (run_dir / "runs").glob("*/events.out.tfevents.*")})
     if len(tb_runs) != 1:
         raise RuntimeError(f"{spec['run_id']}: {len(tb_runs)} TensorBoard runs in {run_dir / 'runs'}, expected one")
@@ -97,6 +127,28 @@ def run_one(spec: dict) -> dict:
     tmp.write_text(json.dumps(result, indent=2) + "\n")
     tmp.replace(marker)  # atomic: a marker is either complete or absent
     return result
+
+
+def requeue_and_wait(spec: dict, signum: int) -> None:
+    """The run was killed by a signal inside a Slurm job: have Slurm run the job again, which resumes it.
+
+    Slurm stops a job it requeues, preempts or cancels with SIGTERM to all its processes, which ends the
+    training script; submitit's process ignores SIGTERM and must not report a failure then, or the sweep
+    would count a run that Slurm is about to run again as failed. So this waits to be stopped. A run
+    killed alone (SIGKILL from the OOM killer or a person) asks Slurm to requeue the job; `Incomplete`
+    requeues only a job still running, never one that Slurm is already stopping or that was cancelled."""
+    restarts = int(os.environ.get("SLURM_RESTART_COUNT", 0))
+    log = Path(spec["run_dir"]) / "log.txt"
+    with open(log, "a") as f:
+        f.write(f"sweep.py: the run was killed by signal {signum} (Slurm job {os.environ.get('SLURM_JOB_ID')}, "
+                f"{restarts} restarts so far)\n")
+    if restarts < MAX_REQUEUES:
+        with open(log, "a") as f:
+            subprocess.run(["scontrol", "requeue", "Incomplete", os.environ["SLURM_JOB_ID"]], stdout=f,
+                           stderr=subprocess.STDOUT, timeout=60)
+    time.sleep(REQUEUE_WAIT_S)  # Slurm kills this job well before (KillWait after its SIGTERM)
+    with open(log, "a") as f:
+        f.write(f"sweep.py: not requeued by Slurm ({restarts} restarts, at most {MAX_REQUEUES} asked for)\n")
 
 
 def launch(args, todo: list[dict]) -> list[str]:
@@ -123,6 +175,8 @@ def launch(args, todo: list[dict]) -> list[str]:
     executor.update_parameters(name=f"sweep_{args.name}", timeout_min=args.timeout_min,
                                cpus_per_task=args.cpus_per_task, gpus_per_node=args.gpus_per_node,
                                mem_gb=args.mem_gb, slurm_array_parallelism=args.slurm_array_parallelism,
+                               # requeueable even where the cluster's default is not (JobRequeue=0)
+                               slurm_additional_parameters={"requeue": True},
                                **({"slurm_partition": args.slurm_partition} if args.slurm_partition else {}))
     jobs = executor.map_array(run_one, todo)
     print(f"submitted {len(jobs)} jobs: {jobs[0].job_id if jobs else ''} ...", flush=True)
@@ -130,9 +184,49 @@ def launch(args, todo: list[dict]) -> list[str]:
     for s, job in zip(todo, jobs):
         try:
             print(f"done {s['run_id']}: {job.result()['final_score']:.2f}", flush=True)
-        except Exception as e:  # submitit re-raises the job's error with its traceback
-            errors.append(f"{s['run_id']} (job {job.job_id}): {e}")
+        except Exception as e:  # submitit re-raises the job's error as its whole traceback: report one line
+            log = Path(s["run_dir"]) / "log.txt"
+            why = last_line(log) + f" (log: {log})" if log.exists() else str(e).strip().splitlines()[0]
+            errors.append(f"{s['run_id']} (job {job.job_id}): {why}")
+            print(f"failed {s['run_id']}", flush=True)
     return errors
+
+
+def unfit_request(args, sinfo: str) -> str | None:
+    """Why no node of the partition can hold one run, or None; sinfo: `sinfo -h -N -o %P|%c|%m|%G`.
+
+    Slurm accepts a job that asks for more than any node has and leaves it pending for ever (reason
+    PartitionConfig), so the sweep would wait for ever: refuse it before submitting."""
+    nodes = []
+    for line in sinfo.splitlines():
+        partition, cpus, mem_mb, gres = line.strip().split("|")
+        default = partition.endswith("*")
+        if (args.slurm_partition or "") == partition.rstrip("*") or (not args.slurm_partition and default):
+            # gres like "gpu:4", "gpu:a100:4(S:0-1)" or "gpu:a100:2,gpu:v100:1,shard:8"; "(null)" for none
+            gpus = sum(int(g.split("(")[0].split(":")[-1]) for g in gres.split(",") if g.startswith("gpu:"))
+            nodes.append((int(cpus.rstrip("+")), int(mem_mb.rstrip("+")), gpus))
+    where = f"partition {args.slurm_partition}" if args.slurm_partition else "the default partition"
+    if not nodes:
+        return f"{where} has no nodes (sinfo lists: {', '.join(sorted({ln.split('|')[0] for ln in sinfo.splitlines()}))})"
+    if any(c >= args.cpus_per_task and m >= args.mem_gb * 1024 and g >= args.gpus_per_node for c, m, g in nodes):
+        return None
+    c, m, g = max(nodes)
+    return (f"no node of {where} has --cpus-per-task {args.cpus_per_task}, --mem-gb {args.mem_gb} and "
+            f"--gpus-per-node {args.gpus_per_node} for one run (its largest: {c} CPUs, {m // 1024} GB, {g} GPUs); "
+            f"ask for what a node has")
+
+
+def check_cluster(args) -> None:
+    """Exits with one line where sbatch would fail or leave the jobs pending for ever."""
+    if not shutil.which("sbatch") or not shutil.which("sinfo"):
+        raise SystemExit("error: --launcher submitit needs Slurm's sbatch and sinfo on the PATH "
+                         "(tools/slurm_local.sh starts a one-node cluster on this machine).")
+    sinfo = subprocess.run(["sinfo", "-h", "-N", "-o", "%P|%c|%m|%G"], capture_output=True, text=True)
+    if sinfo.returncode != 0:
+        raise SystemExit(f"error: sinfo failed, is the cluster up? {(sinfo.stderr.strip().splitlines() or [''])[-1]}")
+    why = unfit_request(args, sinfo.stdout)
+    if why:
+        raise SystemExit(f"error: {why}.")
 
 
 def sweep(argv: list[str]) -> int:
@@ -149,11 +243,11 @@ def sweep(argv: list[str]) -> int:
     p.add_argument("--workers", type=int, default=1, help="parallel runs for --launcher local")
     p.add_argument("--dry-run", action="store_true", help="print the commands of unfinished runs and stop")
     g = p.add_argument_group("submitit")
-    g.add_argument("--timeout-min", type=int, default=24 * 60)
-    g.add_argument("--cpus-per-task", type=int, default=8)
-    g.add_argument("--gpus-per-node", type=int, default=1)
-    g.add_argument("--mem-gb", type=int, default=32)
-    g.add_argument("--slurm-partition")
+    g.add_argument("--timeout-min", type=int, default=24 * 60, help="time limit of one run's job")
+    g.add_argument("--cpus-per-task", type=int, default=8, help="CPUs of one run")
+    g.add_argument("--gpus-per-node", type=int, default=1, help="GPUs of one run (0 on a CPU cluster)")
+    g.add_argument("--mem-gb", type=int, default=32, help="memory of one run, GB")
+    g.add_argument("--slurm-partition", help="default: the cluster's default partition")
     g.add_argument("--slurm-array-parallelism", type=int, default=64, help="runs at once on the cluster")
     args = p.parse_args(argv)
 
@@ -165,6 +259,8 @@ def sweep(argv: list[str]) -> int:
         for s in todo:
             print(f"(cd {s['run_dir']} && {' '.join(command(s))})")
         return 0
+    if args.launcher == "submitit" and todo:
+        check_cluster(args)
     errors = launch(args, todo) if todo else []
     for e in errors:
         print(f"FAILED {e}", file=sys.stderr)
