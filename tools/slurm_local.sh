@@ -56,8 +56,10 @@ SlurmctldLogFile=$DIR/slurmctld.log
 SlurmdLogFile=$DIR/slurmd.log
 # requeued and cancelled jobs are killed 5 s after SIGTERM (Slurm's default, 30 s, slows the tests down)
 KillWait=5
-# a requeued job waits cred_expire s before it can start again (Slurm's default, 120 s, as above)
-AuthInfo=cred_expire=20
+# a requeued job waits cred_expire s before it can start again, and then for the next scheduling pass
+# (Slurm's defaults, 120 s and up to 60 s, as above)
+AuthInfo=cred_expire=10
+SchedulerParameters=sched_interval=2,bf_interval=2
 ${node% UpTime=*}
 PartitionName=local Nodes=ALL Default=YES MaxTime=INFINITE State=UP
 EOF
