@@ -34,7 +34,7 @@ def _cluster_absent() -> str | None:
 
 
 ABSENT = _cluster_absent()
-pytestmark = pytest.mark.skipif(ABSENT is not None, reason=str(ABSENT))
+pytestmark = [pytest.mark.slurm, pytest.mark.skipif(ABSENT is not None, reason=str(ABSENT))]
 
 # Small enough for CI's 2 cores (1 CPU and 1 GB a run), with 8 checkpoints to interrupt between.
 RESOURCES = ["--launcher", "submitit", "--cpus-per-task", 1, "--mem-gb", 1, "--gpus-per-node", 0, "--timeout-min", 10]

@@ -260,7 +260,7 @@ def test_each_script_is_scored_on_the_returns_its_reference_reports(tmp_path, ca
 
 FAKE_SCRIPT = '''
 """Stands in for a training script: same flags, same outputs, final return = 100 * seed."""
-import argparse, json, os, time
+import argparse, json, os, sys, time
 from pathlib import Path
 from tensorboard.summary.writer.event_file_writer import EventFileWriter
 from tensorboard.compat.proto import event_pb2, summary_pb2
@@ -268,17 +268,27 @@ from tensorboard.compat.proto import event_pb2, summary_pb2
 p = argparse.ArgumentParser()
 p.add_argument("--env-id"); p.add_argument("--seed", type=int); p.add_argument("--encoder")
 p.add_argument("--exp-name", default="fake_agent"); p.add_argument("--total-timesteps", type=int, default=100)
+p.add_argument("--resume")
 args = p.parse_args()
 with open(CALLS, "a") as f:
-    f.write(f"{os.getcwd()}\\n")
+    f.write(f"{os.getcwd()} {' '.join(sys.argv[1:])}\\n")
 try:
     Path(FAIL_ONCE).unlink()  # only one run can win this, even with parallel workers
     raise SystemExit("simulated crash")
 except FileNotFoundError:
     pass
-run = Path("runs") / f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-run.mkdir(parents=True)
-(run / "args.json").write_text(json.dumps(vars(args)))
+if args.resume:  # like the scripts: the checkpoint gives the settings and the run folder
+    run, args = Path(args.resume).parent, argparse.Namespace(**json.loads(Path(args.resume).read_text()))
+else:
+    run = Path("runs") / f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run.mkdir(parents=True)
+    (run / "args.json").write_text(json.dumps(vars(args)))
+    try:
+        Path(CRASH_AFTER_CHECKPOINT).unlink()
+        (run / "checkpoint.pt").write_text(json.dumps(vars(args)))
+        raise SystemExit("simulated crash after a checkpoint")
+    except FileNotFoundError:
+        pass
 writer = EventFileWriter(str(run))
 for step, value in [(0, 0.0), (args.total_timesteps, 100.0 * args.seed)]:
     summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag="charts/episodic_return", simple_value=value)])
@@ -291,7 +301,8 @@ writer.close()
 def fake_script(tmp_path):
     path = tmp_path / "fake_agent.py"
     calls, fail_once = tmp_path / "calls.txt", tmp_path / "fail_once"
-    path.write_text(f"CALLS, FAIL_ONCE = {str(calls)!r}, {str(fail_once)!r}\n" + textwrap.dedent(FAKE_SCRIPT))
+    path.write_text(f"CALLS, FAIL_ONCE = {str(calls)!r}, {str(fail_once)!r}\n"
+                    f"CRASH_AFTER_CHECKPOINT = {str(tmp_path / 'crash_after_checkpoint')!r}\n" + textwrap.dedent(FAKE_SCRIPT))
     return path, calls, fail_once
 
 
@@ -334,6 +345,64 @@ def test_sweep_local_resume_and_collect(tmp_path, fake_script):
     # atari_report reads the sweep folder's TensorBoard runs directly, to the same table
     assert ar.runs_to_scores(ar.read_runs(tmp_path / "sweeps" / "s")) == {
         "fake_agent_hadamax": {"CartPole": [100.0, 200.0], "Pong": [100.0, 200.0]}}
+
+
+def test_sweep_resumes_a_run_from_its_checkpoint(tmp_path, fake_script):
+    script, calls, _ = fake_script
+    grid = ["--name", "r", "--scripts", script, "--games", "CartPole-v1", "--seeds", 2, "--", "--total-timesteps", 70]
+    (tmp_path / "crash_after_checkpoint").touch()
+    first = sweep(tmp_path, *grid, check=False)
+    assert first.returncode == 1
+    (run_dir,) = (tmp_path / "sweeps" / "r").iterdir()
+    log = run_dir / "log.txt"
+    assert first.stderr.strip() == f"FAILED {run_dir.name} exited with 1: simulated crash after a checkpoint (log: {log})"
+    (checkpoint,) = run_dir.glob("runs/*/checkpoint.pt")
+
+    sweep(tmp_path, *grid)
+    assert calls.read_text().splitlines()[-1] == f"{run_dir} --resume {checkpoint.relative_to(run_dir)}"
+    done = json.loads((run_dir / "done.json").read_text())
+    assert Path(done["tb_run"]) == checkpoint.parent and done["final_score"] == 200.0
+    assert [ln.split(" ")[1] for ln in log.read_text().splitlines() if ln.startswith("sweep.py:")] == ["starting", "resuming"]
+
+
+def test_last_line_skips_blank_and_box_drawing_lines(tmp_path):
+    import sweep as sw
+
+    log = tmp_path / "log.txt"
+    log.write_text("training...\n╭─ Unrecognized options ─╮\n│ Unrecognized options: --num-steps, 8 │\n╰────────╯\n\n")
+    assert sw.last_line(log) == "Unrecognized options: --num-steps, 8"
+    log.write_text("")
+    assert sw.last_line(log) == "(empty log)"
+
+
+SINFO = """cpu*|2|24105|(null)
+gpu|32|256000|gpu:a100:4(S:0-1),shard:8
+gpu|64+|512000+|gpu:a100:2,gpu:v100:2
+"""
+
+
+@pytest.mark.parametrize("flags, why", [
+    ([], None),
+    (["--cpus-per-task", "3"], "no node of the default partition has --cpus-per-task 3, --mem-gb 1 and --gpus-per-node 0 "
+                               "for one run (its largest: 2 CPUs, 23 GB, 0 GPUs); ask for what a node has"),
+    (["--gpus-per-node", "1"], "no node of the default partition has --cpus-per-task 1, --mem-gb 1 and --gpus-per-node 1"),
+    (["--slurm-partition", "gpu", "--gpus-per-node", "4", "--cpus-per-task", "64", "--mem-gb", "500"], None),
+    (["--slurm-partition", "gpu", "--gpus-per-node", "4", "--cpus-per-task", "65"], "(its largest: 64 CPUs, 500 GB, 4 GPUs)"),
+    (["--slurm-partition", "gpu", "--gpus-per-node", "5"], "no node of partition gpu has"),
+    (["--slurm-partition", "debug"], "partition debug has no nodes (sinfo lists: cpu*, gpu)"),
+])
+def test_a_request_is_checked_against_the_nodes_of_its_partition(flags, why):
+    import argparse
+
+    import sweep as sw
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--cpus-per-task", type=int, default=1)
+    p.add_argument("--mem-gb", type=int, default=1)
+    p.add_argument("--gpus-per-node", type=int, default=0)
+    p.add_argument("--slurm-partition")
+    found = sw.unfit_request(p.parse_args(flags), SINFO)
+    assert found == why if why is None else why in found
 
 
 def test_sweep_presets_and_run_ids(tmp_path, fake_script):
