@@ -122,9 +122,10 @@ def checkpoint_steps(log: str) -> list[int]:
 
 @pytest.mark.slow
 def test_a_preempted_or_killed_run_continues_from_its_checkpoint_with_the_same_curves(grid, tmp_path):
-    """One run, interrupted twice: its training process SIGKILLed (as by the OOM killer; the job requeues
-    itself), then its job requeued by Slurm (`scontrol requeue`, as a preemption does). Nobody resubmits:
-    the sweep's one submission finishes, and the curves are those of the grid's uninterrupted run."""
+    """One run, interrupted three times: its training process SIGKILLed (as by the OOM killer; the job
+    requeues itself), its job requeued by Slurm (`scontrol requeue`, as a preemption does), then sent
+    the USR2 of a coming time limit (submitit requeues the job). Nobody resubmits: the sweep's one
+    submission finishes, and the curves are those of the grid's uninterrupted run."""
     grid_cwd, _, grid_result = grid
     assert grid_result.returncode == 0, grid_result.stderr
     cmd = [sys.executable, str(SWEEP), "--name", "pre", "--scripts", "pqn_hadamax.py", "--games", "CartPole-v1",
@@ -147,6 +148,12 @@ def test_a_preempted_or_killed_run_continues_from_its_checkpoint_with_the_same_c
         env = dict(kv.split("=", 1) for kv in (Path("/proc") / str(pid) / "environ").read_text().split("\0") if "=" in kv)
         requeued_at = checkpoint_steps(text())[-1]
         subprocess.run(["scontrol", "requeue", env["SLURM_JOB_ID"]], check=True, timeout=30)
+
+        wait_for(lambda: text().count("resuming from") == 2, "resumed run after the requeue", 90, proc)
+        wait_for(lambda: checkpoint_steps(text().split("resuming from")[-1]), "checkpoint after the requeue", 60, proc)
+        # what Slurm sends submitit's jobs 90 s before their time limit (as submitit's own tests do)
+        signalled_at = checkpoint_steps(text())[-1]
+        subprocess.run(["scancel", "--signal=USR2", env["SLURM_JOB_ID"]], check=True, timeout=30)
         out, _ = proc.communicate(timeout=150)
     finally:
         if proc.poll() is None:
@@ -155,8 +162,9 @@ def test_a_preempted_or_killed_run_continues_from_its_checkpoint_with_the_same_c
     assert out.count("submitted 1 jobs") == 1
 
     log_text = log.read_text()
-    assert log_text.count("sweep.py: resuming from") == 2
+    assert log_text.count("sweep.py: resuming from") == 3
     assert "killed by signal 9" in log_text and "killed by signal 15" in log_text
+    assert checkpoint_steps(log_text)[-1] == 4096 and signalled_at < 4096
     done = json.loads((run_dir / "done.json").read_text())
     (grid_run,) = [json.loads(m.read_text()) for m in (grid_cwd / "sweeps" / "grid").glob("pqn_hadamax__*__1__*/done.json")]
     assert Path(done["tb_run"]).name.split("__")[:3] == Path(grid_run["tb_run"]).name.split("__")[:3]
@@ -172,7 +180,8 @@ def test_a_preempted_or_killed_run_continues_from_its_checkpoint_with_the_same_c
         if tag != "charts/SPS":
             assert scalars[tag] == whole[tag], tag
     assert done["final_score"] == grid_run["final_score"]
-    print(f"SIGKILL after the checkpoint at step {killed_at}, scontrol requeue after the one at {requeued_at}; "
+    print(f"SIGKILL after the checkpoint at step {killed_at}, scontrol requeue after the one at {requeued_at}, "
+          f"USR2 after the one at {signalled_at}; "
           f"{sum(map(len, scalars.values()))} scalars in {len(scalars)} tags equal to the uninterrupted run's; "
           f"charts/SPS at steps {sps_steps[0]}..{sps_steps[-1]}, {len(sps_steps)} points, steps "
           f"{sorted(set(b - a for a, b in zip(sps_steps, sps_steps[1:])))} apart; final score {done['final_score']:.2f} "

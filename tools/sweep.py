@@ -28,8 +28,9 @@ On Slurm, a run whose job is requeued (preemption, `scontrol requeue`, a node fa
 training process is killed (SIGKILL, the OOM killer: the job then requeues itself, at most
 MAX_REQUEUES times) continues from its last checkpoint when Slurm runs the job again, into the same
 TensorBoard run, so its curves are those of an uninterrupted run; the steps since that checkpoint
-are trained again. A run that hits --timeout-min is reported failed and resumes when the sweep is
-rerun. The sweep folder must be on a file system that the nodes share.
+are trained again. A run that reaches --timeout-min is requeued the same way by submitit (on the
+USR2 signal it asks Slurm for, 90 s before the limit), up to 3 times. The sweep folder must be on a
+file system that the nodes share.
 """
 from __future__ import annotations
 
@@ -38,6 +39,7 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -113,7 +115,7 @@ def run_one(spec: dict) -> dict:
         log.write(f"sweep.py: {'resuming from ' + str(checkpoints[0]) if checkpoints else 'starting'}\n")
         log.flush()
         rc = subprocess.run(cmd, cwd=run_dir, stdout=log, stderr=subprocess.STDOUT).returncode
-    if rc < 0 and os.environ.get("SUBMITIT_EXECUTOR") == "slurm":
+    if os.environ.get("SUBMITIT_EXECUTOR") == "slurm" and -rc in (signal.SIGKILL, signal.SIGTERM, signal.SIGUSR2):
         requeue_and_wait(spec, -rc)
     if rc != 0:
         raise RuntimeError(f"{spec['run_id']} exited with {rc}: {last_line(run_dir / 'log.txt')} (log: {run_dir / 'log.txt'})")
@@ -130,25 +132,37 @@ def run_one(spec: dict) -> dict:
 
 
 def requeue_and_wait(spec: dict, signum: int) -> None:
-    """The run was killed by a signal inside a Slurm job: have Slurm run the job again, which resumes it.
+    """The run was killed inside a Slurm job: let Slurm run the job again, which resumes the run.
 
     Slurm stops a job it requeues, preempts or cancels with SIGTERM to all its processes, which ends the
-    training script; submitit's process ignores SIGTERM and must not report a failure then, or the sweep
-    would count a run that Slurm is about to run again as failed. So this waits to be stopped. A run
-    killed alone (SIGKILL from the OOM killer or a person) asks Slurm to requeue the job; `Incomplete`
-    requeues only a job still running, never one that Slurm is already stopping or that was cancelled."""
+    training script, and 90 s before the time limit it sends submitit's USR2 (submitit then requeues the
+    job, see run_one.checkpoint). Reporting a failure then would count a run that Slurm is about to run
+    again as failed, so this waits to be stopped. A run killed alone with SIGKILL (the OOM killer, a
+    person) asks Slurm to requeue its job first; `Incomplete` requeues only a job still running, never
+    one that Slurm is stopping already or that was cancelled."""
     restarts = int(os.environ.get("SLURM_RESTART_COUNT", 0))
     log = Path(spec["run_dir"]) / "log.txt"
     with open(log, "a") as f:
         f.write(f"sweep.py: the run was killed by signal {signum} (Slurm job {os.environ.get('SLURM_JOB_ID')}, "
                 f"{restarts} restarts so far)\n")
-    if restarts < MAX_REQUEUES:
-        with open(log, "a") as f:
+        f.flush()
+        if signum == signal.SIGKILL and restarts < MAX_REQUEUES:
             subprocess.run(["scontrol", "requeue", "Incomplete", os.environ["SLURM_JOB_ID"]], stdout=f,
                            stderr=subprocess.STDOUT, timeout=60)
     time.sleep(REQUEUE_WAIT_S)  # Slurm kills this job well before (KillWait after its SIGTERM)
     with open(log, "a") as f:
-        f.write(f"sweep.py: not requeued by Slurm ({restarts} restarts, at most {MAX_REQUEUES} asked for)\n")
+        f.write(f"sweep.py: Slurm did not stop the job within {REQUEUE_WAIT_S} s "
+                f"({restarts} restarts, at most {MAX_REQUEUES} asked for after a SIGKILL)\n")
+
+
+def resubmission(spec: dict):
+    """What submitit requeues when Slurm signals a time-out or a preemption: the same run, which resumes."""
+    import submitit
+
+    return submitit.helpers.DelayedSubmission(run_one, spec)
+
+
+run_one.checkpoint = resubmission  # the attribute submitit looks for (Checkpointable's protocol)
 
 
 def launch(args, todo: list[dict]) -> list[str]:
