@@ -195,8 +195,9 @@ def test_a_failing_run_is_reported_by_its_log_and_the_others_finish(tmp_path):
                    "--eval-episodes", 1, "--no-cuda")
     assert result.returncode == 1, result.stdout + result.stderr
     failed = [ln for ln in result.stderr.splitlines() if ln.startswith("FAILED")]
-    assert len(failed) == 1 and "pqn_hadamax__CartPole-v1__impala__1__" in failed[0], result.stderr
-    assert "error: --encoder impala needs image observations; use hadamax or nature. (log: " in failed[0]
+    assert len(failed) == 1, result.stderr
+    assert re.fullmatch(r"FAILED pqn_hadamax__CartPole-v1__impala__1__\w+ \(job \d+_\d\) exited with 1: error: --encoder "
+                        r"impala needs image observations; use hadamax or nature\. \(log: /\S+/log\.txt\)", failed[0]), failed[0]
     done = list((tmp_path / "sweeps" / "bad").glob("*/done.json"))
     assert [d.parent.name.split("__")[2] for d in done] == ["hadamax"]
     assert "done pqn_hadamax__CartPole-v1__hadamax__1__" in result.stdout

@@ -375,6 +375,21 @@ def test_last_line_skips_blank_and_box_drawing_lines(tmp_path):
     assert sw.last_line(log) == "(empty log)"
 
 
+@pytest.mark.parametrize("error, line", [
+    ("Job (task=0) failed during processing with trace:\n----------------------\nTraceback (most recent call last):\n"
+     '  File "sweep.py", line 120, in run_one\nRuntimeError: r1 exited with 1: error: bad flag. (log: /s/r1/log.txt)\n\n'
+     "----------------------\nYou can check full logs with 'job.stderr(0)'", "r1 (job 7_1) exited with 1: error: bad flag. (log: /s/r1/log.txt)"),
+    ("Traceback (most recent call last):\nsubmitit.core.utils.UncompletedJobError: Job not requeued because: timed-out too many times.",
+     "r1 (job 7_1): submitit.core.utils.UncompletedJobError: Job not requeued because: timed-out too many times."),
+    ("Job 7_1 (task: 0) with path /s/7_1_0_result.pkl\nhas not produced any output (state: CANCELLED)",
+     "r1 (job 7_1): Job 7_1 (task: 0) with path /s/7_1_0_result.pkl"),
+])
+def test_a_failed_job_is_reported_in_one_line(error, line):
+    import sweep as sw
+
+    assert sw.job_error({"run_id": "r1"}, "7_1", error) == line
+
+
 SINFO = """cpu*|2|24105|(null)
 gpu|32|256000|gpu:a100:4(S:0-1),shard:8
 gpu|64+|512000+|gpu:a100:2,gpu:v100:2

@@ -38,6 +38,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -199,11 +200,17 @@ def launch(args, todo: list[dict]) -> list[str]:
         try:
             print(f"done {s['run_id']}: {job.result()['final_score']:.2f}", flush=True)
         except Exception as e:  # submitit re-raises the job's error as its whole traceback: report one line
-            log = Path(s["run_dir"]) / "log.txt"
-            why = last_line(log) + f" (log: {log})" if log.exists() else str(e).strip().splitlines()[0]
-            errors.append(f"{s['run_id']} (job {job.job_id}): {why}")
+            errors.append(job_error(s, job.job_id, str(e)))
             print(f"failed {s['run_id']}", flush=True)
     return errors
+
+
+def job_error(spec: dict, job_id: str, error: str) -> str:
+    """One line for a failed job: the exception its traceback ends in (run_one's names the log's last line)."""
+    raised = [ln for ln in error.splitlines() if re.match(r"[\w.]+(Error|Exception): ", ln)]
+    if raised and raised[-1].startswith(f"RuntimeError: {spec['run_id']}"):
+        return f"{spec['run_id']} (job {job_id}){raised[-1].removeprefix('RuntimeError: ' + spec['run_id'])}"
+    return f"{spec['run_id']} (job {job_id}): {raised[-1] if raised else error.strip().splitlines()[0]}"
 
 
 def unfit_request(args, sinfo: str) -> str | None:
