@@ -70,8 +70,11 @@ start() {
   for cmd in munged slurmctld slurmd sinfo; do
     command -v "$cmd" >/dev/null || die "$cmd not found: apt-get install -y slurm-wlm munge"
   done
-  if alive && node_idle; then echo "slurm_local: already running ($(tr '\n' ' ' <"$PIDS"))"; return; fi
+  if alive && sinfo -h >/dev/null 2>&1; then echo "slurm_local: already running ($(tr '\n' ' ' <"$PIDS"))"; return; fi
   [[ -f $PIDS ]] && stop  # a half-started or half-dead cluster of ours: start it afresh
+  if pgrep -x slurmctld >/dev/null || pgrep -x slurmd >/dev/null; then
+    die "a slurmctld or slurmd that this script did not start is running (systemd's? sudo systemctl stop slurmctld slurmd)"
+  fi
   if [[ -f $CONF ]] && ! grep -qF "$MARK" "$CONF"; then
     die "$CONF was not written by this script; not touching it (a cluster is configured here already)"
   fi
