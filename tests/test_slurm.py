@@ -21,12 +21,16 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 SWEEP = REPO / "tools" / "sweep.py"
 SLURM_LOCAL = REPO / "tools" / "slurm_local.sh"
+SLURM_LOCAL_PIDS = Path(os.environ.get("SLURM_LOCAL_DIR", "/var/tmp/slurm_local")) / "pids"
 
 
 def _cluster_absent() -> str | None:
     if shutil.which("sbatch") is None:
         return "no Slurm here: sbatch is not on the PATH (apt-get install slurm-wlm munge; sudo tools/slurm_local.sh start)"
-    sinfo = subprocess.run(["sinfo", "-h", "-o", "%P %a"], capture_output=True, text=True, timeout=30)
+    try:
+        sinfo = subprocess.run(["sinfo", "-h", "-o", "%P %a"], capture_output=True, text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        return "sbatch is on the PATH but sinfo did not answer within 60 s"
     if sinfo.returncode != 0:
         return f"sbatch is on the PATH but no Slurm cluster answers sinfo ({sinfo.stderr.strip()[-120:]}); " \
                "sudo tools/slurm_local.sh start"
@@ -213,10 +217,10 @@ def test_a_request_no_node_can_hold_is_refused_before_submitting(tmp_path):
     assert not (tmp_path / "sweeps" / "big" / "submitit").exists()
 
 
-@pytest.mark.skipif(not (os.geteuid() == 0 and Path("/var/tmp/slurm_local/pids").exists()),
+@pytest.mark.skipif(not (os.geteuid() == 0 and SLURM_LOCAL_PIDS.exists()),
                     reason="the cluster was not started by tools/slurm_local.sh as root, so it is not ours to restart")
 def test_slurm_local_stops_its_daemons_by_pid_and_starts_again():
-    pids = [int(line.split()[1]) for line in Path("/var/tmp/slurm_local/pids").read_text().splitlines()]
+    pids = [int(line.split()[1]) for line in SLURM_LOCAL_PIDS.read_text().splitlines()]
     stop = subprocess.run([str(SLURM_LOCAL), "stop"], capture_output=True, text=True, timeout=60)
     assert stop.returncode == 0 and all(not Path(f"/proc/{pid}").exists() for pid in pids), stop.stdout + stop.stderr
     start = subprocess.run([str(SLURM_LOCAL), "start"], capture_output=True, text=True, timeout=120)
