@@ -143,12 +143,14 @@ def test_a_preempted_or_killed_run_continues_from_its_checkpoint_with_the_same_c
         text = lambda: log.read_text() if log.exists() else ""  # noqa: E731
         wait_for(lambda: checkpoint_steps(text()), "first checkpoint", 90, proc)
         pid = training_process(run_dir)
+        assert pid, f"no training process runs in {run_dir}"
         os.kill(pid, signal.SIGKILL)
         killed_at = checkpoint_steps(text())[-1]
 
         wait_for(lambda: "resuming from" in text(), "resumed run after the SIGKILL", 90, proc)
         wait_for(lambda: checkpoint_steps(text().split("resuming from")[-1]), "checkpoint of the resumed run", 60, proc)
         pid = training_process(run_dir)
+        assert pid, f"no training process runs in {run_dir} after the resume"
         env = dict(kv.split("=", 1) for kv in (Path("/proc") / str(pid) / "environ").read_text().split("\0") if "=" in kv)
         requeued_at = checkpoint_steps(text())[-1]
         subprocess.run(["scontrol", "requeue", env["SLURM_JOB_ID"]], check=True, timeout=30)
