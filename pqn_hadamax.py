@@ -425,9 +425,11 @@ class ImpalaEncoder(nn.Module):
         with torch.no_grad():
             flat = self._torso(torch.zeros(1, *obs_shape)).shape[1]
         self.fc = nn.Linear(flat, 256)
+        # The authors' flax ResNet-15 (purejaxql networks.py, ConvSequence/ResidualBlock/QNetwork_Impala) sets no
+        # kernel_init, so flax's defaults apply: truncated lecun normal kernels and zero biases.
         for module in self.modules():
             if isinstance(module, (nn.Conv2d, nn.Linear)):
-                variance_scaling_(module.weight, 2.0, "fan_in")
+                variance_scaling_(module.weight, 1.0, "fan_in")
                 nn.init.zeros_(module.bias)
         self.out_features = 256
 

@@ -175,6 +175,34 @@ def test_initialization():
     assert (enc.fc.bias == 0).all() and (model.q.bias == 0).all()
 
 
+def test_impala_initialization_is_flax_s_default():
+    """The authors' flax ResNet-15 sets no kernel_init: every conv and the Linear 256 get flax's lecun_normal,
+    variance_scaling(1, fan_in, truncated_normal): a unit normal cut at +-2, rescaled to variance 1/fan_in
+    (flax's fan_in of a 3x3 conv is 9 x in_channels). Biases are zero. Checked per layer (std, mean, the
+    cut) and pooled against scipy's truncated normal; He init (scale 2) would be 41% too wide."""
+    from scipy import stats
+
+    torch.manual_seed(0)
+    enc = pqn.make_encoder((4, 84, 84), encoder="impala")
+    layers = [m for m in enc.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))]
+    assert len(layers) == 5 * 5 + 1  # per stage one conv and two residual blocks of two convs; the Linear 256
+    cut_std = 0.87962566103423978  # the std of a unit normal truncated to [-2, 2]
+    standardized = []
+    for layer in layers:
+        fan_in = layer.in_features if isinstance(layer, torch.nn.Linear) else layer.in_channels * 9
+        std = math.sqrt(1 / fan_in)
+        w = layer.weight.detach().flatten().double()
+        n = w.numel()
+        assert abs(w.std().item() / std - 1) < max(0.03, 4 * 0.6 / math.sqrt(n)), (layer, w.std().item(), std)
+        assert abs(w.mean().item()) < 4 * std / math.sqrt(n), layer
+        bound = 2 * std / cut_std
+        assert w.abs().max().item() <= bound + 1e-7 and w.abs().max().item() > 0.9 * bound, layer
+        assert (layer.bias == 0).all()
+        standardized.append(w / (std / cut_std))
+    pooled = torch.cat(standardized).numpy()
+    assert stats.kstest(pooled, stats.truncnorm(-2, 2).cdf).pvalue > 0.01
+    assert stats.kstest(pooled, stats.norm(scale=cut_std).cdf).pvalue < 1e-6  # the test can tell an uncut normal
+
 def test_uint8_input_is_scaled_by_255():
     torch.manual_seed(0)
     encoder = pqn.make_encoder((4, 84, 84))
