@@ -167,10 +167,12 @@ class VecEnv:
     Envs reset in the same step in which they end (so `obs` after a done is the first of the next
     episode, and the real last observation is returned separately). On Atari, a life loss ends the
     training episode when `life_loss` is set, while scores and lengths are counted over whole games.
-    After a life loss in a game with FIRE the env relaunches play by itself: its next actions are
-    replaced by those the reference presses, whatever the agent chose, and step returns the actions
-    executed (so transitions record them). `relaunch="envpool"` presses FIRE (envpool's per-life reset);
-    "cleanrl" presses NOOP, FIRE and action 2 (CleanRL's EpisodicLifeEnv + FireResetEnv).
+    After a life loss the env plays the steps the reference plays inside its reset: its next actions
+    are replaced by those presses, whatever the agent chose, and step returns the actions executed (so
+    transitions record them). `relaunch="envpool"` presses FIRE in games with FIRE and NOOP in the
+    others (envpool's per-life reset); "cleanrl" presses NOOP, then FIRE and action 2 where the game
+    has FIRE (CleanRL's EpisodicLifeEnv + FireResetEnv). A life lost during these presses is absorbed
+    as the references' resets absorb it: no done, and for CleanRL one more NOOP after a lost FIRE or 2.
     """
 
     def __init__(self, env_id: str, num_envs: int, seed: int, life_loss: bool = True,
@@ -179,6 +181,7 @@ class VecEnv:
         self.is_atari = rom is not None
         self.seed = seed
         self.relaunch_actions = np.zeros(0, dtype=np.int64)
+        self.relaunch = relaunch
         if self.is_atari:
             from ale_py import ALEInterface, Action, LoggerMode, roms
             from ale_py.vector_env import AtariVectorEnv
@@ -190,9 +193,14 @@ class VecEnv:
             ale = ALEInterface()
             ale.loadROM(roms.get_rom_path(rom))
             minimal_actions = list(ale.getMinimalActionSet())
+            # envpool's Reset after a life loss (atari_env.h, Reset) acts 1-30 NOOP frames, or 0-29 and one FIRE
+            # frame, in one step; one 4-frame step of NOOP or FIRE is the nearest a frameskip-4 vector env
+            # can play. CleanRL's EpisodicLifeEnv.reset steps NOOP once; FireResetEnv.reset then steps FIRE, 2.
             if Action.FIRE in minimal_actions:
                 fire = minimal_actions.index(Action.FIRE)
                 self.relaunch_actions = np.array([fire] if relaunch == "envpool" else [0, fire, 2])
+            else:
+                self.relaunch_actions = np.array([0])
         else:
             self.envs = gym.make_vec(
                 env_id,
@@ -209,14 +217,15 @@ class VecEnv:
         self.num_actions = int(self.envs.single_action_space.n)
         self.game_return = np.zeros(num_envs, dtype=np.float64)
         self.game_length = np.zeros(num_envs, dtype=np.int64)
-        self.relaunch_step = np.full(num_envs, -1)  # the next relaunch action of each env (-1: none)
+        # each env's relaunch presses still to play, the next in column 0 (-1: none; gymnasium envs have none)
+        self.pending = np.full((num_envs, max(len(self.relaunch_actions), 1)), -1)
 
     def reset(self) -> np.ndarray:
         obs, info = self.envs.reset(seed=self.seed)
         self.lives, self.episode_frame = info.get("lives"), info.get("episode_frame_number")
         self.game_return[:] = 0
         self.game_length[:] = 0
-        self.relaunch_step[:] = -1
+        self.pending[:] = -1
         return obs
 
     def step(self, actions: np.ndarray):
@@ -227,12 +236,10 @@ class VecEnv:
         `ended` is (env indices, scores, lengths); the actions executed are `actions` with the relaunch
         actions in place of the choices of the envs relaunching after a life loss.
         """
-        relaunching = self.relaunch_step >= 0
+        relaunching = self.pending[:, 0] >= 0
         if relaunching.any():
             actions = actions.copy()
-            actions[relaunching] = self.relaunch_actions[self.relaunch_step[relaunching]]
-            self.relaunch_step[relaunching] += 1
-            self.relaunch_step[self.relaunch_step == len(self.relaunch_actions)] = -1
+            actions[relaunching] = self.pending[relaunching, 0]
         obs, reward, terminated, truncated, info = self.envs.step(actions)
         self.game_return += reward
         self.game_length += 1
@@ -241,9 +248,20 @@ class VecEnv:
             # else belongs to a new game (the lives counter cannot tell: bonus lives can mask a game over).
             frame = info["episode_frame_number"]
             game_over = (terminated | truncated) & (frame != self.episode_frame + ATARI_SETTINGS["frameskip"])
-            self.relaunch_step[game_over] = -1
-            if len(self.relaunch_actions):
-                self.relaunch_step[(info["lives"] < self.lives) & ~game_over] = 0
+            life_lost = (info["lives"] < self.lives) & ~game_over
+            # The references play the presses inside their reset, which no lost life ends: envpool's Reset
+            # checks no lives (atari_env.h:168-199), CleanRL's NOOP steps past EpisodicLifeEnv, and a life lost
+            # on its FIRE or 2 makes FireResetEnv call EpisodicLifeEnv.reset, one more NOOP (stable-baselines3
+            # atari_wrappers.py:87-95, 142-153). A game that ends during the presses still ends here.
+            absorbed = life_lost & relaunching
+            terminated = terminated & ~absorbed
+            once_more = absorbed & (self.pending[:, 0] > 0) & (self.relaunch == "cleanrl")
+            advance = relaunching & ~once_more
+            self.pending[advance] = np.roll(self.pending[advance], -1, axis=1)
+            self.pending[advance, -1] = -1
+            self.pending[once_more, 0] = 0
+            self.pending[game_over] = -1
+            self.pending[life_lost & ~relaunching] = self.relaunch_actions
             self.lives, self.episode_frame = info["lives"], frame
         else:
             game_over = terminated | truncated

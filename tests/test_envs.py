@@ -104,12 +104,12 @@ def test_continuous_actions_are_refused():
 def noop_play(env_id: str, relaunch: str, steps: int, relaunch_off: bool = False):
     """Plays NOOP (action 0) in one env; the steps at which lives were lost, the game's end, and the actions executed."""
     envs = pqn.VecEnv(env_id, 1, seed=0, life_loss=False, relaunch=relaunch)
-    if relaunch_off:
-        envs.relaunch_actions = envs.relaunch_actions[:0]
     envs.reset()
     lives, losses, executed_actions, end = envs.lives[0], [], [], None
     for step in range(steps):
         _, _, _, _, _, (ended, _, _), executed = envs.step(np.zeros(1, dtype=np.int64))
+        if relaunch_off:
+            envs.pending[:] = -1  # drop the presses the life loss just queued
         executed_actions.append(int(executed[0]))
         if len(ended):
             end = step
@@ -146,33 +146,63 @@ def test_beam_rider_needs_cleanrl_s_second_press():
     assert envpool_end is None and len(envpool_losses) == 1
 
 
-def test_games_without_fire_are_not_relaunched():
-    envs = pqn.VecEnv("MsPacman-v5", 2, seed=0)
-    assert len(envs.relaunch_actions) == 0
-    envs.close()
-
-
-class FakeAtari:
-    """Stands in for ale-py's vector env: plays back (terminated, lives, episode frame number) per step."""
-
-    def __init__(self, script):
-        self.script = iter(script)
-
-    def step(self, actions):
-        terminated, lives, frame = next(self.script)
-        n = len(actions)
-        info = {"lives": np.full(n, lives), "episode_frame_number": np.full(n, frame),
-                "final_obs": np.zeros((n, 4, 84, 84), dtype=np.uint8)}
-        return (np.zeros((n, 4, 84, 84), dtype=np.uint8), np.zeros(n), np.full(n, terminated), np.zeros(n, dtype=bool), info)
-
-
-def test_game_over_is_read_from_the_episode_frame_count_not_the_lives():
-    """A game that ends while bonus lives put the counter above a new game's (5 -> 3 after the reset) is a
-    game over, which a lives rule would take for a life loss; a life loss keeps the frame count going."""
-    envs = pqn.VecEnv("Breakout-v5", 1, seed=0)
+def play(env_id: str, relaunch: str, agent_action: int, steps: int, relaunch_at: int | None = None):
+    """One env on `agent_action` at every step; per step (executed action, terminated, life lost), and the
+    game's end. `relaunch_at` puts the relaunch presses in flight from that step, as a life loss would."""
+    envs = pqn.VecEnv(env_id, 1, seed=0, relaunch=relaunch)
     envs.reset()
-    envs.envs.close()
-    envs.envs = FakeAtari([(False, 5, 104), (True, 4, 108), (True, 3, 21), (False, 3, 25)])
-    envs.lives, envs.episode_frame = np.array([5]), np.array([100])
-    ended_at = [step for step in range(4) if len(envs.step(np.zeros(1, dtype=np.int64))[5][0])]
-    assert ended_at == [2]
+    trace, end = [], None
+    for step in range(steps):
+        if step == relaunch_at:
+            envs.pending[0] = envs.relaunch_actions
+        lives = envs.lives[0]
+        _, _, terminated, _, _, (ended, _, _), executed = envs.step(np.full(1, agent_action))
+        trace.append((int(executed[0]), bool(terminated[0]), bool(envs.lives[0] < lives and not len(ended))))
+        if len(ended):
+            end = step
+            break
+    envs.close()
+    return trace, end
+
+
+@pytest.mark.parametrize("relaunch", ["envpool", "cleanrl"])
+def test_games_without_fire_play_one_noop_after_a_life_loss(relaunch):
+    """MsPacman has no FIRE. CleanRL's EpisodicLifeEnv.reset steps NOOP once after a lost life; envpool's
+    per-life reset plays 1-30 NOOP frames, one 4-frame NOOP step here. The agent holds UP: the executed
+    actions are UP except exactly one NOOP on the step after each lost life, and every loss is a done."""
+    trace, end = play("MsPacman-v5", relaunch, agent_action=1, steps=2000)
+    executed, terminated, lost = (np.array(column) for column in zip(*trace))
+    losses = np.flatnonzero(lost)
+    assert end is not None and len(losses) == 2  # 3 lives
+    expected = np.ones(len(trace), dtype=int)
+    expected[losses + 1] = 0
+    np.testing.assert_array_equal(executed, expected)
+    np.testing.assert_array_equal(np.flatnonzero(terminated), np.append(losses, end))
+
+
+@pytest.mark.parametrize("relaunch, at, presses", [
+    ("envpool", 0, [1]),  # envpool's Reset checks no lives: the FIRE step ends the relaunch, no done
+    ("cleanrl", 0, [0, 1, 2]),  # lost on EpisodicLifeEnv.reset's NOOP, which steps below the life check
+    ("cleanrl", 1, [0, 1, 0, 2]),  # lost on FIRE: FireResetEnv calls EpisodicLifeEnv.reset, one more NOOP, then 2
+    ("cleanrl", 2, [0, 1, 2, 0]),  # lost on 2: the same NOOP, and the reset is over
+])
+def test_a_life_lost_during_the_presses_is_absorbed_as_in_the_reference(relaunch, at, presses):
+    """The references play the relaunch inside their reset, so a life lost there is no done. On the real
+    Breakout ROM with the agent holding LEFT, the presses are put in flight so that press `at` falls on the
+    step of the second lost life; the hand-worked sequence of each reference's reset (SB3 atari_wrappers.py
+    FireResetEnv.reset and EpisodicLifeEnv.reset; envpool atari_env.h Reset) is what must be executed."""
+    base, _ = play("Breakout-v5", relaunch, agent_action=3, steps=600)
+    loss = [step for step, (_, _, lost) in enumerate(base) if lost][1]
+    start = loss - at
+    trace, end = play("Breakout-v5", relaunch, agent_action=3, steps=600, relaunch_at=start)
+    executed, terminated, lost = (np.array(column) for column in zip(*trace))
+    assert lost[loss] and not lost[start:loss].any()  # the life is still lost on that step
+    assert not terminated[loss]
+    np.testing.assert_array_equal(executed[start - 1: start + len(presses) + 1], [3] + presses + [3])
+    later = np.flatnonzero(lost[loss + 1:]) + loss + 1
+    if presses[-1] == 0:  # no FIRE after the lost life: Breakout waits for the agent, in CleanRL too
+        assert len(later) == 0
+    else:  # the next lost life is a done again, relaunched by the full presses
+        assert len(later) >= 1 and terminated[later].all()
+        full = [1] if relaunch == "envpool" else [0, 1, 2]
+        np.testing.assert_array_equal(executed[later[0] + 1: later[0] + 1 + len(full)], full)
