@@ -218,14 +218,14 @@ class VecEnv:
         self.game_return = np.zeros(num_envs, dtype=np.float64)
         self.game_length = np.zeros(num_envs, dtype=np.int64)
         # each env's relaunch presses still to play, the next in column 0 (-1: none; gymnasium envs have none)
-        self.pending = np.full((num_envs, max(len(self.relaunch_actions), 1)), -1)
+        self.presses = np.full((num_envs, max(len(self.relaunch_actions), 1)), -1)
 
     def reset(self) -> np.ndarray:
         obs, info = self.envs.reset(seed=self.seed)
         self.lives, self.episode_frame = info.get("lives"), info.get("episode_frame_number")
         self.game_return[:] = 0
         self.game_length[:] = 0
-        self.pending[:] = -1
+        self.presses[:] = -1
         return obs
 
     def step(self, actions: np.ndarray):
@@ -236,10 +236,10 @@ class VecEnv:
         `ended` is (env indices, scores, lengths); the actions executed are `actions` with the relaunch
         actions in place of the choices of the envs relaunching after a life loss.
         """
-        relaunching = self.pending[:, 0] >= 0
+        relaunching = self.presses[:, 0] >= 0
         if relaunching.any():
             actions = actions.copy()
-            actions[relaunching] = self.pending[relaunching, 0]
+            actions[relaunching] = self.presses[relaunching, 0]
         obs, reward, terminated, truncated, info = self.envs.step(actions)
         self.game_return += reward
         self.game_length += 1
@@ -255,13 +255,13 @@ class VecEnv:
             # atari_wrappers.py:87-95, 142-153). A game that ends during the presses still ends here.
             absorbed = life_lost & relaunching
             terminated = terminated & ~absorbed
-            once_more = absorbed & (self.pending[:, 0] > 0) & (self.relaunch == "cleanrl")
+            once_more = absorbed & (self.presses[:, 0] > 0) & (self.relaunch == "cleanrl")
             advance = relaunching & ~once_more
-            self.pending[advance] = np.roll(self.pending[advance], -1, axis=1)
-            self.pending[advance, -1] = -1
-            self.pending[once_more, 0] = 0
-            self.pending[game_over] = -1
-            self.pending[life_lost & ~relaunching] = self.relaunch_actions
+            self.presses[advance] = np.roll(self.presses[advance], -1, axis=1)
+            self.presses[advance, -1] = -1
+            self.presses[once_more, 0] = 0
+            self.presses[game_over] = -1
+            self.presses[life_lost & ~relaunching] = self.relaunch_actions
             self.lives, self.episode_frame = info["lives"], frame
         else:
             game_over = terminated | truncated

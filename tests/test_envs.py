@@ -109,7 +109,7 @@ def noop_play(env_id: str, relaunch: str, steps: int, relaunch_off: bool = False
     for step in range(steps):
         _, _, _, _, _, (ended, _, _), executed = envs.step(np.zeros(1, dtype=np.int64))
         if relaunch_off:
-            envs.pending[:] = -1  # drop the presses the life loss just queued
+            envs.presses[:] = -1  # drop the presses the life loss just queued
         executed_actions.append(int(executed[0]))
         if len(ended):
             end = step
@@ -154,7 +154,7 @@ def play(env_id: str, relaunch: str, agent_action: int, steps: int, relaunch_at:
     trace, end = [], None
     for step in range(steps):
         if step == relaunch_at:
-            envs.pending[0] = envs.relaunch_actions
+            envs.presses[0] = envs.relaunch_actions
         lives = envs.lives[0]
         _, _, terminated, _, _, (ended, _, _), executed = envs.step(np.full(1, agent_action))
         trace.append((int(executed[0]), bool(terminated[0]), bool(envs.lives[0] < lives and not len(ended))))
