@@ -216,7 +216,7 @@ class VecEnv:
             ale = ALEInterface()
             ale.loadROM(roms.get_rom_path(rom))
             minimal_actions = list(ale.getMinimalActionSet())
-            # envpool's Reset after a life loss (atari_env.h, Reset) acts 1-30 NOOP frames, or 0-29 and one FIRE
+            # envpool's Reset after a life loss (atari_env.h:168-199) acts 1-30 NOOP frames, or 0-29 and one FIRE
             # frame, in one step; one 4-frame step of NOOP or FIRE is the nearest a frameskip-4 vector env
             # can play. CleanRL's EpisodicLifeEnv.reset steps NOOP once; FireResetEnv.reset then steps FIRE, 2.
             if Action.FIRE in minimal_actions:
