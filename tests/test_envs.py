@@ -1,4 +1,5 @@
-"""Environment construction: every game of the Atari-57 table, both id forms, and whole-game accounting."""
+"""Environment construction: every game of the Atari-57 table, both id forms, whole-game accounting, and the
+relaunch after a lost life checked against the reference programs' resets on real ROMs."""
 
 import csv
 import pathlib
@@ -146,17 +147,18 @@ def test_beam_rider_needs_cleanrl_s_second_press():
     assert envpool_end is None and len(envpool_losses) == 1
 
 
-def play(env_id: str, relaunch: str, agent_action: int, steps: int, relaunch_at: int | None = None):
-    """One env on `agent_action` at every step; per step (executed action, terminated, life lost), and the
-    game's end. `relaunch_at` puts the relaunch presses in flight from that step, as a life loss would."""
+def play(env_id: str, relaunch: str, agent_actions: np.ndarray, relaunch_at: int | None = None):
+    """One env on the agent's actions, one a step; per step (executed action, terminated, lives counter
+    went down within a game), and the game's end. `relaunch_at` puts the relaunch presses in flight from
+    that step, as a life loss would."""
     envs = pqn.VecEnv(env_id, 1, seed=0, relaunch=relaunch)
     envs.reset()
     trace, end = [], None
-    for step in range(steps):
+    for step, action in enumerate(agent_actions):
         if step == relaunch_at:
             envs.presses[0] = envs.relaunch_actions
         lives = envs.lives[0]
-        _, _, terminated, _, _, (ended, _, _), executed = envs.step(np.full(1, agent_action))
+        _, _, terminated, _, _, (ended, _, _), executed = envs.step(np.full(1, action))
         trace.append((int(executed[0]), bool(terminated[0]), bool(envs.lives[0] < lives and not len(ended))))
         if len(ended):
             end = step
@@ -170,7 +172,7 @@ def test_games_without_fire_play_one_noop_after_a_life_loss(relaunch):
     """MsPacman has no FIRE. CleanRL's EpisodicLifeEnv.reset steps NOOP once after a lost life; envpool's
     per-life reset plays 1-30 NOOP frames, one 4-frame NOOP step here. The agent holds UP: the executed
     actions are UP except exactly one NOOP on the step after each lost life, and every loss is a done."""
-    trace, end = play("MsPacman-v5", relaunch, agent_action=1, steps=2000)
+    trace, end = play("MsPacman-v5", relaunch, np.ones(2000, dtype=int))
     executed, terminated, lost = (np.array(column) for column in zip(*trace))
     losses = np.flatnonzero(lost)
     assert end is not None and len(losses) == 2  # 3 lives
@@ -191,10 +193,10 @@ def test_a_life_lost_during_the_presses_is_absorbed_as_in_the_reference(relaunch
     Breakout ROM with the agent holding LEFT, the presses are put in flight so that press `at` falls on the
     step of the second lost life; the hand-worked sequence of each reference's reset (SB3 atari_wrappers.py
     FireResetEnv.reset and EpisodicLifeEnv.reset; envpool atari_env.h Reset) is what must be executed."""
-    base, _ = play("Breakout-v5", relaunch, agent_action=3, steps=600)
+    base, _ = play("Breakout-v5", relaunch, np.full(600, 3))
     loss = [step for step, (_, _, lost) in enumerate(base) if lost][1]
     start = loss - at
-    trace, end = play("Breakout-v5", relaunch, agent_action=3, steps=600, relaunch_at=start)
+    trace, end = play("Breakout-v5", relaunch, np.full(600, 3), relaunch_at=start)
     executed, terminated, lost = (np.array(column) for column in zip(*trace))
     assert lost[loss] and not lost[start:loss].any()  # the life is still lost on that step
     assert not terminated[loss]
@@ -206,3 +208,22 @@ def test_a_life_lost_during_the_presses_is_absorbed_as_in_the_reference(relaunch
         assert len(later) >= 1 and terminated[later].all()
         full = [1] if relaunch == "envpool" else [0, 1, 2]
         np.testing.assert_array_equal(executed[later[0] + 1: later[0] + 1 + len(full)], full)
+
+
+@pytest.mark.parametrize("relaunch", ["envpool", "cleanrl"])
+def test_a_lives_counter_that_drops_to_zero_loses_no_life(relaunch):
+    """BankHeist's counter reaches 0 while the last life is still in play. The references count a lost
+    life only while lives stay above 0 (SB3 EpisodicLifeEnv.step `0 < lives < self.lives`, envpool
+    atari_env.h `0 < lives && lives < lives_`), so that step is no done and nothing is pressed after it;
+    the earlier losses are dones followed by the presses. Random play, one env, seed 0."""
+    actions = np.random.default_rng(0).integers(0, 18, 3000)  # BankHeist's minimal action set has all 18
+    trace, end = play("BankHeist-v5", relaunch, actions)
+    executed, terminated, dropped = (np.array(column) for column in zip(*trace))
+    drops = np.flatnonzero(dropped)
+    assert end is not None and len(drops) == 4, drops  # 4 -> 3 -> 2 -> 1 -> 0, then the game ends
+    presses = [1] if relaunch == "envpool" else [0, 1, 2]
+    expected = actions[:len(trace)].copy()
+    for drop in drops[:3]:
+        expected[drop + 1: drop + 1 + len(presses)] = presses
+    np.testing.assert_array_equal(executed, expected)  # after the last drop the agent plays on at once
+    np.testing.assert_array_equal(np.flatnonzero(terminated), np.append(drops[:3], end))
