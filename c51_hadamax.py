@@ -262,7 +262,7 @@ class VecEnv:
             # else belongs to a new game (the lives counter cannot tell: bonus lives can mask a game over).
             frame = info["episode_frame_number"]
             game_over = (terminated | truncated) & (frame != self.episode_frame + ATARI_SETTINGS["frameskip"])
-            # A counter that drops to 0 leaves the last life in play (BankHeist, Qbert): the references count a
+            # A counter that drops to 0 leaves the last life in play (BankHeist, Atlantis): the references count a
             # lost life only while lives stay above 0 (EpisodicLifeEnv.step, atari_env.h:228), as ale-py does.
             life_lost = (info["lives"] < self.lives) & (info["lives"] > 0) & ~game_over
             # The references play the presses inside their reset, which no lost life ends: envpool's Reset
