@@ -656,6 +656,11 @@ class NoisyLinear(nn.Module):
     eps_W = f(eps_out) f(eps_in)^T and eps_b = f(eps_out), f(x) = sign(x) sqrt(|x|) of unit normals, and
     sigma_b = sigma0 / sqrt(in). The noise is used in training mode (or with noise=True); without it the
     layer is the plain linear layer of the mean weights. `reset_noise` draws new noise.
+
+    The acting pass (inference mode) reuses its noisy weight and bias until mu, sigma or the noise change:
+    it runs at every env step, they change only at a gradient step, a noise reset or a load, and at batch 1
+    building the weight costs more than using it. A change shows as a new version (every in-place op bumps
+    it; make_optimizer's hook does for fused Adam, which does not) or storage (a move) of those tensors.
     """
 
     def __init__(self, in_features: int, out_features: int, sigma0: float = 0.5,
@@ -672,6 +677,7 @@ class NoisyLinear(nn.Module):
         self.bias_sigma = nn.Parameter(torch.full((out_features,), sigma0 / math.sqrt(bias_fan)))
         self.register_buffer("weight_epsilon", torch.zeros(out_features, in_features))
         self.register_buffer("bias_epsilon", torch.zeros(out_features))
+        self.acting_key, self.acting_weights = None, None
         self.reset_noise()
 
     @torch.no_grad()
@@ -691,11 +697,21 @@ class NoisyLinear(nn.Module):
         return (self.weight_mu + self.weight_sigma * self.weight_epsilon,
                 self.bias_mu + self.bias_sigma * self.bias_epsilon)
 
+    def acting_weight(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """noisy_weight(), built again only when a tensor it is made of changed."""
+        key = [(t.data_ptr(), t._version) for t in (self.weight_mu, self.weight_sigma, self.weight_epsilon,
+                                                    self.bias_mu, self.bias_sigma, self.bias_epsilon)]
+        if key != self.acting_key:
+            self.acting_key, self.acting_weights = key, self.noisy_weight()
+        return self.acting_weights
+
     def forward(self, x: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
         if noise is None:
             noise = self.training
         if not noise:
             return F.linear(x, self.weight_mu, self.bias_mu)
+        if not torch.compiler.is_compiling() and torch.is_inference_mode_enabled():  # compiled graphs fuse the sum
+            return F.linear(x, *self.acting_weight())
         return F.linear(x, *self.noisy_weight())
 
 
@@ -1172,8 +1188,13 @@ def check_args(args: Args):
 
 def make_optimizer(q_network: nn.Module, learning_rate: float, eps: float = 1e-8) -> torch.optim.Optimizer:
     """Adam with the fused update: the same rule as the default per-tensor loop in one pass over each
-    tensor's memory (about 3x faster on the CPU); it differs from that loop only by rounding."""
-    return torch.optim.Adam(q_network.parameters(), lr=learning_rate, eps=eps, fused=True)
+    tensor's memory (about 3x faster on the CPU); it differs from that loop only by rounding. The fused
+    update does not bump the parameters' version counters (torch 2.13), so a hook does: the acting pass's
+    noisy weights (NoisyLinear.acting_weight) see the step by them."""
+    params = list(q_network.parameters())
+    optimizer = torch.optim.Adam(params, lr=learning_rate, eps=eps, fused=True)
+    optimizer.register_step_post_hook(lambda *_: torch.autograd.graph.increment_version(params))
+    return optimizer
 
 
 def compile_networks(q_network: RainbowNetwork, target_network: RainbowNetwork, device: torch.device):

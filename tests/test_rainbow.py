@@ -190,6 +190,57 @@ def test_acting_uses_noise_for_training_rows_and_mean_weights_for_eval_rows():
     assert len(layers) == 4 and all(not torch.equal(m.weight_epsilon, old) for m, old in zip(layers, noise_before))
 
 
+def test_acting_reuses_the_noisy_weights_until_mu_sigma_or_the_noise_change():
+    """The acting pass (inference mode) keeps its noisy weights between env steps. The reference is the same
+    pass under no_grad, which builds them afresh: the two must agree bit for bit after every way the main
+    loop (or a resume) changes mu, sigma or the noise, and the kept weights must be reused when nothing changed."""
+    torch.manual_seed(4)
+    make = lambda: rb.RainbowNetwork(rb.MLPEncoder(4), num_actions=3, n_atoms=11, v_min=-5, v_max=5)
+    net, target = make(), make()
+    optimizer = rb.make_optimizer(net, 1e-2)  # the script's fused Adam, with its version hook
+    layers = [m for m in net.modules() if isinstance(m, rb.NoisyLinear)]
+    x = torch.randn(5, 4)
+
+    def acting(network, x=x):
+        with torch.inference_mode():
+            kept = network.act(x, 3)
+        with torch.no_grad():
+            fresh = network.act(x, 3)
+        assert torch.equal(kept, fresh)
+        return kept
+
+    def gradient_step():
+        optimizer.zero_grad()
+        net(torch.randn(8, 4))[:, 0, 0].sum().backward()
+        optimizer.step()
+
+    @torch.no_grad()
+    def target_update():  # the main loop's hard copy, and the same noise, so that the target acts as net does
+        for t, p in zip(target.parameters(), net.parameters()):
+            t.copy_(p)
+        for t, m in zip([m for m in target.modules() if isinstance(m, rb.NoisyLinear)], layers):
+            t.weight_epsilon.copy_(m.weight_epsilon)
+            t.bias_epsilon.copy_(m.bias_epsilon)
+
+    q = acting(net)
+    kept = [m.acting_weights for m in layers]
+    assert torch.equal(acting(net), q) and all(m.acting_weights is w for m, w in zip(layers, kept))  # reused
+    for name, change in [("a gradient step", gradient_step), ("a noise reset", net.reset_noise),
+                         ("a load", lambda: net.load_state_dict(make().state_dict())),
+                         ("one layer's noise", layers[-1].reset_noise)]:
+        change()
+        new_q = acting(net)
+        assert not torch.equal(new_q, q), name  # the change reached the acting pass
+        q = new_q
+    assert not torch.equal(acting(target), q)  # the target keeps weights of its own ...
+    target_update()
+    assert torch.equal(acting(target), q)  # ... until the in-place copy
+    layer, h = layers[0].double(), torch.randn(2, layers[0].in_features, dtype=torch.float64)
+    with torch.inference_mode():  # a conversion gives the parameters new storage (with the same versions)
+        kept = layer(h, noise=True)
+    assert kept.dtype == torch.float64 and torch.equal(kept, noisy_linear_by_hand(layer, h, True))
+
+
 # --------------------------------------------------------------------------------------------------
 # 2. Dueling streams over the atoms: CleanRL's network with --encoder nature, the torso swapped otherwise
 # --------------------------------------------------------------------------------------------------
