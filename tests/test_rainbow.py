@@ -236,7 +236,7 @@ def test_acting_reuses_the_noisy_weights_until_mu_sigma_or_the_noise_change():
     target_update()
     assert torch.equal(acting(target), q)  # ... until the in-place copy
     layer, h = layers[0].double(), torch.randn(2, layers[0].in_features, dtype=torch.float64)
-    with torch.inference_mode():  # a conversion gives the parameters new storage (with the same versions)
+    with torch.inference_mode():  # a conversion gives the tensors new storage
         kept = layer(h, noise=True)
     assert kept.dtype == torch.float64 and torch.equal(kept, noisy_linear_by_hand(layer, h, True))
 
