@@ -376,7 +376,10 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
             out = acting(acting_obs).float()
         out.reshape(total, -1).argmax(1).cpu().numpy()
 
-    def train(model=net, forward=training, passes=next_obs_passes, opt=optimizer):
+    def train(model=net, forward=training, passes=next_obs_passes, opt=optimizer, tgt=target):
+        if spec["script"] == "rainbow":  # new noise for both networks before every gradient step, as the loop
+            model.reset_noise()
+            tgt.reset_noise()
         with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             for next_pass in passes:
                 next_pass(next_obs).float()
@@ -398,14 +401,19 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
         sync(device)
         return (time.perf_counter() - start) / reps
 
-    t_act = timed(act, 4 * sizes.dqn_train_steps_timed)
+    def cycle():  # the loop's order: a gradient step, then train_frequency acting passes (Rainbow's acting
+        train()      # pass rebuilds its noisy weights after each gradient step and reuses them until the next)
+        for _ in range(args.train_frequency):
+            act()
+
     t_train = timed(train, sizes.dqn_train_steps_timed)
+    t_act = max(timed(cycle, sizes.dqn_train_steps_timed) - t_train, 0.0) / args.train_frequency
     per_step = t_act / args.num_envs + t_train / args.train_frequency
     scratch, scratch_target = copy.deepcopy(net), copy.deepcopy(target)
     args.compile = False  # FLOPs of the eager passes (FlopCounterMode does not see into compiled graphs)
     scratch_acting, scratch_forward, scratch_passes = network_passes(scratch, scratch_target)
     act_flops = count_flops(lambda: act(scratch_acting))
-    train_flops = count_flops(lambda: train(scratch, scratch_forward, scratch_passes, mod.make_optimizer(scratch, args.learning_rate)))
+    train_flops = count_flops(lambda: train(scratch, scratch_forward, scratch_passes, mod.make_optimizer(scratch, args.learning_rate), scratch_target))
     return dict(learner_sps=1.0 / per_step, act_share=t_act / args.num_envs / per_step,
                 act_samples_per_s=total / t_act, train_samples_per_s=args.batch_size / t_train,
                 flops_per_step=act_flops / args.num_envs + train_flops / args.train_frequency,
