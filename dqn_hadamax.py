@@ -526,8 +526,10 @@ def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, acti
 # resolution (LayerNorm, GELU, the product, the pool), which eager PyTorch reads and writes many times.
 # FusedHadamaxBlock holds the same parameters as HadamaxBlock, which stays the reference: one convolution
 # for both branches, then one autograd function whose forward and backward are each compiled by Inductor
-# into a pass or two over the map. It saves the conv output and the argmax of each window, and recomputes
-# the rest in the backward. tests/test_fused_hadamax.py holds it equal to HadamaxBlock.
+# into a pass or two over the map. It saves the conv output and each window's argmax and recomputes the
+# rest in the backward, where only the argmax pixels need the GELU. It serves the blocks whose pool tiles
+# the map (4x4/4 and 2x2/2, most of the work); on the 3x3/1 pool's small map it ran slower than the
+# reference, which runs there. tests/test_fused_hadamax.py holds it equal to HadamaxBlock.
 # --------------------------------------------------------------------------------------------------
 GELU_SIGMOID_SCALE = 2 * math.sqrt(2 / math.pi)  # 0.5 (1 + tanh u) = sigmoid(2u): the tanh GELU as z sigmoid(...)
 # Inductor writes a value with several readers to memory; recomputing it is cheaper than a trip through memory.
@@ -535,99 +537,77 @@ FUSED_INDUCTOR_OPTIONS = {"realize_reads_threshold": 64, "realize_cpu_opcount_th
                           "realize_cpu_acc_reads_threshold": 64}
 
 
-def _norm_gelu(v: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float):
-    """LayerNorm over the last (channel) axis, then the tanh GELU's sigmoid, in fp32: (x_hat, rstd, z, sigmoid)."""
-    mean = v.mean(-1, keepdim=True)
-    centered = v - mean
-    rstd = torch.rsqrt((centered * centered).mean(-1, keepdim=True) + eps)
-    x_hat = centered * rstd
-    z = x_hat * weight + bias
-    return x_hat, rstd, z, torch.sigmoid(GELU_SIGMOID_SCALE * (z + 0.044715 * z * z * z))
-
-
-def _tiles(y: torch.Tensor, pool: int, pad: tuple[int, int, int, int]) -> torch.Tensor:
-    """An NCHW map (in channels_last memory) as NHWC pooling windows (B, Ho, pool, Wo, pool, C): a view, but
-    for the padding of a SAME pool and the rows and columns a VALID pool leaves out."""
+def _pool_tiles(y: torch.Tensor, pool: int, pad: tuple[int, int, int, int]) -> torch.Tensor:
+    """An NCHW map (in channels_last memory) as fp32 NHWC pooling windows (B, Ho, pool, Wo, pool, C): a view
+    of y but for the padding of a SAME pool (zeros here) and the rows and columns a VALID pool leaves out."""
     v = F.pad(y.permute(0, 2, 3, 1), (0, 0, pad[0], pad[1], pad[2], pad[3]))
     rows, cols = v.shape[1] // pool, v.shape[2] // pool
-    return v[:, :rows * pool, :cols * pool].reshape(v.shape[0], rows, pool, cols, pool, v.shape[3])
+    return v[:, :rows * pool, :cols * pool].reshape(v.shape[0], rows, pool, cols, pool, v.shape[3]).float()
 
 
-def _halves(v: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float):
-    """_norm_gelu of each branch: v holds the two branches' channels one after the other on its last axis."""
-    c = v.shape[-1] // 2
-    return [_norm_gelu(v[..., h * c:(h + 1) * c].float(), weight[h * c:(h + 1) * c].float(),
-                       bias[h * c:(h + 1) * c].float(), eps) for h in (0, 1)]
+def _layer_norm(x: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x_hat, 1/std) of LayerNorm over the last (channel) axis, without its scale and bias."""
+    centered = x - x.mean(-1, keepdim=True)
+    rstd = torch.rsqrt((centered * centered).mean(-1, keepdim=True) + eps)
+    return centered * rstd, rstd
 
 
-def hadamax_pool_forward(y, weight, bias, eps: float, pool: int, stride: int, pad: tuple[int, int, int, int]):
+def hadamax_pool_forward(y, weight, bias, eps: float, pool: int, pad: tuple[int, int, int, int]):
     """MaxPool(GELU(LN(y_a)) * GELU(LN(y_b))) of y = [y_a, y_b] (the two branches' conv outputs, concatenated on
-    the channels), and the argmax of each window as uint8 (None without a pool)."""
-    tiled = pool > 0 and pool == stride
-    v = _tiles(y, pool, pad) if tiled else y.permute(0, 2, 3, 1)
-    (_, _, z_a, s_a), (_, _, z_b, s_b) = _halves(v, weight, bias, eps)
-    product = (z_a * s_a) * (z_b * s_b)
-    if not pool:
-        return product.to(y.dtype).permute(0, 3, 1, 2), None
-    if tiled:
-        if any(pad):  # the padding of a SAME pool is -inf, as in HadamaxBlock
-            _, rows, _, cols, _, _ = v.shape
-            row = torch.arange(rows * pool, device=y.device).view(1, rows, pool, 1, 1, 1) - pad[2]
-            col = torch.arange(cols * pool, device=y.device).view(1, 1, 1, cols, pool, 1) - pad[0]
-            inside = (row >= 0) & (row < y.shape[2]) & (col >= 0) & (col < y.shape[3])
-            product = torch.where(inside, product, float("-inf"))
-        windows = product.permute(0, 1, 3, 5, 2, 4).flatten(4)  # B, Ho, Wo, C, pool * pool
-    else:  # overlapping windows (3x3/1 SAME)
-        product = F.pad(product.permute(0, 3, 1, 2), pad, value=float("-inf"))
-        windows = product.unfold(2, pool, stride).unfold(3, pool, stride).permute(0, 2, 3, 1, 4, 5).flatten(4)
-    out, index = windows.max(-1)  # the first maximum of a window in row-major order, as max_pool2d picks
+    the channels) for a pool whose stride is its size, and the argmax of each window (row-major) as uint8."""
+    v = _pool_tiles(y, pool, pad)
+    half = v.shape[-1] // 2
+    product = 1.0
+    for h in (0, 1):
+        z = _layer_norm(v[..., h * half:(h + 1) * half], eps)[0] * weight[h * half:(h + 1) * half].float() \
+            + bias[h * half:(h + 1) * half].float()
+        product = product * z * torch.sigmoid(GELU_SIGMOID_SCALE * (z + 0.044715 * z * z * z))
+    if any(pad):  # the padding of a SAME pool is -inf, as in HadamaxBlock
+        _, rows, _, cols, _, _ = v.shape
+        row = torch.arange(rows * pool, device=y.device).view(1, rows, pool, 1, 1, 1) - pad[2]
+        col = torch.arange(cols * pool, device=y.device).view(1, 1, 1, cols, pool, 1) - pad[0]
+        inside = (row >= 0) & (row < y.shape[2]) & (col >= 0) & (col < y.shape[3])
+        product = torch.where(inside, product, float("-inf"))
+    # The first maximum of a window in row-major order, the pixel max_pool2d picks (and sends the gradient to).
+    out, index = product.permute(0, 1, 3, 5, 2, 4).flatten(4).max(-1)
     return out.to(y.dtype).permute(0, 3, 1, 2), index.to(torch.uint8).permute(0, 3, 1, 2)
 
 
-def hadamax_pool_backward(grad_out, y, index, weight, bias, eps: float, pool: int, stride: int,
-                          pad: tuple[int, int, int, int]):
+def hadamax_pool_backward(grad_out, y, index, weight, bias, eps: float, pool: int, pad: tuple[int, int, int, int]):
     """The gradients of hadamax_pool_forward's output with respect to y, weight and bias."""
     batch, channels, height, width = y.shape
     half = channels // 2
     grad = grad_out.permute(0, 2, 3, 1).float()
-    tiled = pool > 0 and pool == stride
-    if tiled:  # every window pixel takes the gradient where it was the window's argmax
-        v = _tiles(y, pool, pad)
-        rows, cols = grad.shape[1:3]
-        offsets = torch.arange(pool * pool, device=y.device, dtype=torch.float32).view(1, 1, pool, 1, pool, 1)
-        # Compared in fp32: Inductor fuses a masked select of floats, not an integer gather.
-        argmax = index.permute(0, 2, 3, 1).float().view(batch, rows, 1, cols, 1, half)
-        grad = torch.where(argmax == offsets, grad.view(batch, rows, 1, cols, 1, half), 0.0)
-    else:
-        v = y.permute(0, 2, 3, 1)
-        if pool:  # overlapping windows: each offset of the window adds the gradients it routes
-            rows, cols = grad.shape[1:3]
-            padded_h, padded_w = height + pad[2] + pad[3], width + pad[0] + pad[1]
-            offsets = torch.arange(pool * pool, device=y.device, dtype=torch.float32)
-            routed = torch.where(index.permute(0, 2, 3, 1).float()[..., None] == offsets, grad[..., None], 0.0)
-            routed = routed.view(batch, rows, cols, half, pool, pool)
-            grad = sum(F.pad(routed[..., i, j], (0, 0, j, padded_w - j - (cols - 1) * stride - 1,
-                                                 i, padded_h - i - (rows - 1) * stride - 1))
-                       for i in range(pool) for j in range(pool))
-            grad = grad[:, pad[2]:pad[2] + height, pad[0]:pad[0] + width]
-    halves = _halves(v, weight, bias, eps)
-    sum_dims = tuple(range(v.dim() - 1))
+    v = _pool_tiles(y, pool, pad)
+    rows, cols = v.shape[1], v.shape[3]
+    offsets = torch.arange(pool * pool, device=y.device, dtype=torch.float32).view(1, 1, pool, 1, pool, 1)
+    # Compared in fp32 and summed under the mask: Inductor fuses that, not an integer gather.
+    at_argmax = index.permute(0, 2, 3, 1).float().view(batch, rows, 1, cols, 1, half) == offsets
+    branches = []
+    for h in (0, 1):
+        x_hat, rstd = _layer_norm(v[..., h * half:(h + 1) * half], eps)
+        # Only a window's argmax pixel has a gradient: the GELU and its derivative are needed there alone.
+        x_hat_max = torch.where(at_argmax, x_hat, 0.0).sum((2, 4))  # (B, Ho, Wo, C)
+        z = x_hat_max * weight[h * half:(h + 1) * half].float() + bias[h * half:(h + 1) * half].float()
+        s = torch.sigmoid(GELU_SIGMOID_SCALE * (z + 0.044715 * z * z * z))
+        branches.append((x_hat, rstd, x_hat_max, z, s))
     grad_v, grad_weight, grad_bias = [], [], []
-    for h, (x_hat, rstd, z, s) in enumerate(halves):
-        _, _, z_other, s_other = halves[1 - h]
+    for h, (x_hat, rstd, x_hat_max, z, s) in enumerate(branches):
+        _, _, _, z_other, s_other = branches[1 - h]
         d_gelu = s + z * s * (1 - s) * GELU_SIGMOID_SCALE * (1 + 3 * 0.044715 * z * z)
         grad_z = grad * (z_other * s_other) * d_gelu
-        grad_x_hat = grad_z * weight[h * half:(h + 1) * half].float()
+        grad_weight.append((grad_z * x_hat_max).sum((0, 1, 2)))
+        grad_bias.append(grad_z.sum((0, 1, 2)))
+        # LayerNorm's backward mixes the channels of a pixel, so it runs on the whole map.
+        grad_x_hat = torch.where(at_argmax, (grad_z * weight[h * half:(h + 1) * half].float()).view(
+            batch, rows, 1, cols, 1, half), 0.0)
         grad_v.append((rstd * (grad_x_hat - grad_x_hat.mean(-1, keepdim=True)
                                - x_hat * (grad_x_hat * x_hat).mean(-1, keepdim=True))).to(y.dtype))
-        grad_weight.append((grad_z * x_hat).sum(sum_dims))
-        grad_bias.append(grad_z.sum(sum_dims))
-    grad_v = torch.cat(grad_v, -1)
-    if tiled:  # back from windows to the map: zeros for the rows a VALID pool left out, the SAME padding cut off
-        grad_v = grad_v.flatten(3, 4).flatten(1, 2)
-        padded_h, padded_w = height + pad[2] + pad[3], width + pad[0] + pad[1]
-        grad_v = F.pad(grad_v, (0, 0, 0, padded_w - grad_v.shape[2], 0, padded_h - grad_v.shape[1]))
-        grad_v = grad_v[:, pad[2]:pad[2] + height, pad[0]:pad[0] + width]
+    # Back from windows to the map: zeros for the rows a VALID pool left out, the SAME padding cut off.
+    grad_v = torch.cat(grad_v, -1).flatten(3, 4).flatten(1, 2)
+    padded_h, padded_w = height + pad[2] + pad[3], width + pad[0] + pad[1]
+    grad_v = F.pad(grad_v, (0, 0, 0, padded_w - grad_v.shape[2], 0, padded_h - grad_v.shape[1]))
+    grad_v = grad_v[:, pad[2]:pad[2] + height, pad[0]:pad[0] + width]
     return grad_v.permute(0, 3, 1, 2), torch.cat(grad_weight).to(weight.dtype), torch.cat(grad_bias).to(bias.dtype)
 
 
@@ -636,30 +616,29 @@ class HadamaxPool(torch.autograd.Function):
     compiled or not."""
 
     @staticmethod
-    def forward(ctx, y, weight, bias, eps, pool, stride, pad, kernels):
-        out, index = kernels[0](y, weight, bias, eps, pool, stride, pad)
-        ctx.save_for_backward(y, weight, bias, *([] if index is None else [index]))
-        ctx.settings = eps, pool, stride, pad, kernels
+    def forward(ctx, y, weight, bias, eps, pool, pad, kernels):
+        out, index = kernels[0](y, weight, bias, eps, pool, pad)
+        ctx.save_for_backward(y, weight, bias, index)
+        ctx.settings = eps, pool, pad, kernels
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        y, weight, bias, *index = ctx.saved_tensors
-        eps, pool, stride, pad, kernels = ctx.settings
-        grads = kernels[1](grad_out.contiguous(memory_format=torch.channels_last), y, index[0] if index else None,
-                           weight, bias, eps, pool, stride, pad)
-        return *grads, None, None, None, None, None
+        y, weight, bias, index = ctx.saved_tensors
+        eps, pool, pad, kernels = ctx.settings
+        grads = kernels[1](grad_out.contiguous(memory_format=torch.channels_last), y, index, weight, bias, eps, pool, pad)
+        return *grads, None, None, None, None
 
 
 class FusedHadamaxBlock(nn.Module):
-    """HadamaxBlock's function on HadamaxBlock's own parameters (and state_dict keys), for two GELU branches:
-    both convolutions as one, then HadamaxPool."""
+    """HadamaxBlock's function on HadamaxBlock's own parameters (and state_dict keys), for two GELU branches
+    and a pool whose stride is its size: both convolutions as one, then HadamaxPool."""
 
     def __init__(self, block: HadamaxBlock, kernels):
         super().__init__()
         self.convs, self.norms = block.convs, block.norms
         self.kernel, self.stride = block.kernel, block.stride
-        self.pool, self.pool_stride, self.pool_same = block.pool, block.pool_stride, block.pool_same
+        self.pool, self.pool_same = block.pool, block.pool_same
         self.kernels = kernels
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -668,30 +647,33 @@ class FusedHadamaxBlock(nn.Module):
         bias = torch.cat([conv.bias for conv in self.convs])
         y = F.conv2d(x, weight, bias, self.stride).contiguous(memory_format=torch.channels_last)
         pad = (0, 0, 0, 0)
-        if self.pool and self.pool_same:
-            pad = (*same_padding(y.shape[3], self.pool, self.pool_stride), *same_padding(y.shape[2], self.pool, self.pool_stride))
+        if self.pool_same:
+            pad = (*same_padding(y.shape[3], self.pool, self.pool), *same_padding(y.shape[2], self.pool, self.pool))
         return HadamaxPool.apply(y, torch.cat([norm.weight for norm in self.norms]),
-                                 torch.cat([norm.bias for norm in self.norms]), self.norms[0].eps, self.pool,
-                                 self.pool_stride, pad, self.kernels)
+                                 torch.cat([norm.bias for norm in self.norms]), self.norms[0].eps, self.pool, pad,
+                                 self.kernels)
 
 
 def fuse_hadamax_blocks(network: nn.Module) -> tuple[bool, str]:
-    """Swaps, in place, each HadamaxBlock of `network` for a FusedHadamaxBlock on the same parameters, with
-    compiled kernels; returns whether it did and what for the run's first line. Blocks without two GELU
-    branches (--no-hadamard, --activation relu) stay the reference."""
+    """Swaps, in place, the HadamaxBlocks of `network` that FusedHadamaxBlock serves (two GELU branches, a pool
+    whose stride is its size) for FusedHadamaxBlocks on the same parameters, with compiled kernels; returns
+    whether it swapped any and what it did, for the run's first line."""
     blocks = [(parent, name, child) for parent in network.modules() for name, child in parent.named_children()
               if isinstance(child, HadamaxBlock)]
     if not blocks:
         return False, ""
     if any(len(block.convs) != 2 or not isinstance(block.act, nn.GELU) for _, _, block in blocks):
         return False, "the fused Hadamax block needs two GELU branches, so the reference blocks run; "
+    tiling = [(parent, name, block) for parent, name, block in blocks if block.pool and block.pool == block.pool_stride]
+    if not tiling:
+        return False, "the fused Hadamax block needs a pool whose stride is its size, so the reference blocks run; "
     # One graph per block, batch size and grad mode is more than dynamo's default limit of 8 recompilations.
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     kernels = tuple(torch.compile(kernel, dynamic=False, options=FUSED_INDUCTOR_OPTIONS)
                     for kernel in (hadamax_pool_forward, hadamax_pool_backward))
-    for parent, name, block in blocks:
+    for parent, name, block in tiling:
         setattr(parent, name, FusedHadamaxBlock(block, kernels))
-    return True, f"{len(blocks)} Hadamax blocks fused"
+    return True, f"{len(tiling)} of {len(blocks)} Hadamax blocks fused (those with a 4x4/4 or 2x2/2 pool)"
 
 
 def check_shared_args(args) -> None:

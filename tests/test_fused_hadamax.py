@@ -16,16 +16,14 @@ import pqn_hadamax as pqn
 import rainbow_hadamax
 
 EAGER_KERNELS = (pqn.hadamax_pool_forward, pqn.hadamax_pool_backward)
-# (block settings, input size): the three pools of the encoder (4x4/4 VALID, 2x2/2 SAME with an odd map, so
-# the pool pads, 3x3/1 SAME with -inf padding), a VALID pool that leaves rows out, the deeper variants' blocks
-# without a pool, and --no-maxpool's strided convs.
+# (block settings, input size): the two pools that tile the map, 4x4/4 VALID (block 1) and 2x2/2 SAME (block 2),
+# the first on a map it divides and on one whose last rows it leaves out, the second on an odd map (it pads
+# with -inf) and an even one.
 GEOMETRIES = {
     "pool4_valid": (dict(stride=1, pool=4, pool_stride=4, pool_same=False), 20),
     "pool4_valid_remainder": (dict(stride=1, pool=4, pool_stride=4, pool_same=False), 22),
     "pool2_same_odd": (dict(stride=1, pool=2, pool_stride=2), 11),
-    "pool3_stride1_same": (dict(stride=1, pool=3, pool_stride=1), 9),
-    "no_pool": (dict(stride=1), 9),
-    "strided_no_pool": (dict(stride=4), 20),
+    "pool2_same_even": (dict(stride=1, pool=2, pool_stride=2), 12),
 }
 
 
@@ -42,12 +40,13 @@ def randomized(module: nn.Module, seed: int = 0) -> nn.Module:
 
 
 def fused_copy(module: nn.Module, kernels=EAGER_KERNELS) -> nn.Module:
-    """A copy of `module` whose HadamaxBlocks are FusedHadamaxBlocks (`kernels` eager unless given)."""
+    """A copy of `module` whose HadamaxBlocks with a tiling pool are FusedHadamaxBlocks, as fuse_hadamax_blocks
+    swaps them, with eager kernels unless given."""
     fused = copy.deepcopy(module)
     if isinstance(fused, pqn.HadamaxBlock):
         return pqn.FusedHadamaxBlock(fused, kernels)
     blocks = [(parent, name, child) for parent in fused.modules() for name, child in parent.named_children()
-              if isinstance(child, pqn.HadamaxBlock)]
+              if isinstance(child, pqn.HadamaxBlock) and child.pool and child.pool == child.pool_stride]
     assert blocks
     for parent, name, block in blocks:
         setattr(parent, name, pqn.FusedHadamaxBlock(block, kernels))
@@ -84,8 +83,7 @@ def test_fused_block_equals_the_reference_block_in_fp32(geometry):
     assert max(worst.values()) < 1e-5, worst
 
 
-@pytest.mark.parametrize("variant", [dict(), dict(depth=5), dict(depth=7), dict(maxpool=False)],
-                         ids=["depth3", "depth5", "depth7", "no_maxpool"])
+@pytest.mark.parametrize("variant", [dict(), dict(depth=5), dict(depth=7)], ids=["depth3", "depth5", "depth7"])
 def test_fused_encoder_equals_the_reference_encoder_in_fp32(variant):
     torch.manual_seed(0)
     encoder = randomized(pqn.Hadamax((4, 36, 36), **variant))
@@ -123,11 +121,10 @@ def test_ties_in_the_pool_route_the_gradient_as_max_pool2d():
     away from the border is the same): every window is a tie, and max_pool2d gives the gradient to the first
     pixel of a window in row-major order. The fused block must pick the same pixels."""
     torch.manual_seed(0)
-    for settings in (dict(stride=1, pool=4, pool_stride=4, pool_same=False), dict(stride=1, pool=2, pool_stride=2),
-                     dict(stride=1, pool=3, pool_stride=1)):
+    for settings in (dict(stride=1, pool=4, pool_stride=4, pool_same=False), dict(stride=1, pool=2, pool_stride=2)):
         block = randomized(pqn.HadamaxBlock(2, 4, 1, **settings))  # a 1x1 conv: constant in, constant out
-        x = torch.full((1, 2, 8, 8), 0.7).contiguous(memory_format=torch.channels_last)
-        x[..., 4:, :] = -0.3  # two constant regions, each a tie over its windows
+        x = torch.full((1, 2, 9, 9), 0.7).contiguous(memory_format=torch.channels_last)
+        x[..., 4:, :] = -0.3  # two constant regions, each a tie over its windows (and 2x2/2 pads the odd map)
         ref_out, ref_grads, grad_out = outputs_and_grads(block, x)
         out, grads, _ = outputs_and_grads(fused_copy(block), x, grad_out)
         torch.testing.assert_close(out, ref_out, rtol=1e-6, atol=1e-6)
@@ -142,9 +139,9 @@ def test_the_fused_pool_picks_the_first_maximum_of_each_window():
     indices on a map of small integers, full of ties: both take a window's first maximum."""
     generator = torch.Generator().manual_seed(0)
     y = torch.randint(0, 3, (2, 8, 12, 12), generator=generator).float().contiguous(memory_format=torch.channels_last)
-    for pool, stride in ((4, 4), (2, 2), (3, 1)):
+    for pool, stride in ((4, 4), (2, 2)):
         product = y[:, :4]
-        pad = (0, 0, 0, 0) if pool == stride else (1, 1, 1, 1)
+        pad = (0, 0, 0, 0)
         padded = F.pad(product, pad, value=float("-inf"))
         _, expected = F.max_pool2d(padded, pool, stride, return_indices=True)
         windows = padded.unfold(2, pool, stride).unfold(3, pool, stride).flatten(4)
@@ -154,24 +151,35 @@ def test_the_fused_pool_picks_the_first_maximum_of_each_window():
         assert torch.equal(rows * padded.shape[3] + cols, expected), (pool, stride)
 
 
-@pytest.mark.parametrize("ablation", [dict(hadamard=False), dict(activation="relu")], ids=["no_hadamard", "relu"])
+@pytest.mark.parametrize("ablation", [dict(hadamard=False), dict(activation="relu"), dict(maxpool=False)],
+                         ids=["no_hadamard", "relu", "no_maxpool"])
 def test_ablations_fall_back_to_the_reference_block_and_say_so(ablation):
     network = pqn.QNetwork(pqn.Hadamax((4, 36, 36), **ablation), 3)
     before = {k: v.clone() for k, v in network.state_dict().items()}
     fused, note = pqn.fuse_hadamax_blocks(network)
-    assert not fused and "reference" in note
+    assert not fused and "the reference blocks run" in note
     assert not any(isinstance(m, pqn.FusedHadamaxBlock) for m in network.modules())
     assert sum(isinstance(m, pqn.HadamaxBlock) for m in network.modules()) == 3
     assert all(torch.equal(before[k], v) for k, v in network.state_dict().items())
     _, _, line = pqn.compile_networks(network, torch.device("cpu"))
-    assert line.startswith("--compile: the fused Hadamax block needs two GELU branches")
+    assert line.startswith("--compile: the fused Hadamax block needs ") and line.endswith("; acting compiled")
+
+
+@pytest.mark.parametrize("depth", [3, 5, 7])
+def test_only_the_blocks_with_a_tiling_pool_are_fused(depth):
+    """The 3x3/1 pool's block and the deeper variants' blocks without a pool stay the reference."""
+    network = pqn.QNetwork(pqn.Hadamax((4, 36, 36), depth=depth), 3)
+    assert pqn.fuse_hadamax_blocks(network) == (True, f"2 of {depth} Hadamax blocks fused (those with a 4x4/4 or 2x2/2 pool)")
+    blocks = list(network.encoder.blocks)[:-1]  # the last is the Flatten
+    assert [type(b).__name__ for b in blocks] == ["FusedHadamaxBlock"] * 2 + ["HadamaxBlock"] * (depth - 2)
+    assert [b.pool for b in blocks[2:]] == [0] * ((depth - 3) // 2) + [3] + [0] * ((depth - 3) // 2)
 
 
 def test_fused_networks_keep_the_state_dict_keys_so_files_load_either_way():
     torch.manual_seed(0)
     reference = randomized(pqn.QNetwork(pqn.Hadamax((4, 36, 36)), 3))
     fused = pqn.QNetwork(pqn.Hadamax((4, 36, 36)), 3)
-    assert pqn.fuse_hadamax_blocks(fused) == (True, "3 Hadamax blocks fused")
+    assert pqn.fuse_hadamax_blocks(fused) == (True, "2 of 3 Hadamax blocks fused (those with a 4x4/4 or 2x2/2 pool)")
     assert list(fused.state_dict()) == list(reference.state_dict())
     fused.load_state_dict(reference.state_dict())  # a reference checkpoint into a --compile run
     obs = torch.randint(0, 256, (2, 4, 36, 36), dtype=torch.uint8)
@@ -192,16 +200,16 @@ def test_the_dqn_family_fuses_both_networks_under_compile_on_the_cpu(module):
         make = lambda: module.QNetwork(module.make_encoder(obs_shape, nature_layer_norm=False), 3)  # noqa: E731
         q_network, target_network = make(), make()
     passes = module.compile_networks(q_network, target_network, torch.device("cpu"))
-    assert passes[-1] == "--compile: 3 Hadamax blocks fused in both networks"
+    assert passes[-1] == "--compile: 2 of 3 Hadamax blocks fused (those with a 4x4/4 or 2x2/2 pool) in both networks"
     for network in (q_network, target_network):
-        assert sum(isinstance(m, module.FusedHadamaxBlock) for m in network.modules()) == 3
-        assert not any(isinstance(m, module.HadamaxBlock) for m in network.modules())
+        assert sum(isinstance(m, module.FusedHadamaxBlock) for m in network.modules()) == 2
+        assert sum(isinstance(m, module.HadamaxBlock) for m in network.modules()) == 1
     target_network.load_state_dict(q_network.state_dict())  # the target update still finds every key
 
 
 @pytest.mark.slow
 def test_compiled_fused_network_equals_the_reference():
-    """The compiled kernels (Inductor's C++), on a small Hadamax whose three blocks have the three pools."""
+    """The compiled kernels (Inductor's C++), on a small Hadamax: blocks 1 and 2 fused, block 3 the reference."""
     torch.manual_seed(0)
     reference = randomized(pqn.QNetwork(pqn.Hadamax((4, 36, 36)), 3))
     compiled = copy.deepcopy(reference)

@@ -11,7 +11,7 @@ SHARED = ["ATARI_SETTINGS", "atari_rom", "check_env_id", "VecEnv", "variance_sca
           "ChannelLayerNorm", "HadamaxBlock", "Hadamax", "NatureEncoder", "ImpalaEncoder", "MLPEncoder", "make_encoder",
           "check_shared_args", "tune_malloc", "pick_device", "set_precision", "save_atomically", "load_checkpoint", "rng_states",
           "set_rng_states", "srank", "representation_metrics", "GameRecorder", "evaluate", "EVAL_FLAGS", "load_saved_model",
-          "final_evaluation", "GELU_SIGMOID_SCALE", "FUSED_INDUCTOR_OPTIONS", "_norm_gelu", "_tiles", "_halves",
+          "final_evaluation", "GELU_SIGMOID_SCALE", "FUSED_INDUCTOR_OPTIONS", "_pool_tiles", "_layer_norm",
           "hadamax_pool_forward", "hadamax_pool_backward", "HadamaxPool", "FusedHadamaxBlock", "fuse_hadamax_blocks"]
 SHARED_ARGS = ["exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
                "capture_video", "save_model", "eval_model", "eval_episodes", "env_id", "encoder", "hadamard",
