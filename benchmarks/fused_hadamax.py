@@ -131,6 +131,7 @@ def main():
                    help="also run pqn_hadamax.py on Breakout without and with --compile, N times each (about 10 min each pair)")
     p.add_argument("--e2e-updates", type=int, default=4, help="updates of 4,096 agent steps per end-to-end run")
     args = p.parse_args()
+    pqn.tune_malloc()  # as the script does: without it page faults on the big maps weigh on the reference
     load_start = os.getloadavg()
     rows = []
     for precision in args.precisions:

@@ -391,23 +391,25 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
             nn.utils.clip_grad_norm_(model.parameters(), args.max_grad_norm)
         opt.step()
 
-    def timed(fn, reps):
-        fn()
-        fn()
-        sync(device)
-        start = time.perf_counter()
+    def loop_times(reps):
+        """(one acting pass, one gradient step) in seconds, timed in the loop's order: a gradient step, then
+        train_frequency acting passes (Rainbow's acting pass rebuilds its noisy weights after each step)."""
+        train()
+        act()
+        act_s = train_s = 0.0
         for _ in range(reps):
-            fn()
-        sync(device)
-        return (time.perf_counter() - start) / reps
+            sync(device)
+            start = time.perf_counter()
+            train()
+            sync(device)
+            trained = time.perf_counter()
+            for _ in range(args.train_frequency):
+                act()
+            sync(device)
+            act_s, train_s = act_s + time.perf_counter() - trained, train_s + trained - start
+        return act_s / (reps * args.train_frequency), train_s / reps
 
-    def cycle():  # the loop's order: a gradient step, then train_frequency acting passes (Rainbow's acting
-        train()      # pass rebuilds its noisy weights after each gradient step and reuses them until the next)
-        for _ in range(args.train_frequency):
-            act()
-
-    t_train = timed(train, sizes.dqn_train_steps_timed)
-    t_act = max(timed(cycle, sizes.dqn_train_steps_timed) - t_train, 0.0) / args.train_frequency
+    t_act, t_train = loop_times(sizes.dqn_train_steps_timed)
     per_step = t_act / args.num_envs + t_train / args.train_frequency
     scratch, scratch_target = copy.deepcopy(net), copy.deepcopy(target)
     args.compile = False  # FLOPs of the eager passes (FlopCounterMode does not see into compiled graphs)
