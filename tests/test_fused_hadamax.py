@@ -134,21 +134,25 @@ def test_ties_in_the_pool_route_the_gradient_as_max_pool2d():
             torch.testing.assert_close(grads[name], ref_grads[name], rtol=1e-5, atol=1e-6)
 
 
-def test_the_fused_pool_picks_the_first_maximum_of_each_window():
-    """The pool's reduction (Tensor.max over each window's pixels, flattened row-major) against max_pool2d's
-    indices on a map of small integers, full of ties: both take a window's first maximum."""
+def test_the_fused_forward_picks_the_first_maximum_of_each_window_as_max_pool2d():
+    """hadamax_pool_forward's argmax against max_pool2d's indices on the reference's own product map, for conv
+    outputs of 0s and 1s over 2 channels a branch: pixels with the same channels give exactly the same value in
+    either computation, so most windows hold ties, and both must name the window's first maximum."""
     generator = torch.Generator().manual_seed(0)
-    y = torch.randint(0, 3, (2, 8, 12, 12), generator=generator).float().contiguous(memory_format=torch.channels_last)
-    for pool, stride in ((4, 4), (2, 2)):
-        product = y[:, :4]
-        pad = (0, 0, 0, 0)
-        padded = F.pad(product, pad, value=float("-inf"))
-        _, expected = F.max_pool2d(padded, pool, stride, return_indices=True)
-        windows = padded.unfold(2, pool, stride).unfold(3, pool, stride).flatten(4)
-        index = windows.max(-1).indices  # the reduction hadamax_pool_forward uses
-        rows = torch.arange(index.shape[2]).view(1, 1, -1, 1) * stride + index // pool
-        cols = torch.arange(index.shape[3]).view(1, 1, 1, -1) * stride + index % pool
-        assert torch.equal(rows * padded.shape[3] + cols, expected), (pool, stride)
+    weight, bias = 1 + 0.3 * torch.randn(4, generator=generator), 0.2 * torch.randn(4, generator=generator)
+    gelu = nn.GELU(approximate="tanh")
+    for pool, size, pad in ((4, 12, (0, 0, 0, 0)), (2, 7, (0, 1, 0, 1))):
+        y = torch.randint(0, 2, (2, 4, size, size), generator=generator).float()
+        y = y.contiguous(memory_format=torch.channels_last)
+        branches = [F.layer_norm(y[:, h * 2:(h + 1) * 2].permute(0, 2, 3, 1), (2,), weight[h * 2:(h + 1) * 2],
+                                 bias[h * 2:(h + 1) * 2], 1e-6).permute(0, 3, 1, 2) for h in (0, 1)]
+        product = F.pad(gelu(branches[0]) * gelu(branches[1]), pad, value=float("-inf"))
+        _, expected = F.max_pool2d(product, pool, pool, return_indices=True)  # flat indices into the padded map
+        _, index = pqn.hadamax_pool_forward(y, weight, bias, 1e-6, pool, pad)
+        index = index.long()
+        rows = torch.arange(index.shape[2]).view(1, 1, -1, 1) * pool + index // pool
+        cols = torch.arange(index.shape[3]).view(1, 1, 1, -1) * pool + index % pool
+        assert torch.equal(rows * product.shape[3] + cols, expected), pool
 
 
 @pytest.mark.parametrize("ablation", [dict(hadamard=False), dict(activation="relu"), dict(maxpool=False)],
