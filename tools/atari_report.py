@@ -43,6 +43,11 @@ A run's final score is the mean of its returns over the last 10% of training ste
   back to its training games, with a warning.
 - training: `charts/episodic_return`, whole-game unclipped scores of the training envs (exploring).
 - eval: `eval/episodic_return`, the eval envs played at --eval-epsilon beside training.
+- final: the run's final evaluation instead of the last 10%: the mean of the --eval-episodes games that
+  --save-model plays after training, from the run folder's `eval.json` ("episodic_returns"), else from
+  its logged `eval/final_episodic_return`. A run without either is skipped with a warning, and so is the
+  folder of an --eval-model evaluation (args.json has eval_model: it evaluates another run's model). The
+  learning curves still show the reference returns.
 The report's first line names the returns scored for each agent. If no episode ended inside that
 window, the last logged episode is used and a warning is printed. The agent label of a run is `{exp_name}_{encoder}` from its args.json, so one script
 run with two encoders gives two agents.
@@ -69,7 +74,8 @@ ATARI10 = {"Amidar": 0.0825, "Bowling": 0.0559, "Frostbite": 0.0691, "KungFuMast
 ATARI3 = {"BattleZone": 0.3706, "NameThisGame": 0.5133, "Phoenix": 0.1015}
 
 EVAL_TAG, TRAIN_TAG = "eval/episodic_return", "charts/episodic_return"
-TAG_NAMES = {EVAL_TAG: "eval envs", TRAIN_TAG: "training games"}
+FINAL_TAG = "eval/final_episodic_return"  # --save-model's final evaluation, also in runs/{run_name}/eval.json
+TAG_NAMES = {EVAL_TAG: "eval envs", TRAIN_TAG: "training games", FINAL_TAG: "final evaluation, eval.json"}
 # The returns each script's reference program reports (purejaxql's test envs; CleanRL's training games).
 REFERENCE_TAG = {"pqn_hadamax.py": EVAL_TAG, "dqn_hadamax.py": TRAIN_TAG, "c51_hadamax.py": TRAIN_TAG,
                  "rainbow_hadamax.py": TRAIN_TAG}
@@ -226,36 +232,65 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})  # 0 = keep every point
     acc.Reload()
     tags = acc.Tags()["scalars"]
-    if returns == "reference":
+    if returns in ("reference", "final"):
         tag = REFERENCE_TAG.get(args.get("script", ""), TRAIN_TAG)
         if tag == EVAL_TAG and tag not in tags and TRAIN_TAG in tags:
-            print(f"warning: {run_dir}: no eval returns (--num-eval-envs 0?); scoring its training games",
-                  file=sys.stderr)
+            if returns == "reference":
+                print(f"warning: {run_dir}: no eval returns (--num-eval-envs 0?); scoring its training games",
+                      file=sys.stderr)
             tag = TRAIN_TAG
     else:
         tag = EVAL_TAG if returns == "eval" else TRAIN_TAG
-    if tag not in tags:
+    if returns == "final":
+        final = final_evaluation_score(run_dir, args, acc, tags)
+        if tag not in tags:  # the learning curve only: a run scored on its final evaluation needs none
+            tag = next((t for t in (TRAIN_TAG, EVAL_TAG) if t in tags), tag)
+    elif tag not in tags:
         raise ValueError(f"{run_dir}: {tag} ({TAG_NAMES[tag]}) was not logged")
-    events = acc.Scalars(tag)
+    events = acc.Scalars(tag) if tag in tags else []
     steps = np.array([e.step for e in events], dtype=float)
     values = np.array([e.value for e in events], dtype=float)
-    last = args.get("total_timesteps") or max(acc.Scalars(t)[-1].step for t in tags)
-    window = steps >= (1 - FINAL_FRACTION) * last
-    if not window.any():
-        print(f"warning: {run_dir}: no episode ended in the last 10% of steps; using the last one",
-              file=sys.stderr)
-        window = steps == steps.max()
+    if returns != "final":
+        last = args.get("total_timesteps") or max(acc.Scalars(t)[-1].step for t in tags)
+        window = steps >= (1 - FINAL_FRACTION) * last
+        if not window.any():
+            print(f"warning: {run_dir}: no episode ended in the last 10% of steps; using the last one",
+                  file=sys.stderr)
+            window = steps == steps.max()
+        final = float(values[window].mean())
     return {
         "resumed_at": resume_steps(run_dir),
         "path": str(run_dir),
         "label": f"{exp_name}_{encoder}" if encoder else exp_name,
         "game": game_name(env_id),
         "seed": args.get("seed", parts[2] if len(parts) > 2 else None),
-        "tag": tag,
-        "final": float(values[window].mean()),
+        "tag": FINAL_TAG if returns == "final" else tag,
+        "curve_tag": tag,
+        "final": final,
         "steps": steps,
         "values": values,
     }
+
+
+def final_evaluation_score(run_dir: Path, args: dict, acc, tags) -> float:
+    """--returns final: the mean of the run's final evaluation games (--save-model's), from its eval.json,
+    else from its logged eval/final_episodic_return. ValueError (the run is skipped) without either, and for
+    the folder of an --eval-model evaluation (another run's model; its training run holds the scores)."""
+    if args.get("eval_model"):
+        raise ValueError(f"{run_dir}: an --eval-model evaluation, not a training run")
+    eval_file = run_dir / "eval.json"
+    if eval_file.exists():
+        try:
+            episodes = [float(x) for x in json.loads(eval_file.read_text())["episodic_returns"]]
+        except (ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{run_dir}: unreadable eval.json ({e})") from None
+    elif FINAL_TAG in tags:
+        episodes = [e.value for e in acc.Scalars(FINAL_TAG)]
+    else:
+        episodes = []
+    if not episodes:
+        raise ValueError(f"{run_dir}: no final evaluation (eval.json or {FINAL_TAG}; was it run with --save-model?)")
+    return float(np.mean(episodes))
 
 
 def resume_steps(run_dir: Path) -> list[int]:
@@ -361,7 +396,10 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False)
     plt = _pyplot()
     by_game: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for r in runs:
-        by_game[r["game"]][r["label"]].append(r)
+        if len(r["steps"]):  # a run scored on its final evaluation may have no curve
+            by_game[r["game"]][r["label"]].append(r)
+    if not by_game:
+        return
     games = sorted(by_game)
     ncols = min(5, len(games))
     nrows = math.ceil(len(games) / ncols)
@@ -390,7 +428,7 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False)
         ax.grid(alpha=0.3)
     for ax in axes.flat[:len(games)] if raw else axes.flat[:1]:
         ax.legend(fontsize=7)
-    tags = sorted({r["tag"] for r in runs})
+    tags = sorted({r.get("curve_tag", r["tag"]) for r in runs if len(r["steps"])})
     fig.suptitle(f"{', '.join(tags)} (mean over seeds, band: min to max)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
@@ -406,7 +444,7 @@ def main(argv=None) -> None:
     p.add_argument("--compare", nargs=2, metavar=("A", "B"),
                    help="agents for the per-game improvement plot (default: the first two)")
     p.add_argument("--csv-out", type=Path, help="write the per-game table (mean over seeds) as CSV")
-    p.add_argument("--returns", choices=["reference", "training", "eval"], default="reference",
+    p.add_argument("--returns", choices=["reference", "training", "eval", "final"], default="reference",
                    help="which returns of a run are scored (default: those its script's reference reports)")
     p.add_argument("--raw", action="store_true",
                    help="learning curves in game scores, with each game's random and human scores drawn")
@@ -414,6 +452,8 @@ def main(argv=None) -> None:
 
     if args.source.is_dir():
         runs = read_runs(args.source, args.returns)
+        if not runs:
+            raise SystemExit(f"no run under {args.source} could be scored (--returns {args.returns})")
         scores = runs_to_scores(runs)
         print(returns_line(runs) + "\n")
     else:
