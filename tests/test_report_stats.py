@@ -1,4 +1,5 @@
-"""Tests of tools/atari_report.py's --returns final (a run scored on its final evaluation, eval.json)."""
+"""Tests of tools/atari_report.py: --returns final (a run scored on its final evaluation, eval.json) and the
+scores CSV with a seed column."""
 import json
 import subprocess
 import sys
@@ -9,6 +10,17 @@ TOOLS = REPO / "tools"
 sys.path.insert(0, str(TOOLS))
 import atari_report as ar  # noqa: E402
 from test_tools import write_fake_tb_run  # noqa: E402
+
+
+def test_csv_with_a_seed_column(tmp_path):
+    path = tmp_path / "s.csv"
+    path.write_text("game,seed,a,b\nPong,1,1.0,2.0\nPong,2,3.0,\nBreakout,1,5.0,6.0\n")
+    assert ar.read_scores_csv(path) == {"a": {"Pong": [1.0, 3.0], "Breakout": [5.0]},
+                                        "b": {"Pong": [2.0], "Breakout": [6.0]}}
+    ar.write_scores_csv(ar.read_scores_csv(path), tmp_path / "t.csv", per_seed=True)
+    assert ar.read_scores_csv(tmp_path / "t.csv") == ar.read_scores_csv(path)
+    # the existing format still reads as before: one value per game
+    assert ar.read_scores_csv(TOOLS / "paper_200M_scores.csv")["pqn"]["Pong"] == [21.0]
 
 
 def test_returns_final_reads_eval_json(tmp_path, capsys):

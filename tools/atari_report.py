@@ -4,7 +4,10 @@
     python tools/atari_report.py RUNS_DIR   [--out DIR] [--compare A B] [--csv-out FILE]
 
 SCORES.csv has one row per game and one column per agent (raw game scores; an empty cell means the
-agent has no score for that game), e.g. `tools/paper_200M_scores.csv`. RUNS_DIR is any folder
+agent has no score for that game), e.g. `tools/paper_200M_scores.csv`. With a second column named
+`seed` it has one row per game and seed instead (`game,seed,A,B`; a game's rows repeat, one per run;
+an empty cell means that agent has no run in that row; the seed values only label rows, agents are not
+paired by them). RUNS_DIR is any folder
 containing TensorBoard runs written by the training scripts (`runs/{env}__{exp_name}__{seed}__{time}/`
 with an `args.json` beside the event file); it is searched recursively, so a sweep folder works too.
 
@@ -196,26 +199,46 @@ def report_text(scores: dict[str, dict[str, list[float]]], summary: dict[str, di
 # ---------------------------------------------------------------- inputs
 
 def read_scores_csv(path: Path) -> dict[str, dict[str, list[float]]]:
+    """scores[agent][game] = raw scores from a CSV: one row per game (one value per game), or, with a
+    second column named `seed`, one row per game and seed (each row one run of every agent with a value)."""
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         key, *agents = reader.fieldnames
+        per_seed = bool(agents) and agents[0].strip().lower() == "seed"
+        if per_seed:
+            agents = agents[1:]
         scores = {a: {} for a in agents}
         for row in reader:
             for a in agents:
-                if row[a].strip():
-                    scores[a][game_name(row[key])] = [float(row[a])]
+                if row[a] is not None and row[a].strip():
+                    game = game_name(row[key])
+                    if per_seed:
+                        scores[a].setdefault(game, []).append(float(row[a]))
+                    else:
+                        scores[a][game] = [float(row[a])]
     return scores
 
 
-def write_scores_csv(scores: dict[str, dict[str, list[float]]], path: Path) -> None:
-    """One row per game, one column per agent, the mean over seeds (what read_scores_csv reads)."""
-    means = per_game_means(scores)
-    games = sorted({g for m in means.values() for g in m})
+def write_scores_csv(scores: dict[str, dict[str, list[float]]], path: Path, per_seed: bool = False) -> None:
+    """One row per game, one column per agent, the mean over seeds (what read_scores_csv reads); with
+    `per_seed`, one row per game and seed index (`game,seed,...`: the i-th run of each agent, in order)."""
+    if not per_seed:
+        means = per_game_means(scores)
+        games = sorted({g for m in means.values() for g in m})
+        with open(path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["game", *means])
+            for g in games:
+                w.writerow([g, *(repr(m[g]) if g in m else "" for m in means.values())])
+        return
+    games = sorted({g for runs in scores.values() for g in runs})
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["game", *means])
+        w.writerow(["game", "seed", *scores])
         for g in games:
-            w.writerow([g, *(repr(m[g]) if g in m else "" for m in means.values())])
+            for i in range(max(len(runs.get(g, [])) for runs in scores.values())):
+                cells = [runs.get(g, []) for runs in scores.values()]
+                w.writerow([g, i, *(repr(float(c[i])) if i < len(c) else "" for c in cells)])
 
 
 def read_run(run_dir: Path, returns: str = "reference") -> dict:
