@@ -1,15 +1,165 @@
-"""Tests of tools/atari_report.py: --returns final (a run scored on its final evaluation, eval.json) and the
-scores CSV with a seed column."""
+"""Tests of tools/atari_report.py's interval estimates (stratified bootstrap, probability of improvement),
+checked against exact enumerations of every resample and hand-computed values, and of --returns final."""
+import itertools
 import json
+import math
+import os
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 TOOLS = REPO / "tools"
 sys.path.insert(0, str(TOOLS))
 import atari_report as ar  # noqa: E402
-from test_tools import write_fake_tb_run  # noqa: E402
+from test_tools import fake_runs, figures, is_png, write_fake_tb_run  # noqa: E402,F401  (fixtures reused)
+
+
+def raw(game, z):
+    """The raw score of normalized score z."""
+    random, human = ar.RANDOM_HUMAN[game]
+    return random + z * (human - random)
+
+
+def brute_iqm(values):
+    """Peel off the minimum and the maximum floor(n/4) times, average the rest."""
+    x = sorted(values)
+    k = len(x) // 4
+    return sum(x[k:len(x) - k]) / (len(x) - 2 * k)
+
+
+def brute_atari3(means):
+    f = sum(c * math.log10(1 + max(0.0, 100 * means[g])) for g, c in ar.ATARI3.items())
+    return 10 ** f - 1
+
+
+# 3 games x 2 seeds, per-run Z; chosen so that the statistics take many distinct values
+RUNS = {"BattleZone": [0.3, 1.7], "NameThisGame": [0.9, 2.6], "Phoenix": [-0.1, 1.2]}
+
+
+def exact_distribution(runs, statistic):
+    """Every stratified resample of `runs` (each game's n runs drawn with replacement: n^n ordered draws per
+    game, all games independent, every joint draw equally likely) -> the statistic of each, one per draw."""
+    games = list(runs)
+    per_game = [list(itertools.product(runs[g], repeat=len(runs[g]))) for g in games]
+    return np.array([statistic(dict(zip(games, draw))) for draw in itertools.product(*per_game)])
+
+
+STATISTICS = {
+    "mean_hns": lambda d: np.mean([np.mean(v) for v in d.values()]),
+    "median_hns": lambda d: np.median([np.mean(v) for v in d.values()]),
+    "iqm_hns": lambda d: brute_iqm([x for v in d.values() for x in v]),
+    "atari3_pct": lambda d: brute_atari3({g: np.mean(v) for g, v in d.items()}),
+}
+
+
+def ks_distance(sample, exact):
+    """Largest gap between the empirical CDFs of `sample` and of `exact` (all atoms), at every atom."""
+    atoms = np.unique(np.concatenate([sample, exact]))
+    cdf = lambda x: np.searchsorted(np.sort(x), atoms, side="right") / len(x)  # noqa: E731
+    return np.abs(cdf(sample) - cdf(exact)).max()
+
+
+@pytest.mark.parametrize("metric", list(STATISTICS))
+def test_bootstrap_distribution_matches_exact_enumeration(metric):
+    """4^3 = 64 equally likely joint resamples; 4000 bootstrap replicates must follow their distribution
+    (the KS distance of 4000 draws is below 0.03 with probability > 0.99; a non-stratified or
+    without-replacement bootstrap is far off)."""
+    runs = {g: np.array(v) for g, v in RUNS.items()}
+    exact = exact_distribution(RUNS, STATISTICS[metric])
+    reps = ar.bootstrap_replicates(runs, resamples=4000, seed=1)[metric]
+    assert len(reps) == 4000
+    assert ks_distance(reps, exact) < 0.03
+    # the percentile interval lies between the exact distribution's 1st-4th and 96th-99th percentiles
+    lo, hi = ar.percentile_interval(reps)
+    assert np.quantile(exact, 0.01) <= lo <= np.quantile(exact, 0.04)
+    assert np.quantile(exact, 0.96) <= hi <= np.quantile(exact, 0.99)
+
+
+def test_two_games_two_seeds_atoms():
+    """2 games x 2 seeds: 16 joint resamples, each of probability 1/16; the frequency of every mean-HNS
+    and IQM value matches its exact probability within 0.02 (4 standard errors at 4000 replicates)."""
+    runs = {"Pong": [0.0, 1.0], "Breakout": [2.0, 6.0]}
+    for metric in ("mean_hns", "iqm_hns"):
+        exact = exact_distribution(runs, STATISTICS[metric])
+        assert len(exact) == 16
+        reps = ar.bootstrap_replicates({g: np.array(v) for g, v in runs.items()}, 4000, seed=3)[metric]
+        values, counts = np.unique(np.round(exact, 9), return_counts=True)
+        got = np.round(reps, 9)
+        assert set(np.unique(got)) <= set(values)
+        for v, c in zip(values, counts):
+            assert abs((got == v).mean() - c / 16) < 0.02, (metric, v)
+    # e.g. the mean HNS is (m_Pong + m_Breakout) / 2 with m in {a, (a+b)/2, b} at 1/4, 1/2, 1/4:
+    # 0.5 * (0 + 2) = 1.0 only when both games draw their lower run twice: 1/16
+    reps = ar.bootstrap_replicates({g: np.array(v) for g, v in runs.items()}, 4000, seed=3)["mean_hns"]
+    assert abs((np.round(reps, 9) == 1.0).mean() - 1 / 16) < 0.02
+
+
+def test_resample_statistics_are_aggregates_of_the_resample():
+    """resample_metrics on the data itself (one 'resample' = the runs) gives aggregate()'s numbers."""
+    rng = np.random.default_rng(0)
+    scores = {"a": {g: list(raw(g, rng.lognormal(size=int(rng.integers(1, 5))))) for g in ar.ATARI10}}
+    scores["a"]["Pong"] = [raw("Pong", 0.4)]
+    point = ar.aggregate(scores)["a"]
+    runs = ar.run_z(scores["a"])
+    once = ar.resample_metrics({g: x[None, :] for g, x in runs.items()})
+    for m in ar.INTERVAL_METRICS:
+        assert once[m][0] == pytest.approx(point[m]), m
+
+
+def test_fixed_seed_reproduces_the_interval_and_another_seed_moves_it():
+    rng = np.random.default_rng(5)
+    scores = {"a": {g: list(raw(g, rng.normal(1, 0.5, size=5))) for g in ar.ATARI10}}
+    first = ar.interval_estimates(scores, resamples=1000, seed=7)["a"]
+    assert first == ar.interval_estimates(scores, resamples=1000, seed=7)["a"]
+    other = ar.interval_estimates(scores, resamples=1000, seed=8)["a"]
+    assert all(first[m] != other[m] for m in ar.INTERVAL_METRICS)
+    point = ar.aggregate(scores)["a"]
+    for m in ar.INTERVAL_METRICS:  # each interval holds its point estimate
+        assert first[m][0] <= point[m] <= first[m][1], m
+
+
+def test_one_run_per_game_has_no_interval():
+    scores = ar.read_scores_csv(TOOLS / "paper_200M_scores.csv")
+    assert all(v is None for iv in ar.interval_estimates(scores, 200).values() for v in iv.values())
+    est = ar.improvement_estimate(scores, "hadamax_pqn", "pqn", 200)
+    assert est["ci"] is None and est["num_games"] == 57 and 0 < est["probability"] < 1
+
+
+def test_probability_of_improvement_by_hand_with_ties():
+    # Pong: x = [1, 2], y = [1, 3]; pairs (1,1) tie 0.5, (1,3) 0, (2,1) 1, (2,3) 0 -> 1.5 / 4 = 0.375
+    # Breakout: x = [5], y = [2, 5, 7]; pairs (5,2) 1, (5,5) tie 0.5, (5,7) 0 -> 1.5 / 3 = 0.5
+    # Alien only in x: left out. P = (0.375 + 0.5) / 2 = 0.4375
+    x = {"Pong": [1, 2], "Breakout": [5], "Alien": [9]}
+    y = {"Pong": [1, 3], "Breakout": [2, 5, 7]}
+    assert ar.probability_of_improvement(x, y) == pytest.approx(0.4375)
+    assert ar.probability_of_improvement(y, x) == pytest.approx(1 - 0.4375)  # P(X>Y) + P(Y>X) = 1 with ties halved
+    assert ar.probability_of_improvement({"Pong": [4, 4]}, {"Pong": [4]}) == 0.5
+
+
+def test_probability_of_improvement_bootstrap_matches_exact_enumeration():
+    """One game, x = [0, 2], y = [1, 2]: each side's 4 ordered resamples independently, 16 equally likely;
+    P of each by the pair formula; 4000 replicates follow that distribution."""
+    x, y = [0.0, 2.0], [1.0, 2.0]
+    exact = []
+    for xs in itertools.product(x, repeat=2):
+        for ys in itertools.product(y, repeat=2):
+            exact.append(np.mean([(a > b) + 0.5 * (a == b) for a in xs for b in ys]))
+    reps = ar.improvement_replicates({"Pong": x}, {"Pong": y}, resamples=4000, seed=2)
+    assert ks_distance(reps, np.array(exact)) < 0.03
+
+
+def test_a_dominating_agent_has_probability_one_and_interval_one():
+    rng = np.random.default_rng(0)
+    low = {g: list(raw(g, rng.uniform(0, 1, size=3))) for g in ar.ATARI3}
+    high = {g: list(raw(g, rng.uniform(2, 3, size=4))) for g in ar.ATARI3}
+    est = ar.improvement_estimate({"high": high, "low": low}, "high", "low", resamples=500)
+    assert est["probability"] == 1.0 and est["ci"] == [1.0, 1.0] and est["num_games"] == 3
+    est = ar.improvement_estimate({"high": high, "low": low}, "low", "high", resamples=500)
+    assert est["probability"] == 0.0 and est["ci"] == [0.0, 0.0]
 
 
 def test_csv_with_a_seed_column(tmp_path):
@@ -21,6 +171,59 @@ def test_csv_with_a_seed_column(tmp_path):
     assert ar.read_scores_csv(tmp_path / "t.csv") == ar.read_scores_csv(path)
     # the existing format still reads as before: one value per game
     assert ar.read_scores_csv(TOOLS / "paper_200M_scores.csv")["pqn"]["Pong"] == [21.0]
+
+
+def test_seed_band_matches_exact_enumeration():
+    """4 seeds, one bin: the 4^4 = 256 resamples' means; the band's ends lie at the exact 1.5-3.5% and
+    96.5-98.5% quantiles, strictly inside min..max (the old band)."""
+    seeds = np.array([[0.0], [1.0], [3.0], [10.0]])
+    exact = np.array([np.mean(s) for s in itertools.product(seeds[:, 0], repeat=4)])
+    lo, hi = ar.seed_interval(seeds, resamples=4000, rng=np.random.default_rng(0))
+    assert np.quantile(exact, 0.015) <= lo[0] <= np.quantile(exact, 0.035)
+    assert np.quantile(exact, 0.965) <= hi[0] <= np.quantile(exact, 0.985)
+    assert 0 < lo[0] and hi[0] < 10
+
+
+def test_learning_curve_band_is_the_seed_interval(fake_runs, figures):  # noqa: F811
+    runs = [r for r in ar.read_runs(fake_runs) if r["game"] == "Pong"]
+    ar.plot_curves(runs, Path(os.devnull), bins=4, resamples=300, seed=4)
+    (ax,) = figures[0].axes
+    (band,) = ax.collections  # the 2-seed agent only; the 1-seed agent has no band
+    hadamax = sorted((r for r in runs if r["label"] == "pqn_hadamax_hadamax"), key=lambda r: r["seed"])
+    edges = np.linspace(0, min(r["steps"].max() for r in hadamax), 5)
+    curves = ar.normalize("Pong", np.array([ar._binned(r["steps"], r["values"], edges) for r in hadamax]))
+    lo, hi = ar.seed_interval(curves, 300, np.random.default_rng(4))
+    ys = band.get_paths()[0].vertices[:, 1]
+    assert ys.min() == pytest.approx(lo.min()) and ys.max() == pytest.approx(hi.max())
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "pqn_hadamax_hadamax (2 seeds)" in labels and "pqn_hadamax_nature (1 seeds)" in labels
+
+
+def test_cli_writes_intervals_plots_and_json(fake_runs, tmp_path):  # noqa: F811
+    cmd = [sys.executable, TOOLS / "atari_report.py", fake_runs, "--out", tmp_path, "--resamples", "300",
+           "--bootstrap-seed", "3", "--csv-runs-out", tmp_path / "runs.csv"]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    assert ar.read_scores_csv(tmp_path / "runs.csv") == ar.runs_to_scores(ar.read_runs(fake_runs))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["bootstrap"] == {"confidence": 0.95, "method": "percentile", "resamples": 300, "seed": 3,
+                                    "resampling": "stratified: the runs of each game, with replacement"}
+    had = summary["intervals"]["pqn_hadamax_hadamax"]
+    point = summary["summary"]["pqn_hadamax_hadamax"]
+    for m in ("median_hns", "mean_hns", "iqm_hns"):
+        assert had[m][0] <= point[m] <= had[m][1] and had[m][0] < had[m][1]
+    assert had["atari10_pct"] is None and had["atari3_pct"] is None  # no Atari-3 games in the folder
+    assert all(v is None for v in summary["intervals"]["pqn_hadamax_nature"].values())  # one run
+    poi = summary["probability_of_improvement"]
+    assert poi["a"] == "pqn_hadamax_hadamax" and poi["b"] == "pqn_hadamax_nature" and poi["num_games"] == 1
+    assert poi["probability"] == 1.0 and poi["ci"] == [1.0, 1.0]  # 10 and 20 both beat -4
+    median, (lo, hi) = point["median_hns"], had["median_hns"]
+    assert f"| pqn_hadamax_hadamax | 1 | {median:.2f} [{lo:.2f}, {hi:.2f}] |" in out
+    assert "P(pqn_hadamax_hadamax > pqn_hadamax_nature) = 1.00 [1.00, 1.00] over 1 games" in out
+    for png in ["intervals.png", "probability_of_improvement_pqn_hadamax_hadamax_vs_pqn_hadamax_nature.png",
+                "learning_curves.png"]:
+        assert is_png(tmp_path / png), png
+    again = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    assert again == out  # the default seed is fixed: the same report each time
 
 
 def test_returns_final_reads_eval_json(tmp_path, capsys):
@@ -40,5 +243,6 @@ def test_returns_final_reads_eval_json(tmp_path, capsys):
     assert [list(r["steps"]) for r in sorted(runs, key=lambda r: r["seed"])] == [[500, 950], [950]]  # curves kept
     assert {r["final"] for r in ar.read_runs(tmp_path, "training")} == {5.0, 7.0, 8.0}  # unchanged
     assert ar.returns_line(runs) == "scored: dqn_hadamax_nature: eval/final_episodic_return (final evaluation, eval.json)"
-    out = subprocess.run([sys.executable, TOOLS / "atari_report.py", tmp_path, "--returns", "final"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, TOOLS / "atari_report.py", tmp_path, "--returns", "final",
+                          "--resamples", "200"], capture_output=True, text=True, check=True).stdout
     assert out.startswith("scored: dqn_hadamax_nature: eval/final_episodic_return (final evaluation, eval.json)")

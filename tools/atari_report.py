@@ -1,15 +1,17 @@
-"""Human-normalized Atari report: aggregates, Atari-10/Atari-3 estimates and plots.
+"""Human-normalized Atari report: aggregates with 95% bootstrap intervals, Atari-10/Atari-3 estimates,
+the probability of improvement and plots.
 
-    python tools/atari_report.py SCORES.csv [--out DIR] [--compare A B] [--csv-out FILE]
-    python tools/atari_report.py RUNS_DIR   [--out DIR] [--compare A B] [--csv-out FILE]
+    python tools/atari_report.py SCORES.csv [--out DIR] [--compare A B] [--csv-out FILE] [--resamples N]
+    python tools/atari_report.py RUNS_DIR   [--out DIR] [--compare A B] [--csv-out FILE] [--returns final]
 
 SCORES.csv has one row per game and one column per agent (raw game scores; an empty cell means the
 agent has no score for that game), e.g. `tools/paper_200M_scores.csv`. With a second column named
 `seed` it has one row per game and seed instead (`game,seed,A,B`; a game's rows repeat, one per run;
 an empty cell means that agent has no run in that row; the seed values only label rows, agents are not
-paired by them). RUNS_DIR is any folder
-containing TensorBoard runs written by the training scripts (`runs/{env}__{exp_name}__{seed}__{time}/`
-with an `args.json` beside the event file); it is searched recursively, so a sweep folder works too.
+paired by them). `--csv-runs-out FILE` writes this format (the seed column then holds 0, 1, ... per game).
+RUNS_DIR is any folder containing TensorBoard runs written by the training scripts
+(`runs/{env}__{exp_name}__{seed}__{time}/` with an `args.json` beside the event file); it is searched
+recursively, so a sweep folder works too.
 
 Metrics (paper appendix, SPEC section 4), per agent:
 - Z = (score - random) / (human - random) with this folder's `atari57_random_human.csv`. A game's
@@ -24,18 +26,44 @@ Metrics (paper appendix, SPEC section 4), per agent:
   (shown as "-") unless the agent has every game of the subset.
 - > human: number of games with Z > 1.
 
+Intervals (Agarwal et al., 2021, "Deep RL at the Edge of the Statistical Precipice", as rliable computes
+them): each of median, mean, IQM, Atari-10 and Atari-3 is printed with its 95% interval, `2.31 [1.90, 2.75]`.
+- Stratified bootstrap: a resample draws, within each game, as many runs as the game has, with
+  replacement (games are kept, never resampled); the metric is computed from the resample exactly as
+  from the data (per-game means over the drawn seeds, then their median, mean or Atari-3/10 estimate;
+  IQM over all drawn runs). --resamples N of them (default 2000) from numpy's default_rng(--bootstrap-seed)
+  (default 0: the same report each time).
+- Percentile intervals (rliable's default method): the 2.5% and 97.5% quantiles of the resampled metric.
+  No bias correction; with few seeds the interval is narrower than the uncertainty it should reflect.
+- An agent with one run per game (a CSV of means, like the paper's table) has none: every resample is
+  the data itself, so the interval would be the point; it is reported as n/a (no brackets, null in
+  summary.json). Games with one run among games with several simply contribute no spread.
+- Probability of improvement P(A > B), A, B from --compare, else the first two agents: for each game m
+  both have (with random/human scores), P(A_m > B_m) = the mean over all N x K pairs (i, j) of their
+  runs of [a_i > b_j] + 0.5 [a_i == b_j] (Mann-Whitney U / NK); P(A > B) is the mean over those games.
+  Its interval: the same percentile bootstrap, A's and B's runs resampled independently within each game.
+  No interval when every common game has one run of each.
+
 Plots and files written by --out DIR:
 - score_profile.png: fraction of games with Z > tau for tau from 0 to the best Z (at least 1,
   at most 8), one line per agent.
+- intervals.png: one panel per metric (those some agent has), one row per agent: the point estimate (|)
+  and its 95% interval (bar).
+- probability_of_improvement_A_vs_B.png: P(A > B) and its interval on [0, 1], 0.5 dashed.
 - improvement_A_vs_B.png: per-game improvement of A over B, 100 * (Z_A - Z_B) / |Z_B| percent
   (|Z_B| floored at 0.01), sorted, on a symlog axis; A, B from --compare, else the first two agents.
-- learning_curves.png (runs folders only): one panel per game, return (Z when the game has
-  random/human scores, raw otherwise) against agent steps, mean over seeds, band = min to max.
-  With --raw the returns stay game scores, and the game's random and human scores are drawn as
-  dashed lines. A dotted line marks each step where a run was resumed from a checkpoint (the first
-  step of each of its event files after the first): Atari games in flight at a kill are lost, so the
-  returns dip there for about one game length, as at the start of a run.
-- summary.json: the table above, per-game Z and per-game raw means.
+- learning_curves.png (runs folders only): one panel per game, every agent on it, return (Z when the
+  game has random/human scores, raw otherwise) against agent steps, the mean over seeds; band = the 95%
+  bootstrap interval of that mean over seeds at each step bin (seeds resampled with replacement,
+  --resamples from --bootstrap-seed, percentile method; no band with one seed); the legend gives each
+  agent's number of seeds. With --raw the returns stay game scores, and the game's random and human
+  scores are drawn as dashed lines. A dotted line marks each step where a run was resumed from a
+  checkpoint (the first step of each of its event files after the first): Atari games in flight at a
+  kill are lost, so the returns dip there for about one game length, as at the start of a run.
+- summary.json: "summary" (the table's point estimates), "intervals" ({agent: {metric: [lo, hi] or
+  null}} for median_hns, iqm_hns, mean_hns, atari10_pct, atari3_pct), "bootstrap" (confidence, method,
+  resamples, seed, resampling), "probability_of_improvement" ({a, b, probability, ci, num_games} or
+  null), per-game Z ("normalized") and per-game raw means ("raw_mean").
 
 A run's final score is the mean of its returns over the last 10% of training steps (steps >=
 0.9 * total_timesteps from args.json, or of the largest logged step without it). Which returns,
@@ -170,22 +198,171 @@ def aggregate(scores: dict[str, dict[str, list[float]]]) -> dict[str, dict]:
     return summary
 
 
-def markdown_table(summary: dict[str, dict]) -> str:
-    def fmt(x, digits):
-        return "-" if x is None or math.isnan(x) else f"{x:.{digits}f}"
+# ---------------------------------------------------------------- intervals (rliable's, Agarwal et al. 2021)
 
+INTERVAL_METRICS = ("median_hns", "iqm_hns", "mean_hns", "atari10_pct", "atari3_pct")
+METRIC_NAMES = {"median_hns": "median HNS", "iqm_hns": "IQM HNS", "mean_hns": "mean HNS",
+                "atari10_pct": "Atari-10 (%)", "atari3_pct": "Atari-3 (%)"}
+CONFIDENCE = 0.95
+RESAMPLES, BOOTSTRAP_SEED = 2000, 0  # the CLI's defaults (--resamples, --bootstrap-seed)
+
+
+def run_z(scores_of_agent: dict[str, list[float]]) -> dict[str, np.ndarray]:
+    """One agent's per-run Z, per known game (games without random/human scores left out, as in aggregate)."""
+    return {g: normalize(g, np.asarray(xs, dtype=float)) for g, xs in sorted(scores_of_agent.items())
+            if g in RANDOM_HUMAN and len(xs)}
+
+
+def stratified_resample(runs: dict[str, np.ndarray], resamples: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Stratified bootstrap: per game, `resamples` draws of its n runs with replacement -> (resamples, n)."""
+    out = {}
+    for g, x in runs.items():
+        x = np.asarray(x, dtype=float)
+        out[g] = x[rng.integers(0, len(x), size=(resamples, len(x)))]
+    return out
+
+
+def resample_metrics(resampled: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """aggregate()'s statistics applied to each resample: resampled[game] = (R, n_game) per-run Z ->
+    {metric: (R,)}. median/mean and Atari-10/3 of the per-game means over the resampled seeds, IQM over
+    all resampled runs (seeds x games)."""
+    games = list(resampled)
+    means = np.stack([resampled[g].mean(axis=1) for g in games], axis=1)  # (R, games)
+    pooled = np.sort(np.concatenate([resampled[g] for g in games], axis=1), axis=1)  # (R, runs)
+    k = pooled.shape[1] // 4
+    out = {"median_hns": np.median(means, axis=1), "mean_hns": means.mean(axis=1),
+           "iqm_hns": pooled[:, k:pooled.shape[1] - k].mean(axis=1)}
+    for key, coefs in (("atari10_pct", ATARI10), ("atari3_pct", ATARI3)):
+        if all(g in resampled for g in coefs):
+            f = sum(c * np.log10(1 + np.maximum(0.0, 100 * means[:, games.index(g)])) for g, c in coefs.items())
+            out[key] = 10 ** f - 1
+        else:
+            out[key] = np.full(len(means), math.nan)
+    return out
+
+
+def bootstrap_replicates(runs: dict[str, np.ndarray], resamples: int = RESAMPLES,
+                         seed: int = BOOTSTRAP_SEED) -> dict[str, np.ndarray]:
+    """The bootstrap distribution of each metric of INTERVAL_METRICS for one agent: runs[game] = its per-run
+    Z; `resamples` stratified resamples (the runs of each game drawn with replacement, games kept) from
+    numpy's default_rng(seed), each scored as aggregate() scores the data -> {metric: (resamples,)}."""
+    return resample_metrics(stratified_resample(runs, resamples, np.random.default_rng(seed)))
+
+
+def percentile_interval(replicates: np.ndarray, confidence: float = CONFIDENCE) -> list[float]:
+    """The percentile bootstrap interval (rliable's default method): the (1-c)/2 and (1+c)/2 quantiles."""
+    tail = 100 * (1 - confidence) / 2
+    return [float(v) for v in np.percentile(replicates, [tail, 100 - tail])]
+
+
+def interval_estimates(scores: dict[str, dict[str, list[float]]], resamples: int = RESAMPLES,
+                       seed: int = BOOTSTRAP_SEED) -> dict[str, dict[str, list[float] | None]]:
+    """Per agent, per metric of INTERVAL_METRICS: the 95% stratified-bootstrap percentile interval [lo, hi],
+    or None where it is undefined: the metric itself is (Atari-10 without its games), or the agent has one
+    run per game (a scores CSV of means), whose resamples are all the data itself (a degenerate interval
+    that shows no seed variation, reported as n/a)."""
+    out = {}
+    for agent, games in scores.items():
+        runs = run_z(games)
+        if not runs or max(len(x) for x in runs.values()) < 2:
+            out[agent] = {m: None for m in INTERVAL_METRICS}
+            continue
+        reps = bootstrap_replicates(runs, resamples, seed)
+        out[agent] = {m: None if np.isnan(reps[m]).any() else percentile_interval(reps[m]) for m in INTERVAL_METRICS}
+    return out
+
+
+def _improvement_probabilities(x: dict[str, np.ndarray], y: dict[str, np.ndarray]) -> np.ndarray:
+    """x[game], y[game] = (R, n), (R, k) runs -> (R,) mean over games of the per-game Mann-Whitney P(X_m > Y_m)."""
+    per_game = []
+    for g in x:
+        a, b = x[g][:, :, None], y[g][:, None, :]
+        per_game.append(((a > b) + 0.5 * (a == b)).mean(axis=(1, 2)))
+    return np.mean(per_game, axis=0)
+
+
+def probability_of_improvement(x: dict[str, list[float]], y: dict[str, list[float]]) -> float:
+    """P(X > Y) as rliable defines it: for each game both agents have, P(X_m > Y_m) = the mean over all
+    N x K pairs (i, j) of runs of [x_i > y_j] + 0.5 [x_i == y_j] (the Mann-Whitney U statistic / NK); then
+    the mean over those games. x[game], y[game] = each agent's per-run scores (raw or Z: P is the same)."""
+    common = sorted(set(x) & set(y))
+    if not common:
+        return math.nan
+    return float(_improvement_probabilities({g: np.asarray(x[g], float)[None] for g in common},
+                                            {g: np.asarray(y[g], float)[None] for g in common})[0])
+
+
+def improvement_replicates(x: dict[str, list[float]], y: dict[str, list[float]], resamples: int = RESAMPLES,
+                           seed: int = BOOTSTRAP_SEED) -> np.ndarray:
+    """The bootstrap distribution of P(X > Y): within each common game, X's runs and Y's runs are resampled
+    with replacement, independently of each other (rliable's StratifiedIndependentBootstrap), from
+    default_rng(seed) -> (resamples,)."""
+    common = sorted(set(x) & set(y))
+    rng = np.random.default_rng(seed)
+    xr = stratified_resample({g: x[g] for g in common}, resamples, rng)
+    yr = stratified_resample({g: y[g] for g in common}, resamples, rng)
+    return _improvement_probabilities(xr, yr)
+
+
+def improvement_estimate(scores: dict[str, dict[str, list[float]]], a: str, b: str, resamples: int = RESAMPLES,
+                         seed: int = BOOTSTRAP_SEED) -> dict:
+    """P(A > B) over the known Atari games both have, with its 95% percentile interval (None when every
+    common game has one run of each: nothing to resample)."""
+    x, y = run_z(scores[a]), run_z(scores[b])
+    common = sorted(set(x) & set(y))
+    p = probability_of_improvement(x, y)
+    degenerate = all(len(x[g]) == 1 and len(y[g]) == 1 for g in common)
+    ci = None if degenerate else percentile_interval(improvement_replicates(x, y, resamples, seed))
+    return {"a": a, "b": b, "probability": None if math.isnan(p) else p, "ci": ci, "num_games": len(common)}
+
+
+def _fmt(x, digits, ci=None) -> str:
+    """`2.31`, or `2.31 [1.90, 2.75]` with an interval; `-` for an undefined value."""
+    if x is None or math.isnan(x):
+        return "-"
+    return f"{x:.{digits}f}" + (f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else "")
+
+
+def markdown_table(summary: dict[str, dict], intervals: dict[str, dict] | None = None) -> str:
+    """The aggregate table; with `intervals` (interval_estimates), each metric that has one is followed by
+    its 95% interval in brackets."""
     lines = ["| agent | games | median HNS | mean HNS | IQM HNS | Atari-10 (%) | Atari-3 (%) | > human |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for agent, s in summary.items():
-        lines.append(f"| {agent} | {s['num_games']} | {fmt(s['median_hns'], 2)} | {fmt(s['mean_hns'], 2)}"
-                     f" | {fmt(s['iqm_hns'], 2)} | {fmt(s['atari10_pct'], 0)} | {fmt(s['atari3_pct'], 0)}"
+        ci = (intervals or {}).get(agent, {})
+        cell = lambda m, digits: _fmt(s[m], digits, ci.get(m))  # noqa: E731
+        lines.append(f"| {agent} | {s['num_games']} | {cell('median_hns', 2)} | {cell('mean_hns', 2)}"
+                     f" | {cell('iqm_hns', 2)} | {cell('atari10_pct', 0)} | {cell('atari3_pct', 0)}"
                      f" | {s['games_above_human']} |")
     return "\n".join(lines)
 
 
-def report_text(scores: dict[str, dict[str, list[float]]], summary: dict[str, dict]) -> str:
+def intervals_note(summary: dict[str, dict], intervals: dict[str, dict], resamples: int, seed: int) -> str:
+    """What the brackets are, and which agents have none (one run per game)."""
+    single = [a for a, s in summary.items() if s["num_games"] and all(v is None for v in intervals[a].values())]
+    if len(single) == sum(1 for s in summary.values() if s["num_games"]):
+        return ("no intervals: one run per game (a table of means; a CSV with a seed column or a runs folder"
+                " gives 95% bootstrap intervals)")
+    note = (f"[lo, hi]: 95% stratified bootstrap interval (percentile method, {resamples} resamples of the runs"
+            f" within each game, seed {seed})")
+    if single:
+        note += f"; none for {', '.join(single)}: one run per game"
+    return note
+
+
+def improvement_line(est: dict) -> str:
+    """`P(A > B) = 0.71 [0.60, 0.80] over 57 games` (no brackets with one run per game of each)."""
+    if est["probability"] is None:
+        return f"P({est['a']} > {est['b']}): no common game with random/human scores"
+    ci = est["ci"]
+    text = f"P({est['a']} > {est['b']}) = {_fmt(est['probability'], 2, ci)} over {est['num_games']} games"
+    return text + ("" if ci else " (one run per game: no interval)")
+
+
+def report_text(scores: dict[str, dict[str, list[float]]], summary: dict[str, dict],
+                intervals: dict[str, dict] | None = None) -> str:
     """The aggregate table, then raw mean scores of games that cannot be normalized (CartPole)."""
-    text = markdown_table(summary)
+    text = markdown_table(summary, intervals)
     unknown = sorted({g for games in scores.values() for g in games} - set(RANDOM_HUMAN))
     if unknown:
         means = per_game_means(scores)
@@ -401,6 +578,60 @@ def plot_improvement(z: dict[str, dict[str, float]], a: str, b: str, path: Path)
     plt.close(fig)
 
 
+def plot_intervals(summary: dict[str, dict], intervals: dict[str, dict], path: Path) -> None:
+    """One panel per metric (those some agent has), one row per agent: the point estimate and its 95%
+    interval as a bar (a point alone where the interval is n/a)."""
+    plt = _pyplot()
+    metrics = [m for m in INTERVAL_METRICS if any(not math.isnan(s[m]) for s in summary.values())]
+    agents = list(summary)
+    fig, axes = plt.subplots(1, len(metrics), figsize=(2.8 * len(metrics) + 1.5, 0.45 * len(agents) + 1.4),
+                             squeeze=False, sharey=True)
+    for ax, m in zip(axes[0], metrics):
+        for row, agent in enumerate(agents):
+            point, ci = summary[agent][m], intervals[agent][m]
+            color = f"C{row % 10}"
+            if ci:
+                ax.hlines(row, ci[0], ci[1], color=color, lw=6, alpha=0.5)
+            if not math.isnan(point):
+                ax.plot([point], [row], "|", color="black", ms=14, mew=2)
+        ax.set(title=METRIC_NAMES[m], yticks=range(len(agents)), ylim=(-0.6, len(agents) - 0.4))
+        ax.grid(axis="x", alpha=0.3)
+    axes[0][0].set_yticklabels(agents)
+    axes[0][0].invert_yaxis()
+    fig.suptitle("point estimate (|) and 95% stratified bootstrap interval", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_improvement_probability(est: dict, path: Path) -> None:
+    """P(A > B) with its 95% interval on [0, 1], 0.5 (no difference) dashed."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 1.6))
+    if est["ci"]:
+        ax.hlines(0, *est["ci"], color="C0", lw=8, alpha=0.5, label="95% interval")
+    ax.plot([est["probability"]], [0], "|", color="black", ms=18, mew=2)
+    ax.axvline(0.5, ls="--", lw=0.8, color="gray")
+    ax.set(xlim=(0, 1), yticks=[0], yticklabels=[f"P({est['a']} > {est['b']})"],
+           xlabel=f"probability of improvement ({est['num_games']} games)")
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def seed_interval(curves: np.ndarray, resamples: int = RESAMPLES, rng: np.random.Generator | None = None,
+                  confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray]:
+    """curves = (seeds, bins) -> the 95% percentile bootstrap interval of the mean over seeds at each bin
+    (the seeds resampled with replacement, the same draw for every bin)."""
+    rng = np.random.default_rng(BOOTSTRAP_SEED) if rng is None else rng
+    idx = rng.integers(0, len(curves), size=(resamples, len(curves)))
+    means = curves[idx].mean(axis=1)  # (resamples, bins)
+    tail = 100 * (1 - confidence) / 2
+    lo, hi = np.percentile(means, [tail, 100 - tail], axis=0)
+    return lo, hi
+
+
 def _binned(steps, values, edges) -> np.ndarray:
     """Mean return per step bin; empty bins interpolated so that all seeds share one grid."""
     idx = np.clip(np.digitize(steps, edges) - 1, 0, len(edges) - 2)
@@ -410,16 +641,19 @@ def _binned(steps, values, edges) -> np.ndarray:
     return np.interp(centers, centers[ok], sums[ok] / counts[ok])
 
 
-def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False) -> None:
-    """One panel per game, one line per agent: mean over seeds, band = min..max over seeds.
+def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False, resamples: int = RESAMPLES,
+                seed: int = BOOTSTRAP_SEED) -> None:
+    """One panel per game, one line per agent: mean over seeds, band = its 95% bootstrap interval over
+    seeds at each bin (seed_interval, from default_rng(seed); none with one seed).
 
     Returns are human-normalized for known Atari games (game scores with `raw`, beside the random and
     human scores), raw otherwise; each run is averaged in `bins` step bins up to the shortest of its
-    agent's runs, so seeds align."""
+    agent's runs, so seeds align. Runs without a logged curve are left out."""
     plt = _pyplot()
+    rng = np.random.default_rng(seed)
     by_game: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for r in runs:
-        if len(r["steps"]):  # a run scored on its final evaluation may have no curve
+        if len(r["steps"]):
             by_game[r["game"]][r["label"]].append(r)
     if not by_game:
         return
@@ -439,7 +673,8 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False)
                 curves = normalize(game, curves)
             x = (edges[1:] + edges[:-1]) / 2
             line, = ax.plot(x, curves.mean(0), label=f"{label} ({len(agent_runs)} seeds)")
-            ax.fill_between(x, curves.min(0), curves.max(0), color=line.get_color(), alpha=0.2)
+            if len(curves) > 1:
+                ax.fill_between(x, *seed_interval(curves, resamples, rng), color=line.get_color(), alpha=0.2)
         for i, step in enumerate(sorted({s for r in runs_of_game for s in r["resumed_at"]})):
             ax.axvline(step, ls=":", lw=0.8, color="tab:red", label=None if i else "resumed")
         if known and raw:
@@ -452,7 +687,7 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False)
     for ax in axes.flat[:len(games)] if raw else axes.flat[:1]:
         ax.legend(fontsize=7)
     tags = sorted({r.get("curve_tag", r["tag"]) for r in runs if len(r["steps"])})
-    fig.suptitle(f"{', '.join(tags)} (mean over seeds, band: min to max)", fontsize=10)
+    fig.suptitle(f"{', '.join(tags)} (mean over seeds, band: its 95% bootstrap interval over seeds)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -471,7 +706,15 @@ def main(argv=None) -> None:
                    help="which returns of a run are scored (default: those its script's reference reports)")
     p.add_argument("--raw", action="store_true",
                    help="learning curves in game scores, with each game's random and human scores drawn")
+    p.add_argument("--resamples", type=int, default=RESAMPLES,
+                   help=f"stratified bootstrap resamples for the 95%% intervals (default {RESAMPLES})")
+    p.add_argument("--bootstrap-seed", type=int, default=BOOTSTRAP_SEED,
+                   help=f"seed of the bootstrap's random draws (default {BOOTSTRAP_SEED}: the same report each time)")
+    p.add_argument("--csv-runs-out", type=Path,
+                   help="write the per-run table (one row per game and seed: game,seed,agents...) as CSV")
     args = p.parse_args(argv)
+    if args.resamples < 1:
+        p.error("--resamples must be 1 or more")
 
     if args.source.is_dir():
         runs = read_runs(args.source, args.returns)
@@ -482,25 +725,41 @@ def main(argv=None) -> None:
     else:
         runs, scores = [], read_scores_csv(args.source)
     summary = aggregate(scores)
-    print(report_text(scores, summary))
+    intervals = interval_estimates(scores, args.resamples, args.bootstrap_seed)
+    z = normalized(scores)
+    pair = args.compare or [a for a in z if z[a]][:2]
+    if args.compare and not all(z.get(a) for a in pair):
+        raise SystemExit(f"--compare: agents with normalized scores are {[a for a in z if z[a]]}")
+    poi = improvement_estimate(scores, *pair, args.resamples, args.bootstrap_seed) if len(pair) == 2 else None
+    print(report_text(scores, summary, intervals))
+    print("\n" + intervals_note(summary, intervals, args.resamples, args.bootstrap_seed))
+    if poi:
+        print(improvement_line(poi))
     if args.csv_out:
         write_scores_csv(scores, args.csv_out)
+    if args.csv_runs_out:
+        write_scores_csv(scores, args.csv_runs_out, per_seed=True)
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        z = normalized(scores)
         # strict JSON has no NaN: undefined metrics (e.g. Atari-10 without its games) become null
         strict = {a: {k: None if v != v else v for k, v in s.items()} for a, s in summary.items()}
-        payload = {"summary": strict, "normalized": z, "raw_mean": per_game_means(scores)}
+        payload = {"summary": strict, "intervals": intervals,
+                   "bootstrap": {"confidence": CONFIDENCE, "method": "percentile", "resamples": args.resamples,
+                                 "seed": args.bootstrap_seed,
+                                 "resampling": "stratified: the runs of each game, with replacement"},
+                   "probability_of_improvement": poi, "normalized": z, "raw_mean": per_game_means(scores)}
         (args.out / "summary.json").write_text(json.dumps(payload, indent=2) + "\n")
         if any(z.values()):
             plot_profile(z, args.out / "score_profile.png")
-        pair = args.compare or [a for a in z if z[a]][:2]
-        if args.compare and not all(z.get(a) for a in pair):
-            raise SystemExit(f"--compare: agents with normalized scores are {[a for a in z if z[a]]}")
+            plot_intervals({a: s for a, s in summary.items() if s["num_games"]}, intervals,
+                           args.out / "intervals.png")
         if len(pair) == 2:
             plot_improvement(z, *pair, args.out / f"improvement_{pair[0]}_vs_{pair[1]}.png")
+            if poi["probability"] is not None:
+                plot_improvement_probability(poi, args.out / f"probability_of_improvement_{pair[0]}_vs_{pair[1]}.png")
         if runs:
-            plot_curves(runs, args.out / "learning_curves.png", raw=args.raw)
+            plot_curves(runs, args.out / "learning_curves.png", raw=args.raw, resamples=args.resamples,
+                        seed=args.bootstrap_seed)
         print(f"\nwrote {args.out}/")
 
 
