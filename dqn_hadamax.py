@@ -190,16 +190,14 @@ class VecEnv:
         self.relaunch_actions = np.zeros(0, dtype=np.int64)
         self.relaunch = relaunch
         if self.is_atari:
-            from ale_py import ALEInterface, Action, LoggerMode, roms
+            from ale_py import ALEInterface, Action, LoggerMode
             from ale_py.vector_env import AtariVectorEnv
 
+            ALEInterface.setLoggerMode(LoggerMode.Error)
             self.envs = AtariVectorEnv(
                 rom, num_envs, life_loss_info=life_loss, autoreset_mode="SameStep", **ATARI_SETTINGS
             )
-            ALEInterface.setLoggerMode(LoggerMode.Error)
-            ale = ALEInterface()
-            ale.loadROM(roms.get_rom_path(rom))
-            minimal_actions = list(ale.getMinimalActionSet())
+            minimal_actions = list(self.envs.ale.get_action_set())  # full_action_space=False: the minimal set
             # envpool's Reset after a life loss (atari_env.h:168-199) acts 1-30 NOOP frames, or 0-29 and one FIRE
             # frame, in one step; one 4-frame step of NOOP or FIRE is the nearest a frameskip-4 vector env
             # can play. CleanRL's EpisodicLifeEnv.reset steps NOOP once; FireResetEnv.reset then steps FIRE, 2.
