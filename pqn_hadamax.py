@@ -1115,6 +1115,8 @@ if __name__ == "__main__":
         sys.exit()
 
     # Training and greedy eval envs share one vector (the eval ones are the last num_eval_envs).
+    if atari_rom(args.env_id):  # ale-py builds its envs one at a time, each loading the ROM (benchmarks/startup.md)
+        print(f"building {args.num_envs + args.num_eval_envs} {args.env_id} envs ...", flush=True)
     envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed, relaunch=RELAUNCH)
     obs_shape = envs.single_observation_space.shape
     encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
