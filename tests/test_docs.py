@@ -79,7 +79,7 @@ def broken_links(path: pathlib.Path) -> list[str]:
 SCRIPTS = sorted(p.name for p in ROOT.glob("*_hadamax.py"))
 COMMAND = re.compile(r"^(?:\w+=\S+\s+)*python\s+((?:[\w-]+/)*[\w-]+\.py)(?=\s|$)(.*)$")
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
-OTHER_PROGRAMS_FLAGS = {"--help", "--logdir", "--target", "--no-deps"}  # argparse/tyro's own, `tensorboard --logdir runs`, `pip install --target DIR --no-deps`
+OTHER_PROGRAMS_FLAGS = {"--help", "--logdir", "--target", "--no-deps", "--native"}  # argparse/tyro's own, `tensorboard --logdir runs`, `pip install --target DIR --no-deps`, `py-spy record --native`
 
 
 @functools.cache
