@@ -365,6 +365,33 @@ def test_sweep_resumes_a_run_from_its_checkpoint(tmp_path, fake_script):
     assert [ln.split(" ")[1] for ln in log.read_text().splitlines() if ln.startswith("sweep.py:")] == ["starting", "resuming"]
 
 
+def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path, fake_script):
+    script, _, _ = fake_script
+    grid = ["--name", "c", "--scripts", script, "--games", "CartPole-v1", "--seeds", 1, 2]
+    flags = ["--", "--total-timesteps", 80]
+    (tmp_path / "crash_after_checkpoint").touch()  # one run crashes after its checkpoint, then resumes
+    assert sweep(tmp_path, *grid, "--results", tmp_path / "results", *flags, check=False).returncode == 1
+    assert len(list((tmp_path / "results").iterdir())) == 1  # the run that finished, at once
+    sweep(tmp_path, *grid, "--results", tmp_path / "results", *flags)
+    runs = sorted((tmp_path / "sweeps" / "c").iterdir())
+    assert sorted(d.name for d in (tmp_path / "results").iterdir()) == [d.name for d in runs]
+    for run_dir in runs:
+        copy = tmp_path / "results" / run_dir.name
+        done = json.loads((copy / "done.json").read_text())
+        assert done == json.loads((run_dir / "done.json").read_text())
+        assert len(done["load_avg_start"]) == 3 and len(done["load_avg_end"]) == 3 and done["wall_s"] >= 0
+        tb_name = Path(done["tb_run"]).name
+        assert sorted(f.name for f in (copy / tb_name).iterdir()) == sorted(
+            f.name for f in Path(done["tb_run"]).iterdir() if f.suffix != ".pt")
+        assert not list(copy.rglob("*.pt")) and (copy / "log.txt").read_text() == (run_dir / "log.txt").read_text()
+    assert any(Path(done["tb_run"], "checkpoint.pt").exists() for done in
+               (json.loads((d / "done.json").read_text()) for d in runs))  # there was a checkpoint to leave out
+    # runs finished before --results was given are copied when it is
+    sweep(tmp_path, *grid, "--results", tmp_path / "later", *flags)
+    assert sorted(d.name for d in (tmp_path / "later").iterdir()) == [d.name for d in runs]
+    assert ar.runs_to_scores(ar.read_runs(tmp_path / "later")) == {"fake_agent_hadamax": {"CartPole": [100.0, 200.0]}}
+
+
 def test_last_line_skips_blank_and_box_drawing_lines(tmp_path):
     import sweep as sw
 

@@ -12,7 +12,9 @@ the same command finds the same folders again. A run that exited 0 leaves `done.
 settings, its TensorBoard run folder and its final score, see atari_report.py); rerunning the
 sweep skips those runs. Every other run continues from its checkpoint where it left one (pass the
 scripts' --checkpoint-every among the flags) and starts afresh otherwise (its partial `runs/` is
-deleted). The script's output is appended to `{run_id}/log.txt`.
+deleted). The script's output is appended to `{run_id}/log.txt`. With --results DIR, each run's
+TensorBoard files (no checkpoints, no models), done.json (with its wall time and the load average at
+its start and end) and log.txt are copied to DIR/{run_id}/ as soon as it ends, to be committed.
 
 --games takes a preset (atari10, atari3, atari57) or a comma list: game names become
 `--env-id-format` ids (`Pong` -> `Pong-v5`); entries that already look like env ids
@@ -111,7 +113,7 @@ def run_one(spec: dict) -> dict:
     else:
         shutil.rmtree(run_dir / "runs", ignore_errors=True)  # leftovers of an attempt killed before its first checkpoint
         cmd = command(spec)
-    start = time.time()
+    start, load_start = time.time(), os.getloadavg()
     with open(run_dir / "log.txt", "a") as log:  # appended: the log of a resumed run keeps its earlier attempts
         log.write(f"sweep.py: {'resuming from ' + str(checkpoints[0]) if checkpoints else 'starting'}\n")
         log.flush()
@@ -125,11 +127,30 @@ def run_one(spec: dict) -> dict:
         raise RuntimeError(f"{spec['run_id']}: {len(tb_runs)} TensorBoard runs in {run_dir / 'runs'}, expected one")
     run = atari_report.read_run(tb_runs[0])
     result = {**spec, "tb_run": str(tb_runs[0]), "label": run["label"], "game": run["game"],
-              "score_tag": run["tag"], "final_score": run["final"], "wall_s": round(time.time() - start, 1)}
+              "score_tag": run["tag"], "final_score": run["final"], "wall_s": round(time.time() - start, 1),
+              # the wall time of a resumed run is that of its last attempt; the load says what it ran beside
+              "load_avg_start": [round(x, 2) for x in load_start], "load_avg_end": [round(x, 2) for x in os.getloadavg()]}
     tmp = marker.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=2) + "\n")
     tmp.replace(marker)  # atomic: a marker is either complete or absent
+    if spec.get("results_dir"):
+        save_results(result)
     return result
+
+
+def save_results(done: dict) -> None:
+    """Copies a finished run's TensorBoard folder (without checkpoints and models), done.json and log.txt
+    to {results_dir}/{run_id}/, small enough to commit; a copy that exists is kept."""
+    dest = Path(done["results_dir"]) / done["run_id"]
+    if dest.exists():
+        return
+    tmp = dest.with_name(dest.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tb_run = Path(done["tb_run"])
+    shutil.copytree(tb_run, tmp / tb_run.name, ignore=shutil.ignore_patterns("*.pt", "*.tmp"))
+    for name in ("done.json", "log.txt"):
+        shutil.copy2(Path(done["run_dir"]) / name, tmp / name)
+    tmp.rename(dest)  # whole or absent
 
 
 def requeue_and_wait(spec: dict, signum: int) -> None:
@@ -263,6 +284,8 @@ def sweep(argv: list[str]) -> int:
     p.add_argument("--launcher", choices=["local", "submitit", "submitit-local"], default="local")
     p.add_argument("--workers", type=int, default=1, help="parallel runs for --launcher local")
     p.add_argument("--dry-run", action="store_true", help="print the commands of unfinished runs and stop")
+    p.add_argument("--results", type=Path, help="copy each finished run's TensorBoard files (no checkpoints or "
+                   "models), done.json and log.txt to RESULTS/{run_id}/ as soon as it ends, e.g. to commit them")
     g = p.add_argument_group("submitit")
     g.add_argument("--timeout-min", type=int, default=24 * 60, help="time limit of one run's job")
     g.add_argument("--cpus-per-task", type=int, default=8, help="CPUs of one run")
@@ -273,7 +296,13 @@ def sweep(argv: list[str]) -> int:
     args = p.parse_args(argv)
 
     specs = run_specs(args, extra)
+    if args.results:
+        for s in specs:
+            s["results_dir"] = str(args.results.resolve())
     todo = [s for s in specs if not (Path(s["run_dir"]) / "done.json").exists()]
+    for s in specs:
+        if args.results and s not in todo:  # runs finished before --results was given
+            save_results(json.loads((Path(s["run_dir"]) / "done.json").read_text()) | {"results_dir": s["results_dir"]})
     print(f"sweep {args.name}: {len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to run",
           flush=True)
     if args.dry_run:
