@@ -246,6 +246,20 @@ def test_a_bad_resume_file_is_refused_in_one_line(tmp_path, script, kind):
     assert (f"written by {writer}" if kind == "foreign" else "not a readable checkpoint") in line
 
 
+@pytest.mark.parametrize("native", [True, False])
+def test_bf16_on_a_cpu_without_bf16_instructions_warns(monkeypatch, capsys, native):
+    """oneDNN emulates bf16 on a CPU without AVX512-BF16 or AMX (an AVX2 AMD EPYC ran Nature-PQN at 66 agent
+    steps/s in bf16, 213 in fp32): --precision bf16 says so there, and only there."""
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: native)
+    cpu = torch.device("cpu")
+    assert pqn.set_precision("bf16", cpu, True) == "fp32 (no TF32 on the CPU), network under bf16 autocast"
+    err = capsys.readouterr().err
+    assert ("warning: --precision bf16 on a CPU without bf16 instructions" in err) == (not native)
+    for precision in ("fp32", "tf32"):
+        pqn.set_precision(precision, cpu, True)
+        assert capsys.readouterr().err == ""
+
+
 def test_precision_sets_tf32_on_a_gpu_and_leaves_the_cpu_alone():
     """tf32 (the default) and bf16 allow TensorFloat-32 matmuls and convs on CUDA, fp32 asks for strict IEEE;
     on the CPU nothing is set. cuDNN autotunes (cudnn.benchmark) only on a GPU without --torch-deterministic.
