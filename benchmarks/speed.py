@@ -177,6 +177,19 @@ def apply_precision(precision: str, device) -> None:
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = mode == "tf32"
 
 
+MATMUL_PROBE_S = 1.0  # the peak's matmul size is the largest that a probe says takes under this
+
+
+def peak_matmul_size(probe_s: float, largest: int) -> int:
+    """The size of the peak's matmuls: the largest (halving from `largest`, down to 256) whose product a
+    256 x 256 probe that took probe_s puts under MATMUL_PROBE_S. A CPU without bf16 instructions emulates
+    bf16 at about 1 GFLOP/s, where one 2048^3 product takes half a minute."""
+    n = largest
+    while n > 256 and probe_s * (n / 256) ** 3 > MATMUL_PROBE_S:
+        n //= 2
+    return n
+
+
 def worker_peak(spec, _env_id, _sizes) -> dict:
     """Best-of matmul throughput (GFLOP/s) per precision, the ceiling the % peak columns use: fp32 and
     bf16 on the CPU; on CUDA fp32 (strict), tf32 and bf16."""
@@ -187,13 +200,21 @@ def worker_peak(spec, _env_id, _sizes) -> dict:
     if device.type == "cuda":
         precisions.insert(1, ("tf32", torch.float32))
     out = {}
-    n = 8192 if device.type == "cuda" else 2048
     for name, dtype in precisions:
         apply_precision(name, device)
+        n = 8192 if device.type == "cuda" else 2048
+        probe = torch.randn(256, 256, dtype=dtype, device=device)
+        probe @ probe
+        sync(device)
+        start = time.perf_counter()
+        probe @ probe
+        sync(device)
+        probe_s = time.perf_counter() - start
+        n = peak_matmul_size(probe_s, n)
         a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
         for _ in range(3):
             a @ b
-        best = float("inf")
+        best, timed_s = float("inf"), 0.0
         for _ in range(10):
             sync(device)
             start = time.perf_counter()
@@ -201,6 +222,9 @@ def worker_peak(spec, _env_id, _sizes) -> dict:
                 a @ b
             sync(device)
             best = min(best, (time.perf_counter() - start) / 4)
+            timed_s += 4 * best
+            if timed_s > 10 * MATMUL_PROBE_S:
+                break
         out[name] = 2 * n**3 / best / 1e9
     return out
 

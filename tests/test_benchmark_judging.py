@@ -33,6 +33,15 @@ def test_steady_conditions_pass():
     assert speed.judge_conditions(PEAK, {"fp32": 90.0, "bf16": 420.0}, IDLE, [1.9, 1.0, 0.5], 2, 0.02) == []
 
 
+def test_the_peak_matmul_shrinks_where_a_precision_is_emulated():
+    # fp32 on a 2-core CPU (a 256 product in 0.3 ms, ~110 GFLOP/s), bf16 emulated there (26 ms), a GPU's
+    # probe that is all launch latency, and a probe slower than the limit
+    assert speed.peak_matmul_size(0.3e-3, 2048) == 2048
+    assert speed.peak_matmul_size(26e-3, 2048) == 512
+    assert speed.peak_matmul_size(20e-6, 8192) == 8192
+    assert speed.peak_matmul_size(2.0, 2048) == 256
+
+
 def test_peaks_that_disagree_are_named():
     (warning,) = speed.judge_conditions(PEAK, {"fp32": 40.0, "bf16": 390.0}, IDLE, IDLE, 2, 0.0)
     assert "fp32" in warning and "100 GFLOP/s before" in warning and "40 after" in warning and "60.0%" in warning
