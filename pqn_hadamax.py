@@ -730,8 +730,8 @@ def set_precision(precision: str, device: torch.device, deterministic: bool) -> 
         float32 = "fp32 (no TF32 on the CPU)"
         if precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
             # Measured on an AVX2-only AMD EPYC: Nature-PQN made 66 agent steps/s in bf16, 213 in fp32.
-            print("warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN emulates "
-                  "them, and a run is several times slower than in fp32 here", file=sys.stderr)
+            print("warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
+                  "emulates bf16, and a run is several times slower than in fp32 here", file=sys.stderr)
     return f"{float32}, network under bf16 autocast" if precision == "bf16" else float32
 
 
