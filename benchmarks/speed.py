@@ -202,7 +202,6 @@ def worker_peak(spec, _env_id, _sizes) -> dict:
     out = {}
     for name, dtype in precisions:
         apply_precision(name, device)
-        n = 8192 if device.type == "cuda" else 2048
         probe = torch.randn(256, 256, dtype=dtype, device=device)
         probe @ probe
         sync(device)
@@ -210,7 +209,7 @@ def worker_peak(spec, _env_id, _sizes) -> dict:
         probe @ probe
         sync(device)
         probe_s = time.perf_counter() - start
-        n = peak_matmul_size(probe_s, n)
+        n = peak_matmul_size(probe_s, 8192 if device.type == "cuda" else 2048)
         a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
         for _ in range(3):
             a @ b
@@ -221,8 +220,8 @@ def worker_peak(spec, _env_id, _sizes) -> dict:
             for _ in range(4):
                 a @ b
             sync(device)
-            best = min(best, (time.perf_counter() - start) / 4)
-            timed_s += 4 * best
+            elapsed = time.perf_counter() - start
+            best, timed_s = min(best, elapsed / 4), timed_s + elapsed
             if timed_s > 10 * MATMUL_PROBE_S:
                 break
         out[name] = 2 * n**3 / best / 1e9
