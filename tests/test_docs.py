@@ -26,6 +26,8 @@ HEADING = re.compile(r"^ {0,3}(#{1,6})[ \t]+(.*?)[ \t]*#*[ \t]*$", re.M)
 SCHEME = re.compile(r"^[a-z][a-z0-9+.-]*:", re.I)
 # paths into the repository named in prose or commands (`tests/test_x.py`, `python tools/sweep.py ...`)
 REPO_PATH = re.compile(r"(?<![\w./{}-])((?:tests|tools|benchmarks|results|docs)/[\w./-]*|\w+_hadamax\.py)(?![\w{}])")
+# a command's output folder (`--results results/runs/atari3`) exists only once the command has run
+OUTPUT_FLAG = re.compile(r"--(?:results|out|root|csv-out|csv-runs-out)[ =]$")
 
 
 def without_code(text: str) -> str:
@@ -153,12 +155,25 @@ def test_every_relative_link_and_image_resolves(path):
 
 
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def missing_paths(text: str) -> list[str]:
+    """Repository paths the text names that do not exist, except the output folders of its commands."""
+    return sorted({m.group(1).rstrip(".") for m in REPO_PATH.finditer(text)
+                   if not OUTPUT_FLAG.search(text[max(0, m.start() - 20):m.start()])
+                   and not (ROOT / m.group(1).rstrip(".")).exists()})
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
 def test_every_repository_path_named_exists(path):
     """Paths in prose, code spans and commands (`tools/sweep.py`, `results/runs/pong_pqn_2M`) exist;
     from docs/ a path is named from the repository root, as the commands run there."""
-    missing = sorted({m.group(1).rstrip(".") for m in REPO_PATH.finditer(path.read_text())
-                      if not (ROOT / m.group(1).rstrip(".")).exists()})
+    missing = missing_paths(path.read_text())
     assert not missing, f"{path.name} names paths that do not exist: {missing}"
+
+
+def test_the_path_checker_allows_only_a_commands_output_folder_to_be_missing():
+    text = ("`tools/sweep.py --results results/runs/not_yet` then `python tools/atari_report.py "
+            "results/runs/not_yet --out results/report_not_yet` and `tools/no_such_tool.py`")
+    assert missing_paths(text) == ["results/runs/not_yet", "tools/no_such_tool.py"]
 
 
 def test_the_readme_indexes_every_page():
