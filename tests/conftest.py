@@ -21,6 +21,55 @@ def run_script(script: str, *flags: str, cwd: pathlib.Path, timeout: float = 600
     return proc
 
 
+# Runs a script once per flag set, each in a forked child of one process that imported the heavy
+# modules once: a child is a fresh run of the script as `python SCRIPT FLAGS` in its own folder (its exit
+# status, its stderr), at a fraction of a second instead of the two seconds of a new interpreter.
+_FORKED_RUNS = r"""
+import json, os, runpy, signal, sys, time, traceback
+import numpy, torch, gymnasium, tyro, torch.utils.tensorboard  # what every script imports first
+script, cases, timeout = json.load(sys.stdin)
+for folder, flags in cases:
+    pid = os.fork()
+    if pid == 0:
+        os.chdir(folder)
+        for fd, name in ((1, "stdout.txt"), (2, "stderr.txt")):
+            os.dup2(os.open(name, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
+        sys.argv, code = [script, *flags], 0
+        try:
+            runpy.run_path(script, run_name="__main__")
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else (print(e.code, file=sys.stderr) or 1))
+        except BaseException:
+            traceback.print_exc()
+            code = 1
+        sys.stdout.flush(), sys.stderr.flush()
+        os._exit(code)
+    deadline = time.monotonic() + timeout
+    while (ended := os.waitpid(pid, os.WNOHANG))[0] == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    if ended[0] == 0:  # a run that was not refused trains on: stop it, as subprocess.run's timeout would
+        os.kill(pid, signal.SIGKILL)
+        ended = os.waitpid(pid, 0)
+    with open(os.path.join(folder, "code.txt"), "w") as f:
+        f.write(str(os.waitstatus_to_exitcode(ended[1])))
+"""
+
+
+def run_script_many(script: str, flag_sets: list[list[str]], cwd: pathlib.Path, timeout: float = 120):
+    """run_script(script, *flags, cwd=cwd / str(i), timeout=timeout, check=False) for each flag set i, in
+    one process; a run past its timeout is killed (exit -9)."""
+    folders = []
+    for i, flags in enumerate(flag_sets):
+        (cwd / str(i)).mkdir(parents=True)
+        folders.append([str(cwd / str(i)), list(flags)])
+    subprocess.run([sys.executable, "-c", _FORKED_RUNS], input=json.dumps([str(ROOT / script), folders, timeout]),
+                   text=True, check=True, timeout=30 + timeout * len(folders))
+    return [subprocess.CompletedProcess([script, *flags], int((pathlib.Path(f) / "code.txt").read_text()),
+                                        (pathlib.Path(f) / "stdout.txt").read_text(),
+                                        (pathlib.Path(f) / "stderr.txt").read_text())
+            for f, flags in folders]
+
+
 def read_run(cwd: pathlib.Path) -> tuple[pathlib.Path, dict[str, list[tuple[int, float]]]]:
     """The single run folder under cwd/runs and its scalars as {tag: [(step, value), ...]}."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator

@@ -159,8 +159,8 @@ def test_greedy_eval_envs_of_an_untrained_network_do_not_stall_in_breakout():
     net = pqn.QNetwork(pqn.make_encoder(envs.single_observation_space.shape), envs.num_actions)
     obs, lengths = envs.reset(), {}
     for _ in range(2_000):
-        with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16):
-            actions = net(torch.as_tensor(obs)).float().argmax(1).numpy()
+        with torch.inference_mode():  # fp32: bf16 is emulated, 50x slower, on a CPU without bf16 instructions
+            actions = net(torch.as_tensor(obs)).argmax(1).numpy()
         obs, _, _, _, _, (ended, _, game_lengths), _ = envs.step(actions)
         lengths.update((int(i), int(n)) for i, n in zip(ended, game_lengths) if i not in lengths)
         if len(lengths) == 8:

@@ -224,14 +224,53 @@ SHARED_BAD_INPUT = [
 ]
 
 
-@pytest.mark.parametrize("script, flags, message",
-                         [(s, f, m) for s, cases in BAD_INPUT.items() for f, m in cases + SHARED_BAD_INPUT])
-def test_bad_input_is_refused_in_one_line(tmp_path, script, flags, message):
-    from conftest import refusal, run_script
+@pytest.fixture(scope="module")
+def refused_runs(tmp_path_factory):
+    """{script: [(process, its folder) per case of BAD_INPUT[script] + SHARED_BAD_INPUT]}, each script's cases
+    run once, on the first test that asks (conftest.run_script_many: one interpreter, a fork per case)."""
+    from conftest import run_script_many
 
-    proc = run_script(script, "--no-cuda", *flags, cwd=tmp_path, timeout=120, check=False)
+    runs = {}
+
+    def of(script):
+        if script not in runs:
+            folder = tmp_path_factory.mktemp(script.removesuffix(".py"))
+            cases = [["--no-cuda", *flags] for flags, _ in BAD_INPUT[script] + SHARED_BAD_INPUT]
+            runs[script] = list(zip(run_script_many(script, cases, folder), sorted(folder.iterdir(), key=lambda p: int(p.name))))
+        return runs[script]
+    return of
+
+
+@pytest.mark.parametrize("script, case, flags, message",
+                         [(s, i, f, m) for s, cases in BAD_INPUT.items() for i, (f, m) in enumerate(cases + SHARED_BAD_INPUT)])
+def test_bad_input_is_refused_in_one_line(refused_runs, script, case, flags, message):
+    from conftest import refusal
+
+    proc, folder = refused_runs(script)[case]
+    assert proc.args[1:] == ["--no-cuda", *flags]
     assert message in refusal(proc)
-    assert not (tmp_path / "runs").exists()  # refused before anything was built
+    assert not (folder / "runs").exists()  # refused before anything was built
+
+
+def test_run_script_many_gives_what_separate_runs_give(tmp_path):
+    """The forked runs that the refusal tests use: the exit status, the stderr and the folder of a separate
+    `python SCRIPT FLAGS`, for a refusal, a tyro error and a run that completes, and a hung run killed."""
+    from conftest import run_script, run_script_many
+
+    cases = [["--no-cuda", "--eval-epsilon", "1.5"], ["--no-such-flag"],
+             ["--env-id", "CartPole-v1", "--no-cuda", "--total-timesteps", "64", "--num-envs", "2", "--num-steps", "4",
+              "--num-minibatches", "1", "--num-eval-envs", "1"]]
+    forked = run_script_many("pqn_hadamax.py", cases, tmp_path / "forked")
+    for i, (flags, proc) in enumerate(zip(cases, forked)):
+        (tmp_path / f"alone{i}").mkdir()
+        alone = run_script("pqn_hadamax.py", *flags, cwd=tmp_path / f"alone{i}", check=False)
+        assert proc.returncode == alone.returncode, (flags, proc.stderr, alone.stderr)
+        assert proc.stderr.replace(str(tmp_path / "forked" / str(i)), "X") == \
+            alone.stderr.replace(str(tmp_path / f"alone{i}"), "X"), flags
+        assert (tmp_path / "forked" / str(i) / "runs").exists() == (tmp_path / f"alone{i}" / "runs").exists()
+    assert [p.returncode for p in forked[:2]] == [1, 2] and forked[2].returncode == 0
+    (hung,) = run_script_many("pqn_hadamax.py", [["--env-id", "CartPole-v1", "--no-cuda"]], tmp_path / "hung", timeout=3)
+    assert hung.returncode == -9
 
 
 @pytest.mark.parametrize("kind", ["foreign", "corrupt"])
