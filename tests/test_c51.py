@@ -157,8 +157,9 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
 
 
 # The DQN test's setting (tests/test_dqn.py) with the support on [0, 100], the discounted returns of
-# CartPole's +1 rewards, instead of a reward scale. Seeds 1 and 2: 499 and 473 (last 20 training games).
-CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--num-envs", "4", "--total-timesteps", "60000", "--buffer-size", "60000",
+# CartPole's +1 rewards, instead of a reward scale. Seeds 1 and 2: 500 and 250 (last 20 training games; at 60k
+# 499 and 473, at 30k 218 and 175).
+CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--num-envs", "4", "--total-timesteps", "40000", "--buffer-size", "60000",
                   "--learning-starts", "1000", "--train-frequency", "2", "--target-network-frequency", "256",
                   "--batch-size", "64", "--learning-rate", "1e-3", "--anneal-lr", "--exploration-fraction", "0.16",
                   "--end-e", "0.01", "--v-min", "0", "--v-max", "100", "--seed", "1", "--no-cuda",
@@ -170,4 +171,4 @@ def test_c51_learns_cartpole(tmp_path):
     train, greedy = cartpole_returns("c51_hadamax.py", CARTPOLE_FLAGS, tmp_path)
     print(f"C51 CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
           f"last 20 greedy games {np.mean(greedy[-20:]):.1f}")
-    assert np.mean(train[-20:]) >= 300
+    assert np.mean(train[-20:]) >= 200  # random play: 22

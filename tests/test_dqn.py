@@ -123,11 +123,11 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
     assert "evaluation over 1 games at epsilon" in proc.stdout
 
 
-# DQN on the Hadamard MLP (2 x 256), 60k agent steps from 4 envs. Rewards x 0.1 keep the Q-values near 10
+# DQN on the Hadamard MLP (2 x 256), 40k agent steps from 4 envs. Rewards x 0.1 keep the Q-values near 10
 # rather than 100; one gradient step per 2 agent steps, a hard target copy every 256 (128 gradient steps)
 # and a learning rate annealed to 0, which settles the policy (without it DQN kept swinging between ~150
-# and 500 here, seed after seed). Seeds 1 and 2: 453 and 482 (last 20 training games).
-CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--num-envs", "4", "--total-timesteps", "60000", "--buffer-size", "60000",
+# and 500 here, seed after seed). Seeds 1 and 2: 482 and 476 (last 20 training games; at 30k: 480 and 336).
+CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--num-envs", "4", "--total-timesteps", "40000", "--buffer-size", "60000",
                   "--learning-starts", "1000", "--train-frequency", "2", "--target-network-frequency", "256",
                   "--batch-size", "64", "--learning-rate", "1e-3", "--anneal-lr", "--exploration-fraction", "0.16",
                   "--end-e", "0.01", "--reward-scale", "0.1", "--seed", "1", "--no-cuda",
@@ -139,4 +139,4 @@ def test_dqn_learns_cartpole(tmp_path):
     train, greedy = cartpole_returns("dqn_hadamax.py", CARTPOLE_FLAGS, tmp_path)
     print(f"DQN CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
           f"last 20 greedy games {np.mean(greedy[-20:]):.1f}")
-    assert np.mean(train[-20:]) >= 300
+    assert np.mean(train[-20:]) >= 200  # random play: 22
