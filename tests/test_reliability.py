@@ -236,7 +236,7 @@ def refused_runs(tmp_path_factory):
         if script not in runs:
             folder = tmp_path_factory.mktemp(script.removesuffix(".py"))
             cases = [["--no-cuda", *flags] for flags, _ in BAD_INPUT[script] + SHARED_BAD_INPUT]
-            runs[script] = list(zip(run_script_many(script, cases, folder), sorted(folder.iterdir(), key=lambda p: int(p.name))))
+            runs[script] = [(proc, folder / str(i)) for i, proc in enumerate(run_script_many(script, cases, folder))]
         return runs[script]
     return of
 
