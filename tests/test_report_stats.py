@@ -173,6 +173,17 @@ def test_csv_with_a_seed_column(tmp_path):
     assert ar.read_scores_csv(TOOLS / "paper_200M_scores.csv")["pqn"]["Pong"] == [21.0]
 
 
+def test_runs_are_ordered_by_seed_and_a_row_without_one_seed_gets_its_index(tmp_path):
+    runs = [{"label": "a", "game": "Pong", "seed": seed, "final": float(seed)} for seed in (10, 2, 1)]
+    runs.append({"label": "b", "game": "Pong", "seed": 3, "final": 30.0})
+    scores = ar.runs_to_scores(runs)
+    assert scores == {"a": {"Pong": [1.0, 2.0, 10.0]}, "b": {"Pong": [30.0]}}  # 2 before 10
+    ar.write_scores_csv(scores, tmp_path / "r.csv", per_seed=True, seeds=ar.runs_to_scores(runs, "seed"))
+    # row 0 pairs a's seed 1 with b's seed 3: no one seed, so its index; rows 1, 2 hold a's seeds alone
+    assert (tmp_path / "r.csv").read_text().splitlines() == [
+        "game,seed,a,b", "Pong,0,1.0,30.0", "Pong,2,2.0,", "Pong,10,10.0,"]
+
+
 def test_seed_band_matches_exact_enumeration():
     """4 seeds, one bin: the 4^4 = 256 resamples' means; the band's ends lie at the exact 1.5-3.5% and
     96.5-98.5% quantiles, strictly inside min..max (the old band)."""
@@ -204,6 +215,9 @@ def test_cli_writes_intervals_plots_and_json(fake_runs, tmp_path):  # noqa: F811
            "--bootstrap-seed", "3", "--csv-runs-out", tmp_path / "runs.csv"]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
     assert ar.read_scores_csv(tmp_path / "runs.csv") == ar.runs_to_scores(ar.read_runs(fake_runs))
+    # the seed column holds the runs' seeds: Pong's first row pairs both agents' seed 1
+    rows = [line.split(",")[:2] for line in (tmp_path / "runs.csv").read_text().splitlines()[1:]]
+    assert rows == [["CartPole", "1"], ["Pong", "1"], ["Pong", "2"]]
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["bootstrap"] == {"confidence": 0.95, "method": "percentile", "resamples": 300, "seed": 3,
                                     "resampling": "stratified: the runs of each game, with replacement"}

@@ -8,7 +8,8 @@ SCORES.csv has one row per game and one column per agent (raw game scores; an em
 agent has no score for that game), e.g. `tools/paper_200M_scores.csv`. With a second column named
 `seed` it has one row per game and seed instead (`game,seed,A,B`; a game's rows repeat, one per run;
 an empty cell means that agent has no run in that row; the seed values only label rows, agents are not
-paired by them). `--csv-runs-out FILE` writes this format (the seed column then holds 0, 1, ... per game).
+paired by them). `--csv-runs-out FILE` writes this format from a runs folder, a game's runs in the order
+of their seeds (the seed column holds a row's seed where all its runs share it, else the row's index).
 RUNS_DIR is any folder containing TensorBoard runs written by the training scripts
 (`runs/{env}__{exp_name}__{seed}__{time}/` with an `args.json` beside the event file); it is searched
 recursively, so a sweep folder works too.
@@ -396,9 +397,12 @@ def read_scores_csv(path: Path) -> dict[str, dict[str, list[float]]]:
     return scores
 
 
-def write_scores_csv(scores: dict[str, dict[str, list[float]]], path: Path, per_seed: bool = False) -> None:
+def write_scores_csv(scores: dict[str, dict[str, list[float]]], path: Path, per_seed: bool = False,
+                     seeds: dict[str, dict[str, list]] | None = None) -> None:
     """One row per game, one column per agent, the mean over seeds (what read_scores_csv reads); with
-    `per_seed`, one row per game and seed index (`game,seed,...`: the i-th run of each agent, in order)."""
+    `per_seed`, one row per game and run index (`game,seed,...`: the i-th run of each agent, in order). The
+    seed cell is the runs' seed where `seeds` (parallel to scores) gives all of a row's runs the same one,
+    else the index i."""
     if not per_seed:
         means = per_game_means(scores)
         games = sorted({g for m in means.values() for g in m})
@@ -415,7 +419,9 @@ def write_scores_csv(scores: dict[str, dict[str, list[float]]], path: Path, per_
         for g in games:
             for i in range(max(len(runs.get(g, [])) for runs in scores.values())):
                 cells = [runs.get(g, []) for runs in scores.values()]
-                w.writerow([g, i, *(repr(float(c[i])) if i < len(c) else "" for c in cells)])
+                row_seeds = {str(seeds[a][g][i]) for a in scores if i < len(scores[a].get(g, []))} if seeds else ()
+                w.writerow([g, row_seeds.pop() if len(row_seeds) == 1 else i,
+                            *(repr(float(c[i])) if i < len(c) else "" for c in cells)])
 
 
 def read_run(run_dir: Path, returns: str = "reference") -> dict:
@@ -528,10 +534,17 @@ def returns_line(runs: list[dict]) -> str:
                                   for agent, tags in sorted(by_agent.items()))
 
 
-def runs_to_scores(runs: list[dict]) -> dict[str, dict[str, list[float]]]:
-    scores: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-    for r in sorted(runs, key=lambda r: r["label"]):
-        scores[r["label"]][r["game"]].append(r["final"])
+def seed_order(run: dict) -> tuple:
+    """Seeds in numeric order where they are numbers (2 before 10), the rest after them by name."""
+    seed = str(run["seed"])
+    return (0, int(seed), "") if seed.lstrip("-").isdigit() else (1, 0, seed)
+
+
+def runs_to_scores(runs: list[dict], key: str = "final") -> dict[str, dict[str, list]]:
+    """{agent: {game: [run[key] for each of its runs, in the order of their seeds]}}."""
+    scores: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    for r in sorted(runs, key=lambda r: (r["label"], seed_order(r))):
+        scores[r["label"]][r["game"]].append(r[key])
     return {a: dict(g) for a, g in scores.items()}
 
 
@@ -738,7 +751,7 @@ def main(argv=None) -> None:
     if args.csv_out:
         write_scores_csv(scores, args.csv_out)
     if args.csv_runs_out:
-        write_scores_csv(scores, args.csv_runs_out, per_seed=True)
+        write_scores_csv(scores, args.csv_runs_out, per_seed=True, seeds=runs_to_scores(runs, "seed") if runs else None)
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         # strict JSON has no NaN: undefined metrics (e.g. Atari-10 without its games) become null
