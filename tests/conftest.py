@@ -1,6 +1,7 @@
 """Shared test helpers: run a script as a user would (a subprocess in its own folder) and read its logs."""
 
 import json
+import os
 import pathlib
 import signal
 import subprocess
@@ -9,6 +10,12 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+# pytest.ini runs the suite in pytest-xdist workers, one per core. Each worker, and every script it starts
+# (the variable is inherited), takes its share of the cores: two 2-thread OpenMP pools on 2 cores spin
+# against each other and run several times slower than one. Set before any test module imports torch.
+if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
+    os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 SCRIPTS = ["pqn_hadamax.py", "dqn_hadamax.py", "c51_hadamax.py", "rainbow_hadamax.py"]
 
 
