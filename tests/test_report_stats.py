@@ -195,6 +195,24 @@ def test_seed_band_matches_exact_enumeration():
     assert 0 < lo[0] and hi[0] < 10
 
 
+def test_per_game_interval_matches_exact_enumeration_and_is_none_for_one_run():
+    """A game of 4 runs: the 4^4 = 256 equally likely resamples' means; the interval's ends lie between the
+    exact 1.5-3.5% and 96.5-98.5% quantiles (4 runs, not 3: with 27 resamples the extremes alone hold 3.7%)."""
+    runs = [100.0, 400.0, 1600.0, 6400.0]
+    exact = np.array([np.mean(r) for r in itertools.product(runs, repeat=4)])
+    scores = {"a": {"Pong": runs, "Breakout": [5.0]}, "b": {"Pong": [1.0, 1.0]}}
+    ci = ar.per_game_intervals(scores, resamples=20000, seed=0)
+    lo, hi = ci["a"]["Pong"]
+    assert np.quantile(exact, 0.015) <= lo <= np.quantile(exact, 0.035)
+    assert np.quantile(exact, 0.965) <= hi <= np.quantile(exact, 0.985)
+    assert ci["a"]["Breakout"] is None and ci["b"]["Pong"] == [1.0, 1.0]
+    assert ar.per_game_intervals(scores, resamples=500, seed=3) == ar.per_game_intervals(scores, resamples=500, seed=3)
+    table = ar.per_game_table(scores, ci).splitlines()
+    assert table[0] == "| game | random | human | a (runs) | b (runs) |"
+    assert table[2] == "| Breakout | 1.7 | 30.5 | 5.0 (1) | - |"
+    assert table[3] == f"| Pong | -20.7 | 14.6 | 2,125.0 [{lo:,.1f}, {hi:,.1f}] (4) | 1.0 [1.0, 1.0] (2) |"
+
+
 def test_learning_curve_band_is_the_seed_interval(fake_runs, figures):  # noqa: F811
     runs = [r for r in ar.read_runs(fake_runs) if r["game"] == "Pong"]
     ar.plot_curves(runs, Path(os.devnull), bins=4, resamples=300, seed=4)
@@ -227,6 +245,10 @@ def test_cli_writes_intervals_plots_and_json(fake_runs, tmp_path):  # noqa: F811
         assert had[m][0] <= point[m] <= had[m][1] and had[m][0] < had[m][1]
     assert had["atari10_pct"] is None and had["atari3_pct"] is None  # no Atari-3 games in the folder
     assert all(v is None for v in summary["intervals"]["pqn_hadamax_nature"].values())  # one run
+    pong = summary["per_game"]["pqn_hadamax_hadamax"]["Pong"]
+    assert pong["mean"] == 15.0 and pong["runs"] == 2 and pong["ci"][0] >= 10.0 and pong["ci"][1] <= 20.0
+    assert summary["per_game"]["pqn_hadamax_nature"]["Pong"] == {"mean": -4.0, "ci": None, "runs": 1}
+    assert "| Pong | -20.7 | 14.6 | " in out
     poi = summary["probability_of_improvement"]
     assert poi["a"] == "pqn_hadamax_hadamax" and poi["b"] == "pqn_hadamax_nature" and poi["num_games"] == 1
     assert poi["probability"] == 1.0 and poi["ci"] == [1.0, 1.0]  # 10 and 20 both beat -4

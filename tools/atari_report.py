@@ -34,6 +34,9 @@ them): each of median, mean, IQM, Atari-10 and Atari-3 is printed with its 95% i
   from the data (per-game means over the drawn seeds, then their median, mean or Atari-3/10 estimate;
   IQM over all drawn runs). --resamples N of them (default 2000) from numpy's default_rng(--bootstrap-seed)
   (default 0: the same report each time).
+- Per game, below the aggregate table: the mean raw score over the game's runs with the same percentile
+  interval of that mean (its runs resampled with replacement), the number of runs, and the game's random
+  and human scores.
 - Percentile intervals (rliable's default method): the 2.5% and 97.5% quantiles of the resampled metric.
   No bias correction; with few seeds the interval is narrower than the uncertainty it should reflect.
 - An agent with one run per game (a CSV of means, like the paper's table) has none: every resample is
@@ -64,7 +67,10 @@ Plots and files written by --out DIR:
 - summary.json: "summary" (the table's point estimates), "intervals" ({agent: {metric: [lo, hi] or
   null}} for median_hns, iqm_hns, mean_hns, atari10_pct, atari3_pct), "bootstrap" (confidence, method,
   resamples, seed, resampling), "probability_of_improvement" ({a, b, probability, ci, num_games} or
-  null), per-game Z ("normalized") and per-game raw means ("raw_mean").
+  null), per-game Z ("normalized"), per-game raw means ("raw_mean") and "per_game" ({agent: {game: {mean,
+  ci, runs}}}: the per-game table below the aggregate one, the mean raw score over a game's runs with
+  the 95% percentile bootstrap interval of that mean, its runs resampled with replacement; null with
+  one run).
 
 A run's final score is the mean of its returns over the last 10% of training steps (steps >=
 0.9 * total_timesteps from args.json, or of the largest logged step without it). Which returns,
@@ -273,6 +279,25 @@ def interval_estimates(scores: dict[str, dict[str, list[float]]], resamples: int
     return out
 
 
+def per_game_intervals(scores: dict[str, dict[str, list[float]]], resamples: int = RESAMPLES,
+                       seed: int = BOOTSTRAP_SEED) -> dict[str, dict[str, list[float] | None]]:
+    """Per agent and game: the 95% percentile bootstrap interval of the mean raw score over its runs (the runs
+    resampled with replacement, from default_rng(seed), agents then games in sorted order), or None with one
+    run."""
+    rng = np.random.default_rng(seed)
+    out: dict[str, dict[str, list[float] | None]] = {}
+    for agent in sorted(scores):
+        out[agent] = {}
+        for game in sorted(scores[agent]):
+            runs = np.asarray(scores[agent][game], dtype=np.float64)
+            if len(runs) < 2:
+                out[agent][game] = None
+                continue
+            means = runs[rng.integers(0, len(runs), size=(resamples, len(runs)))].mean(axis=1)
+            out[agent][game] = percentile_interval(means)
+    return {a: out[a] for a in scores}
+
+
 def _improvement_probabilities(x: dict[str, np.ndarray], y: dict[str, np.ndarray]) -> np.ndarray:
     """x[game], y[game] = (R, n), (R, k) runs -> (R,) mean over games of the per-game Mann-Whitney P(X_m > Y_m)."""
     per_game = []
@@ -360,10 +385,34 @@ def improvement_line(est: dict) -> str:
     return text + ("" if ci else " (one run per game: no interval)")
 
 
+def per_game_table(scores: dict[str, dict[str, list[float]]], game_intervals: dict[str, dict]) -> str:
+    """Per game: random and human scores, then per agent the mean raw score over its runs, its 95% interval
+    (per_game_intervals) and its number of runs."""
+    games = sorted({g for runs in scores.values() for g in runs})
+    lines = ["| game | random | human | " + " | ".join(f"{a} (runs)" for a in scores) + " |",
+             "|---|---:|---:|" + "---:|" * len(scores)]
+    for g in games:
+        ref = [f"{v:,.1f}" for v in RANDOM_HUMAN[g]] if g in RANDOM_HUMAN else ["-", "-"]
+        cells = []
+        for a, runs in scores.items():
+            if g not in runs:
+                cells.append("-")
+                continue
+            ci = game_intervals[a][g]
+            cells.append(f"{np.mean(runs[g]):,.1f}" + (f" [{ci[0]:,.1f}, {ci[1]:,.1f}]" if ci else "")
+                         + f" ({len(runs[g])})")
+        lines.append(f"| {g} | {ref[0]} | {ref[1]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def report_text(scores: dict[str, dict[str, list[float]]], summary: dict[str, dict],
-                intervals: dict[str, dict] | None = None) -> str:
-    """The aggregate table, then raw mean scores of games that cannot be normalized (CartPole)."""
+                intervals: dict[str, dict] | None = None, game_intervals: dict[str, dict] | None = None) -> str:
+    """The aggregate table; with `game_intervals`, the per-game table of raw scores (per_game_table); else raw
+    mean scores of the games that cannot be normalized (CartPole)."""
     text = markdown_table(summary, intervals)
+    if game_intervals is not None:
+        return text + "\n\nper game: mean raw score over the runs [its 95% bootstrap interval] (runs)\n\n" + \
+            per_game_table(scores, game_intervals)
     unknown = sorted({g for games in scores.values() for g in games} - set(RANDOM_HUMAN))
     if unknown:
         means = per_game_means(scores)
@@ -744,7 +793,8 @@ def main(argv=None) -> None:
     if args.compare and not all(z.get(a) for a in pair):
         raise SystemExit(f"--compare: agents with normalized scores are {[a for a in z if z[a]]}")
     poi = improvement_estimate(scores, *pair, args.resamples, args.bootstrap_seed) if len(pair) == 2 else None
-    print(report_text(scores, summary, intervals))
+    game_intervals = per_game_intervals(scores, args.resamples, args.bootstrap_seed)
+    print(report_text(scores, summary, intervals, game_intervals))
     print("\n" + intervals_note(summary, intervals, args.resamples, args.bootstrap_seed))
     if poi:
         print(improvement_line(poi))
@@ -760,7 +810,9 @@ def main(argv=None) -> None:
                    "bootstrap": {"confidence": CONFIDENCE, "method": "percentile", "resamples": args.resamples,
                                  "seed": args.bootstrap_seed,
                                  "resampling": "stratified: the runs of each game, with replacement"},
-                   "probability_of_improvement": poi, "normalized": z, "raw_mean": per_game_means(scores)}
+                   "probability_of_improvement": poi, "normalized": z, "raw_mean": per_game_means(scores),
+                   "per_game": {a: {g: {"mean": float(np.mean(runs)), "ci": game_intervals[a][g], "runs": len(runs)}
+                                    for g, runs in games.items()} for a, games in scores.items()}}
         (args.out / "summary.json").write_text(json.dumps(payload, indent=2) + "\n")
         if any(z.values()):
             plot_profile(z, args.out / "score_profile.png")
