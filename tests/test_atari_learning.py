@@ -1,4 +1,4 @@
-"""Atari learning runs on the CPU (python -m pytest -m long): the Atari runs of docs/results.md, as tests.
+"""Atari learning runs on the CPU (python -m pytest -m long -n 0): the Atari runs of docs/results.md, as tests.
 
 Each test is the command of one run of docs/results.md's Atari table, with the scripts' defaults (the
 paper's settings) except the budget, and asserts that it learned: thresholds sit below the scores that
