@@ -181,7 +181,9 @@ def test_read_runs_final_scores(fake_runs):
 def test_cli_on_runs_folder(fake_runs, tmp_path):
     out = subprocess.run([sys.executable, TOOLS / "atari_report.py", fake_runs, "--out", tmp_path,
                           "--csv-out", tmp_path / "scores.csv"], capture_output=True, text=True, check=True).stdout
-    assert "| CartPole | 500.0 | - |" in out
+    # the per-game table: CartPole has no random/human score and one run, so no interval
+    assert "| CartPole | - | - | 500.0 (1) | - |" in out
+    assert "| Pong | -20.7 | 14.6 | 15.0 [10.0, 20.0] (2) | -4.0 (1) |" in out
     for png in ["score_profile.png", "learning_curves.png",
                 "improvement_pqn_hadamax_hadamax_vs_pqn_hadamax_nature.png"]:
         assert is_png(tmp_path / png), png
