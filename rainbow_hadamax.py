@@ -28,8 +28,15 @@ import random
 import re
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, fields
 from typing import Literal
+
+# After each parallel region torch's OpenMP threads spin before they sleep (libgomp's default: 300,000 spins),
+# and on a 2-core CPU that spinning takes the core the target network's noise is drawn on (reset_noise);
+# 10,000 spins leave the parallel ops as fast (benchmarks/rainbow_noise.md). It takes effect only if this
+# script is imported before torch, and a value already set is kept.
+os.environ.setdefault("GOMP_SPINCOUNT", "10000")
 
 import gymnasium as gym
 import numpy as np
@@ -898,12 +905,13 @@ class NoisyLinear(nn.Module):
         self.reset_noise()
 
     @torch.no_grad()
-    def reset_noise(self):
+    def reset_noise(self, generator: torch.Generator | None = None):
+        """New noise, drawn from `generator` (torch's global generator if None)."""
         if self.noise == "independent":
-            self.weight_epsilon.normal_()
-            self.bias_epsilon.normal_()
+            self.weight_epsilon.normal_(generator=generator)
+            self.bias_epsilon.normal_(generator=generator)
             return
-        eps_in, eps_out = (torch.randn(size, device=self.weight_epsilon.device)
+        eps_in, eps_out = (torch.randn(size, device=self.weight_epsilon.device, generator=generator)
                            for size in (self.in_features, self.out_features))
         eps_in, eps_out = (eps.sign() * eps.abs().sqrt() for eps in (eps_in, eps_out))
         self.weight_epsilon.copy_(torch.outer(eps_out, eps_in))
@@ -992,10 +1000,11 @@ class RainbowNetwork(nn.Module):
         logits = torch.cat([self.head(features[:num_noisy], True), self.head(features[num_noisy:], False)])
         return (F.softmax(logits.float(), dim=2) * self.support).sum(2)
 
-    def reset_noise(self):
+    def reset_noise(self, generator: torch.Generator | None = None):
         for module in self.modules():
             if isinstance(module, NoisyLinear):
-                module.reset_noise()
+                module.reset_noise(generator)
+
 
     def representation(self, obs: torch.Tensor) -> dict[str, float]:
         """representation_metrics of the torso's layers (its Hadamax blocks or Nature conv layers), with the
@@ -1008,6 +1017,17 @@ class RainbowNetwork(nn.Module):
         metrics["representation/srank_penultimate"] = srank(hidden.float())
         metrics["representation/dead_fraction"] = (hidden.float().var(0) < 1e-4).float().mean().item()
         return metrics
+
+
+def reset_noise(q_network: RainbowNetwork, target_network: RainbowNetwork, target_generator: torch.Generator,
+                worker: ThreadPoolExecutor):
+    """New noise for both networks before a gradient step: the online network's from torch's global generator,
+    the target network's from target_generator on the worker thread, at the same time. torch's CPU normal_ is
+    serial (one mt19937 per generator), and the draw, a unit normal for every noisy weight of both networks
+    (6.7M with the Nature CNN), took a third of a gradient step on one core."""
+    drawing = worker.submit(target_network.reset_noise, target_generator)
+    q_network.reset_noise()
+    drawing.result()
 
 
 def rainbow_torso(encoder: nn.Module) -> tuple[nn.Module, int]:
@@ -1651,6 +1671,9 @@ if __name__ == "__main__":
     # --track-representation samples with a generator of its own, so that turning it on draws nothing
     # from the streams training uses (the replay memory's, numpy's, torch's).
     representation_rng = np.random.default_rng([args.seed, 1])
+    # The target network's noise has a stream of its own, so that a second thread can draw it (reset_noise).
+    target_noise_rng = torch.Generator(device).manual_seed(args.seed + 1)
+    noise_worker = ThreadPoolExecutor(1, thread_name_prefix="target-noise")
     # The first non-finite loss, kept on the device (no host sync per step); checked at the logging
     # sync every 100 gradient steps and before every checkpoint, so none is written after a NaN.
     nonfinite_loss = torch.zeros((), device=device)
@@ -1671,6 +1694,8 @@ if __name__ == "__main__":
         recent_returns = checkpoint["recent_returns"]
         set_rng_states(checkpoint["rng"])
         representation_rng.bit_generator.state = checkpoint["representation_rng"]
+        if "target_noise_rng" in checkpoint:  # checkpoints of 2026-12-21 on; before, both drew from torch's
+            target_noise_rng.set_state(checkpoint["target_noise_rng"])
         memory.load_state(checkpoint["replay"])
     if checkpoint and checkpoint["envs"] is not None:
         # gymnasium envs were saved mid-game and continue exactly; ale-py's cannot be, so Atari
@@ -1715,8 +1740,7 @@ if __name__ == "__main__":
             train_credit += n / args.train_frequency
             while train_credit >= 1.0:
                 train_credit -= 1.0
-                q_network.reset_noise()  # new noise for every gradient step, in both networks
-                target_network.reset_noise()
+                reset_noise(q_network, target_network, target_noise_rng, noise_worker)  # for every gradient step
                 batch = memory.sample(args.batch_size, beta, args.importance_weight_norm)
                 b_obs, b_next_obs, b_actions, b_returns, b_discounts, b_weights = (
                     torch.as_tensor(batch[k], device=device)
@@ -1776,6 +1800,7 @@ if __name__ == "__main__":
                 "global_step": global_step, "iteration": iteration, "model": q_network.state_dict(),
                 "target_network": target_network.state_dict(), "optimizer": optimizer.state_dict(),
                 "rng": rng_states(), "representation_rng": representation_rng.bit_generator.state,
+                "target_noise_rng": target_noise_rng.get_state(),
                 "envs": envs.get_state(), "next_obs": obs, "replay": memory.state(),
                 "gradient_steps": gradient_steps, "target_updates": target_updates, "train_credit": train_credit,
                 "recent_returns": recent_returns,

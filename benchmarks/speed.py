@@ -69,6 +69,7 @@ peak is a GPU matmul (fp32 strict, tf32 and bf16). A row's precision is passed t
 """
 
 import argparse
+import concurrent.futures
 import copy
 import dataclasses
 import importlib
@@ -392,6 +393,9 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
         return acting, training, [target_pass]
 
     acting, training, next_obs_passes = network_passes(net, target)
+    if spec["script"] == "rainbow":  # the loop's noise draw: the target network's on a second thread
+        target_noise_rng = torch.Generator(device).manual_seed(args.seed + 1)
+        noise_worker = concurrent.futures.ThreadPoolExecutor(1)
 
     def act(acting=acting):
         # no_grad as in the scripts: inference_mode, then training, fails with CUDA graphs (pytorch#135892)
@@ -401,8 +405,7 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
 
     def train(model=net, forward=training, passes=next_obs_passes, opt=optimizer, tgt=target):
         if spec["script"] == "rainbow":  # new noise for both networks before every gradient step, as the loop
-            model.reset_noise()
-            tgt.reset_noise()
+            mod.reset_noise(model, tgt, target_noise_rng, noise_worker)
         with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             for next_pass in passes:
                 next_pass(next_obs).float()

@@ -4,6 +4,7 @@ import math
 import re
 import shutil
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -188,6 +189,37 @@ def test_acting_uses_noise_for_training_rows_and_mean_weights_for_eval_rows():
         assert not torch.allclose(before, net.q_values(x, noise=True))
     # reset_noise draws new noise in all four noisy layers (both streams' hidden and output layers)
     assert len(layers) == 4 and all(not torch.equal(m.weight_epsilon, old) for m, old in zip(layers, noise_before))
+
+
+@pytest.mark.parametrize("noise", ["independent", "factorised"])
+def test_the_loops_noise_draw_gives_each_network_its_own_stream(noise):
+    """rb.reset_noise, the loop's draw before every gradient step, draws the target network's noise on a worker
+    thread from a generator of its own while the online network draws from torch's global one. The reference:
+    the same two draws one after the other on one thread, which must give the same noise bit for bit."""
+    torch.manual_seed(3)
+    args = rb.Args(env_id="CartPole-v1", noise=noise)
+    online, target = rb.make_network((4,), 2, args), rb.make_network((4,), 2, args)
+
+    def epsilons(net):
+        return [buffer.clone() for name, buffer in net.named_buffers() if name.endswith("epsilon")]
+
+    worker = ThreadPoolExecutor(1)
+    target_rng, serial_target_rng = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+    drawn = []
+    for step in range(3):  # the streams go on from step to step, as in a run
+        torch.manual_seed(10 + step)
+        rb.reset_noise(online, target, target_rng, worker)
+        threaded = epsilons(online) + epsilons(target)
+        torch.manual_seed(10 + step)
+        online.reset_noise()
+        target.reset_noise(serial_target_rng)
+        serial = epsilons(online) + epsilons(target)
+        assert len(threaded) == 16  # weight and bias noise of the 4 noisy layers of each network
+        assert all(torch.equal(a, b) for a, b in zip(threaded, serial))
+        drawn.append(threaded)
+    # each network's noise is its own (two streams), and each step's is new
+    assert not any(torch.equal(a, b) for a, b in zip(drawn[0][:8], drawn[0][8:]))
+    assert not any(torch.equal(a, b) for a, b in zip(drawn[1][8:], drawn[2][8:]))
 
 
 def test_acting_reuses_the_noisy_weights_until_mu_sigma_or_the_noise_change():
