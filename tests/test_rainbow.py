@@ -3,6 +3,8 @@
 import math
 import re
 import shutil
+import subprocess
+import sys
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 
@@ -11,7 +13,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 import rainbow_hadamax as rb
-from conftest import cartpole_returns, kill_after_first_checkpoint, read_run, run_script
+from conftest import ROOT, cartpole_returns, kill_after_first_checkpoint, read_run, run_script
 
 
 def chi_square_pvalue(counts, expected) -> float:
@@ -220,6 +222,17 @@ def test_the_loops_noise_draw_gives_each_network_its_own_stream(noise):
     # each network's noise is its own (two streams), and each step's is new
     assert not any(torch.equal(a, b) for a, b in zip(drawn[0][:8], drawn[0][8:]))
     assert not any(torch.equal(a, b) for a, b in zip(drawn[1][8:], drawn[2][8:]))
+
+
+def test_the_noise_benchmark_runs_and_writes_its_table(tmp_path):
+    """benchmarks/rainbow_noise.py, which measured reset_noise's gain, still runs (one turn, the Nature CNN)."""
+    out = tmp_path / "noise.md"
+    subprocess.run([sys.executable, ROOT / "benchmarks" / "rainbow_noise.py", "--encoders", "nature", "--repeats", "1",
+                    "--out", out], check=True, capture_output=True, text=True, timeout=300)
+    rows = [line for line in out.read_text().splitlines() if line.startswith("| nature |")]
+    assert len(rows) == 6  # the draw, a gradient step and a cycle, under each spin count
+    assert "(300000)" in rows[0] and "(10000)" in rows[1]  # each process ran under its own GOMP_SPINCOUNT
+    assert all(re.search(r"\*\*\d+\.\d+x\*\*", row) for row in rows)
 
 
 def test_acting_reuses_the_noisy_weights_until_mu_sigma_or_the_noise_change():
