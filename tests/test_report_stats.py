@@ -57,9 +57,15 @@ STATISTICS = {
 
 
 def ks_distance(sample, exact):
-    """Largest gap between the empirical CDFs of `sample` and of `exact` (all atoms), at every atom."""
-    atoms = np.unique(np.concatenate([sample, exact]))
-    cdf = lambda x: np.searchsorted(np.sort(x), atoms, side="right") / len(x)  # noqa: E731
+    """Largest gap between the empirical CDFs of `sample` and of `exact`, at every atom of `exact`. The two
+    compute a statistic in different orders (a mean over an axis, a mean of a tuple), so one atom can come
+    out a few ulps apart; each CDF is read just above the atom (a relative 1e-9), and every sample value
+    must lie that close to an atom."""
+    atoms = np.unique(exact)
+    above = atoms + 1e-9 * np.maximum(1.0, np.abs(atoms))
+    nearest = np.abs(sample[:, None] - atoms[None, :]).min(axis=1)
+    assert (nearest <= 1e-9 * np.maximum(1.0, np.abs(sample))).all(), "a replicate that no resample gives"
+    cdf = lambda x: np.searchsorted(np.sort(x), above, side="right") / len(x)  # noqa: E731
     return np.abs(cdf(sample) - cdf(exact)).max()
 
 
