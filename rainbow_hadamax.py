@@ -1005,7 +1005,6 @@ class RainbowNetwork(nn.Module):
             if isinstance(module, NoisyLinear):
                 module.reset_noise(generator)
 
-
     def representation(self, obs: torch.Tensor) -> dict[str, float]:
         """representation_metrics of the torso's layers (its Hadamax blocks or Nature conv layers), with the
         penultimate features those before the output layers: both streams' hidden features side by side
@@ -1694,7 +1693,7 @@ if __name__ == "__main__":
         recent_returns = checkpoint["recent_returns"]
         set_rng_states(checkpoint["rng"])
         representation_rng.bit_generator.state = checkpoint["representation_rng"]
-        if "target_noise_rng" in checkpoint:  # checkpoints of 2026-12-21 on; before, both drew from torch's
+        if "target_noise_rng" in checkpoint:  # older checkpoints drew all the noise from torch's generator
             target_noise_rng.set_state(checkpoint["target_noise_rng"])
         memory.load_state(checkpoint["replay"])
     if checkpoint and checkpoint["envs"] is not None:
