@@ -382,6 +382,7 @@ def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path,
         done = json.loads((copy / "done.json").read_text())
         assert done == json.loads((run_dir / "done.json").read_text())
         assert len(done["load_avg_start"]) == 3 and len(done["load_avg_end"]) == 3 and done["wall_s"] >= 0
+        assert done["wall_s"] == pytest.approx(sum(a["wall_s"] for a in done["attempts"]), abs=0.11)
         tb_name = Path(done["tb_run"]).name
         assert sorted(f.name for f in (copy / tb_name).iterdir()) == sorted(
             f.name for f in Path(done["tb_run"]).iterdir() if f.suffix != ".pt")
@@ -392,6 +393,33 @@ def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path,
     sweep(tmp_path, *grid, "--results", tmp_path / "later", *flags)
     assert sorted(d.name for d in (tmp_path / "later").iterdir()) == [d.name for d in runs]
     assert ar.runs_to_scores(ar.read_runs(tmp_path / "later")) == {"fake_agent_hadamax": {"CartPole": [100.0, 200.0]}}
+
+
+def test_attempt_spans_time_each_event_file_and_leave_out_the_gaps(tmp_path):
+    """A run killed and resumed writes one event file per attempt; its wall time is the sum of their spans,
+    not the span from the first event to the last (which would count the hours between attempts)."""
+    import time
+
+    import sweep as sw
+    from tensorboard.compat.proto.event_pb2 import Event
+    from tensorboard.compat.proto.summary_pb2 import Summary
+    from tensorboard.summary.writer.record_writer import RecordWriter
+
+    base = 1_797_000_000.0
+    attempts = {"events.out.tfevents.1.a": (0.0, 100.0, 400.0),  # the writer's first event, then two scalars
+                "events.out.tfevents.2.b": (5000.0, 5010.0, 5600.0)}  # resumed long after the first ended
+    for name, offsets in attempts.items():
+        with open(tmp_path / name, "wb") as f:
+            writer = RecordWriter(f)
+            writer.write(Event(wall_time=base + offsets[0], file_version="brain.Event:2").SerializeToString())
+            for step, offset in enumerate(offsets[1:]):
+                value = Summary(value=[Summary.Value(tag="charts/SPS", simple_value=1.0)])
+                writer.write(Event(wall_time=base + offset, step=step, summary=value).SerializeToString())
+    spans = sw.attempt_spans(tmp_path)
+    utc = [time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(base + t)) for t in (0.0, 400.0, 5000.0, 5600.0)]
+    assert spans == [{"start": utc[0], "end": utc[1], "wall_s": 400.0}, {"start": utc[2], "end": utc[3], "wall_s": 600.0}]
+    assert sum(s["wall_s"] for s in spans) == 1000.0  # not 5600: the gap between the attempts is left out
+    assert sw.attempt_spans(tmp_path / "nothing") == []
 
 
 def test_last_line_skips_blank_and_box_drawing_lines(tmp_path):

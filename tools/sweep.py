@@ -13,8 +13,8 @@ settings, its TensorBoard run folder and its final score, see atari_report.py); 
 sweep skips those runs. Every other run continues from its checkpoint where it left one (pass the
 scripts' --checkpoint-every among the flags) and starts afresh otherwise (its partial `runs/` is
 deleted). The script's output is appended to `{run_id}/log.txt`. With --results DIR, each run's
-TensorBoard files (no checkpoints, no models), done.json (with its wall time and the load average at
-its start and end) and log.txt are copied to DIR/{run_id}/ as soon as it ends, to be committed.
+TensorBoard files (no checkpoints, no models), done.json (with its wall time, the sum over its
+attempts, each attempt's span, and the load average at the start and end of its last attempt) and log.txt are copied to DIR/{run_id}/ as soon as it ends, to be committed.
 
 --games takes a preset (atari10, atari3, atari57) or a comma list: game names become
 `--env-id-format` ids (`Pong` -> `Pong-v5`); entries that already look like env ids
@@ -126,9 +126,12 @@ def run_one(spec: dict) -> dict:
     if len(tb_runs) != 1:
         raise RuntimeError(f"{spec['run_id']}: {len(tb_runs)} TensorBoard runs in {run_dir / 'runs'}, expected one")
     run = atari_report.read_run(tb_runs[0])
+    attempts = attempt_spans(tb_runs[0])
     result = {**spec, "tb_run": str(tb_runs[0]), "label": run["label"], "game": run["game"],
-              "score_tag": run["tag"], "final_score": run["final"], "wall_s": round(time.time() - start, 1),
-              # the wall time of a resumed run is that of its last attempt; the load says what it ran beside
+              "score_tag": run["tag"], "final_score": run["final"],
+              "wall_s": round(sum(a["wall_s"] for a in attempts), 1), "attempts": attempts,
+              "last_attempt_wall_s": round(time.time() - start, 1),
+              # the load at the last attempt's start and end: what the run ran beside
               "load_avg_start": [round(x, 2) for x in load_start], "load_avg_end": [round(x, 2) for x in os.getloadavg()]}
     tmp = marker.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=2) + "\n")
@@ -136,6 +139,23 @@ def run_one(spec: dict) -> dict:
     if spec.get("results_dir"):
         save_results(result)
     return result
+
+
+def attempt_spans(tb_run: Path) -> list[dict]:
+    """Each attempt of a run (the first, then each resume) as the span of its own TensorBoard event file,
+    from the writer's start to its last event, oldest first. Read from the event files because an
+    attempt killed with its sweep (SIGKILL, the end of a session) leaves no other record of its end;
+    the time between attempts is left out, the minutes before each writer starts (building the envs)
+    too, and the steps trained again after a resume are counted."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    spans = []
+    for f in Path(tb_run).glob("events.out.tfevents.*"):
+        times = [e.wall_time for e in EventFileLoader(str(f)).Load()]
+        if times:
+            spans.append((min(times), max(times)))
+    utc = lambda t: time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))  # noqa: E731
+    return [{"start": utc(a), "end": utc(b), "wall_s": round(b - a, 1)} for a, b in sorted(spans)]
 
 
 def save_results(done: dict) -> None:
