@@ -393,6 +393,16 @@ def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path,
     sweep(tmp_path, *grid, "--results", tmp_path / "later", *flags)
     assert sorted(d.name for d in (tmp_path / "later").iterdir()) == [d.name for d in runs]
     assert ar.runs_to_scores(ar.read_runs(tmp_path / "later")) == {"fake_agent_hadamax": {"CartPole": [100.0, 200.0]}}
+    # collect scores the copies from their own TensorBoard files once the sweep folder is gone (another machine)
+    (tmp_path / "sweeps").rename(tmp_path / "elsewhere")
+    out = sweep(tmp_path, "collect", tmp_path / "later", "--returns", "training", "--csv-out", tmp_path / "t.csv").stdout
+    assert "2 finished runs" in out and "scored on their training returns" in out
+    with open(tmp_path / "t.csv") as f:
+        assert list(csv.DictReader(f)) == [{"game": "CartPole", "fake_agent_hadamax": "150.0"}]
+    # the fake runs made no final evaluation: one line that says so, no traceback
+    failed = sweep(tmp_path, "collect", tmp_path / "later", "--returns", "final", check=False)
+    assert failed.returncode == 1 and failed.stderr.startswith("error: ") and "--save-model" in failed.stderr
+    assert "Traceback" not in failed.stderr
 
 
 def test_attempt_spans_time_each_event_file_and_leave_out_the_gaps(tmp_path):

@@ -3,7 +3,7 @@
     python tools/sweep.py --name NAME [--scripts pqn_hadamax.py ...] [--games atari10]
         [--seeds 1 2 3] [--encoders hadamax nature] [--workers 2 | --launcher submitit ...]
         [-- FLAGS PASSED TO EVERY RUN]
-    python tools/sweep.py collect sweeps/NAME [--csv-out scores.csv]
+    python tools/sweep.py collect sweeps/NAME [--csv-out scores.csv] [--returns final]
 
 Every run gets its own folder `sweeps/NAME/{run_id}/` and the script runs with that folder as its
 working directory, so its `runs/{run_name}/` lands there and no two runs can be confused. The
@@ -341,13 +341,24 @@ def collect(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="sweep.py collect", description="Scores of a sweep's finished runs.")
     p.add_argument("sweep_dir", type=Path)
     p.add_argument("--csv-out", type=Path, help="per-game table for atari_report.py (mean over seeds)")
+    p.add_argument("--returns", choices=["reference", "training", "eval", "final"], default="reference",
+                   help="which returns score a run, as in atari_report.py (default: done.json's final_score, "
+                        "those its script's reference reports; final: the --save-model evaluation)")
     args = p.parse_args(argv)
     scores: dict[str, dict[str, list[float]]] = {}
     markers = sorted(args.sweep_dir.glob("*/done.json"))
     for m in markers:
         done = json.loads(m.read_text())
-        scores.setdefault(done["label"], {}).setdefault(done["game"], []).append(done["final_score"])
-    print(f"{len(markers)} finished runs in {args.sweep_dir}\n")
+        if args.returns == "reference":
+            score = done["final_score"]
+        else:  # the run's TensorBoard folder: where the sweep left it, else beside a --results copy of done.json
+            tb_run = Path(done["tb_run"])
+            try:
+                score = atari_report.read_run(tb_run if tb_run.exists() else m.parent / tb_run.name, args.returns)["final"]
+            except (ValueError, FileNotFoundError) as e:
+                raise SystemExit(f"error: {done['run_id']}: {e}") from None
+        scores.setdefault(done["label"], {}).setdefault(done["game"], []).append(score)
+    print(f"{len(markers)} finished runs in {args.sweep_dir}, scored on their {args.returns} returns\n")
     print(atari_report.report_text(scores, atari_report.aggregate(scores)))
     if args.csv_out:
         atari_report.write_scores_csv(scores, args.csv_out)
