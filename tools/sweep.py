@@ -14,7 +14,8 @@ sweep skips those runs. Every other run continues from its checkpoint where it l
 scripts' --checkpoint-every among the flags) and starts afresh otherwise (its partial `runs/` is
 deleted). The script's output is appended to `{run_id}/log.txt`. With --results DIR, each run's
 TensorBoard files (no checkpoints, no models), done.json (with its wall time, the sum over its
-attempts, each attempt's span, and the load average at the start and end of its last attempt) and log.txt are copied to DIR/{run_id}/ as soon as it ends, to be committed.
+attempts, each attempt's span, and the load average at the start and end of its last attempt) and
+log.txt are copied to DIR/{run_id}/ as soon as it ends, to be committed.
 
 --games takes a preset (atari10, atari3, atari57) or a comma list: game names become
 `--env-id-format` ids (`Pong` -> `Pong-v5`); entries that already look like env ids
@@ -154,7 +155,9 @@ def attempt_spans(tb_run: Path) -> list[dict]:
         times = [e.wall_time for e in EventFileLoader(str(f)).Load()]
         if times:
             spans.append((min(times), max(times)))
-    utc = lambda t: time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))  # noqa: E731
+    def utc(t: float) -> str:
+        return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))
+
     return [{"start": utc(a), "end": utc(b), "wall_s": round(b - a, 1)} for a, b in sorted(spans)]
 
 
