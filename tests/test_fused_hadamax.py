@@ -226,3 +226,34 @@ def test_compiled_fused_network_equals_the_reference():
     assert max(worst.values()) < 1e-5, max(worst.items(), key=lambda kv: kv[1])
     with torch.no_grad():  # the acting pass: no graph, the same values
         torch.testing.assert_close(compiled(obs), reference(obs), rtol=1e-5, atol=1e-6)
+
+
+def test_the_fft_convolution_benchmark_computes_block_1s_convolution_and_its_weight_gradient(tmp_path):
+    """benchmarks/conv_fft.py, which measured FFT convolution against the direct one for block 1, compares like
+    with like: its FFT forward equals F.conv2d and its weight gradient equals autograd's, on block 1's 8x8
+    kernels and a small frame, at an FFT side just big enough and at a larger one; a side too small is refused."""
+    import importlib.util
+    import subprocess
+    import sys
+    from conftest import ROOT
+    spec = importlib.util.spec_from_file_location("conv_fft", ROOT / "benchmarks" / "conv_fft.py")
+    conv_fft = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(conv_fft)
+    torch.manual_seed(0)
+    x = torch.rand(3, 4, 19, 19, dtype=torch.float64)
+    weight = torch.randn(6, 4, 8, 8, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(6, dtype=torch.float64)
+    reference = F.conv2d(x, weight, bias)
+    grad_out = torch.randn_like(reference)
+    (reference * grad_out).sum().backward()
+    for size in (19, 32):
+        assert torch.allclose(conv_fft.fft_conv2d(x, weight.detach(), bias, size), reference, atol=1e-10)
+        assert torch.allclose(conv_fft.fft_conv2d_weight_grad(x, grad_out, 8, size), weight.grad, atol=1e-10)
+    with pytest.raises(ValueError, match="would wrap"):
+        conv_fft.fft_conv2d(x, weight.detach(), bias, 18)
+    out = tmp_path / "conv_fft.md"
+    subprocess.run([sys.executable, ROOT / "benchmarks" / "conv_fft.py", "--batch", "2", "--repeats", "1",
+                    "--out", out], check=True, capture_output=True, timeout=120)
+    rows = [line for line in out.read_text().splitlines() if line.startswith("| forward") or
+            line.startswith("| weight gradient")]
+    assert len(rows) == 2 and all(float(row.split("|")[-2]) < 1e-4 for row in rows)
