@@ -383,6 +383,9 @@ def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path,
         assert done == json.loads((run_dir / "done.json").read_text())
         assert len(done["load_avg_start"]) == 3 and len(done["load_avg_end"]) == 3 and done["wall_s"] >= 0
         assert done["wall_s"] == pytest.approx(sum(a["wall_s"] for a in done["attempts"]), abs=0.11)
+        assert set(done["machine"]) == {"cpu", "cores", "flags"} and done["machine"]["cores"] >= 1
+        starts = [line for line in (run_dir / "log.txt").read_text().splitlines() if line.startswith("sweep.py: ")]
+        assert starts and all(f"{done['machine']['cores']} cores" in line for line in starts)  # each attempt's
         tb_name = Path(done["tb_run"]).name
         assert sorted(f.name for f in (copy / tb_name).iterdir()) == sorted(
             f.name for f in Path(done["tb_run"]).iterdir() if f.suffix != ".pt")
@@ -403,6 +406,18 @@ def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path,
     failed = sweep(tmp_path, "collect", tmp_path / "later", "--returns", "final", check=False)
     assert failed.returncode == 1 and failed.stderr.startswith("error: ") and "--save-model" in failed.stderr
     assert "Traceback" not in failed.stderr
+
+
+def test_machine_names_the_cpu_and_the_instruction_sets_that_set_its_speed(tmp_path):
+    """A run's wall time means little without its machine: the first processor's name and which of AVX2, AVX-512,
+    AVX512-BF16 and AMX-BF16 it has, read from /proc/cpuinfo (only whole flags count: avx512f is not avx512_bf16)."""
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nmodel name\t: AMD EPYC 9R14\nflags\t\t: fpu sse2 avx2 avx512f avx512bw\n\n"
+                       "processor\t: 1\nmodel name\t: other\nflags\t\t: amx_bf16\n")
+    import sweep as sw
+    host = sw.machine(str(cpuinfo))
+    assert host["cpu"] == "AMD EPYC 9R14" and host["flags"] == ["avx2", "avx512f"] and host["cores"] >= 1
+    assert sw.machine(str(tmp_path / "missing"))["flags"] == []
 
 
 def test_attempt_spans_time_each_event_file_and_leave_out_the_gaps(tmp_path):

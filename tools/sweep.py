@@ -14,8 +14,9 @@ sweep skips those runs. Every other run continues from its checkpoint where it l
 scripts' --checkpoint-every among the flags) and starts afresh otherwise (its partial `runs/` is
 deleted). The script's output is appended to `{run_id}/log.txt`. With --results DIR, each run's
 TensorBoard files (no checkpoints, no models), done.json (with its wall time, the sum over its
-attempts, each attempt's span, and the load average at the start and end of its last attempt) and
-log.txt are copied to DIR/{run_id}/ as soon as it ends, to be committed.
+attempts, each attempt's span, the load average at the start and end of its last attempt and the
+machine that attempt ran on) and log.txt (each attempt's first line names its machine) are copied
+to DIR/{run_id}/ as soon as it ends, to be committed.
 
 --games takes a preset (atari10, atari3, atari57) or a comma list: game names become
 `--env-id-format` ids (`Pong` -> `Pong-v5`); entries that already look like env ids
@@ -96,6 +97,29 @@ def last_line(path: Path) -> str:
     return next((ln for ln in reversed(lines) if any(c.isalnum() for c in ln)), "(empty log)")
 
 
+# The instruction sets that set a Hadamax run's speed on a CPU: fp32 vector width, and whether bf16 is native
+# (oneDNN emulates bf16 without them, several times slower than fp32).
+CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+
+
+def machine(cpuinfo: str = "/proc/cpuinfo") -> dict:
+    """What a run ran on, for its wall time: the CPU's name, the cores this process may use and CPU_FLAGS."""
+    name, flags = "unknown", set()
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and name == "unknown":
+                    name = value.strip()
+                elif key.strip() == "flags" and not flags:
+                    flags = set(value.split())
+    except OSError:  # not Linux: the name alone
+        import platform
+        name = platform.processor() or platform.machine()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"cpu": name, "cores": cores, "flags": [flag for flag in CPU_FLAGS if flag in flags]}
+
+
 def run_one(spec: dict) -> dict:
     """Train one run in its own folder and leave done.json; raises if the script failed.
 
@@ -114,9 +138,10 @@ def run_one(spec: dict) -> dict:
     else:
         shutil.rmtree(run_dir / "runs", ignore_errors=True)  # leftovers of an attempt killed before its first checkpoint
         cmd = command(spec)
-    start, load_start = time.time(), os.getloadavg()
+    start, load_start, host = time.time(), os.getloadavg(), machine()
     with open(run_dir / "log.txt", "a") as log:  # appended: the log of a resumed run keeps its earlier attempts
-        log.write(f"sweep.py: {'resuming from ' + str(checkpoints[0]) if checkpoints else 'starting'}\n")
+        log.write(f"sweep.py: {'resuming from ' + str(checkpoints[0]) if checkpoints else 'starting'} on "
+                  f"{host['cpu']}, {host['cores']} cores, {' '.join(host['flags']) or 'none of ' + ' '.join(CPU_FLAGS)}\n")
         log.flush()
         rc = subprocess.run(cmd, cwd=run_dir, stdout=log, stderr=subprocess.STDOUT).returncode
     if os.environ.get("SUBMITIT_EXECUTOR") == "slurm" and -rc in (signal.SIGKILL, signal.SIGTERM, signal.SIGUSR2):
@@ -131,7 +156,7 @@ def run_one(spec: dict) -> dict:
     result = {**spec, "tb_run": str(tb_runs[0]), "label": run["label"], "game": run["game"],
               "score_tag": run["tag"], "final_score": run["final"],
               "wall_s": round(sum(a["wall_s"] for a in attempts), 1), "attempts": attempts,
-              "last_attempt_wall_s": round(time.time() - start, 1),
+              "last_attempt_wall_s": round(time.time() - start, 1), "machine": host,  # the last attempt's; log.txt has each
               # the load at the last attempt's start and end: what the run ran beside
               "load_avg_start": [round(x, 2) for x in load_start], "load_avg_end": [round(x, 2) for x in os.getloadavg()]}
     tmp = marker.with_suffix(".tmp")
