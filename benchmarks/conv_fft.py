@@ -16,9 +16,9 @@ medians, the ratio of the medians and the range of the per-turn ratios; only rat
 on a shared machine, so the load average is printed beside them.
 """
 import argparse
-import importlib.util
 import os
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -26,9 +26,8 @@ import torch
 import torch.nn.functional as F
 
 ROOT = Path(__file__).resolve().parent.parent
-_spec = importlib.util.spec_from_file_location("speed", ROOT / "benchmarks" / "speed.py")
-speed = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(speed)  # for its machine(): the CPU's name, cores, torch, threads
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import speed  # noqa: E402  (its machine(): the CPU's name and instruction sets, cores, torch, threads)
 IN_CHANNELS, OUT_CHANNELS, KERNEL, FRAME = 4, 64, 8, 84
 PADDED = FRAME + KERNEL - 1  # SAME padding of an 84x84 frame for an 8x8 kernel at stride 1
 

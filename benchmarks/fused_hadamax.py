@@ -20,7 +20,6 @@ figures: on a shared machine only the ratios of one run mean much.
 import argparse
 import copy
 import os
-import platform
 import statistics
 import sys
 import time
@@ -29,6 +28,8 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import speed  # noqa: E402  (its cpu(): the machine line of the output)
 sys.path.insert(0, str(ROOT))
 import pqn_hadamax as pqn  # noqa: E402
 
@@ -102,9 +103,6 @@ def measure(precision: str, repeats: int, batch: int, acting_batch: int, profile
 
 def end_to_end(precision: str, pairs: int, updates: int, timeout: float) -> dict:
     """Steady agent steps/s of pqn_hadamax.py on Breakout-v5, without then with --compile, `pairs` times."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    import speed
-
     sizes = speed.Sizes(pqn_updates_e2e=updates)
     rates = {False: [], True: []}
     for _ in range(pairs):
@@ -147,8 +145,7 @@ def main():
         print(f"{precision} end to end: {e2e[-1]['ratio']:.2f}x", flush=True)
     load_end = os.getloadavg()
     lines = [
-        f"Output of `python benchmarks/fused_hadamax.py` ({platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads; load average "
+        f"Output of `python benchmarks/fused_hadamax.py` ({speed.cpu()}, torch {torch.__version__}, {torch.get_num_threads()} threads; load average "
         f"{load_start[0]:.2f} at start, {load_end[0]:.2f} at end; {time.strftime('%Y-%m-%d %H:%M')}).",
         "",
         f"pqn_hadamax.py's Hadamax Q-network on 84x84 frames: `train_step` on a minibatch of {args.batch}, the "

@@ -25,7 +25,6 @@ import argparse
 import copy
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -34,6 +33,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import speed  # noqa: E402  (its cpu(): the machine line of the output)
 SPIN_COUNTS = {"libgomp's default": "300000", "the script's": None}  # None: rainbow_hadamax.py sets it
 
 
@@ -128,8 +129,8 @@ def main():
                              f"**{statistics.median(one) / statistics.median(two):.2f}x** | "
                              f"{ratios[0]:.2f}-{ratios[-1]:.2f} | {'**%.2fx**' % gain if result is after else ''} |")
                 print(lines[-1], flush=True)
-    header = (f"Output of `python benchmarks/rainbow_noise.py --repeats {args.repeats}` ({platform.machine()}, "
-              f"{os.cpu_count()} cores, torch {before['torch']}, {before['threads']} threads; load average "
+    header = (f"Output of `python benchmarks/rainbow_noise.py --repeats {args.repeats}` ({speed.cpu()}, "
+              f"torch {before['torch']}, {before['threads']} threads; load average "
               f"{load_start:.2f} at start, {os.getloadavg()[0]:.2f} at end; "
               f"{time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC).\n\n"
               "Medians over the turns; in each process the two variants alternate. One thread: both networks' "

@@ -77,7 +77,6 @@ import inspect
 import json
 import os
 import pathlib
-import platform
 import re
 import resource
 import signal
@@ -694,18 +693,20 @@ def combined_peak(peak_start: dict, peak_end: dict | None) -> dict:
 # --------------------------------------------------------------------------------------------------
 # The table.
 # --------------------------------------------------------------------------------------------------
+def cpu() -> str:
+    """The CPU's name, the instruction sets that set a Hadamax step's speed and the cores, as sweep.py records a
+    run's machine: two CPUs that both call themselves "AMD EPYC" differed 1.5x, and one emulated bf16."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import sweep
+
+    host = sweep.machine()
+    return f"{host['cpu']} ({', '.join(host['flags']) or 'none of ' + ', '.join(sweep.CPU_FLAGS)}), {host['cores']} cores"
+
+
 def machine(device: str = "cpu") -> str:
     import torch
 
-    cpu = platform.processor()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    text = f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
+    text = f"{cpu()}, torch {torch.__version__}, {torch.get_num_threads()} threads"
     if device == "cuda":
         text += f", GPU {torch.cuda.get_device_name(0)} (CUDA {torch.version.cuda})"
     return text

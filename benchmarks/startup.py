@@ -18,7 +18,6 @@ Only ratios within one run mean much on a shared machine; the load average is pr
 """
 import argparse
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -28,6 +27,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import speed  # noqa: E402  (its cpu(): the machine line of the output)
 
 
 def timed(fn) -> float:
@@ -132,7 +133,7 @@ def main():
 
     lines = [
         f"Output of `python benchmarks/startup.py --env-id {args.env_id} --num-envs {n}` "
-        f"({platform.processor() or platform.machine()}, {os.cpu_count()} cores; load average {load_start[0]:.2f} at "
+        f"({speed.cpu()}; load average {load_start[0]:.2f} at "
         f"start, {load_end[0]:.2f} at end; {time.strftime('%Y-%m-%d %H:%M')}).",
         "",
         "| what | seconds | note |",

@@ -23,6 +23,17 @@ speed = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(speed)
 
 PEAK = {"fp32": 100.0, "bf16": 400.0}
+
+
+def test_the_machine_line_names_the_instruction_sets_sweep_py_records():
+    """Every benchmark's first line names the CPU as sweep.py's done.json does: two CPUs that both say
+    "AMD EPYC" (one with AVX-512 and native bf16, one with AVX2 only) are told apart by their flags."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import sweep
+    host = sweep.machine()
+    flags = ", ".join(host["flags"]) or "none of " + ", ".join(sweep.CPU_FLAGS)
+    assert speed.cpu() == f"{host['cpu']} ({flags}), {host['cores']} cores"
+    assert speed.machine().startswith(speed.cpu() + ", torch " + torch.__version__)
 IDLE = [0.1, 0.2, 0.2]
 
 
