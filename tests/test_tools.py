@@ -384,6 +384,7 @@ def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path,
         assert len(done["load_avg_start"]) == 3 and len(done["load_avg_end"]) == 3 and done["wall_s"] >= 0
         assert done["wall_s"] == pytest.approx(sum(a["wall_s"] for a in done["attempts"]), abs=0.11)
         assert set(done["machine"]) == {"cpu", "cores", "flags"} and done["machine"]["cores"] >= 1
+        assert done["steal_share"] is None or 0 <= done["steal_share"] <= 1
         starts = [line for line in (run_dir / "log.txt").read_text().splitlines() if line.startswith("sweep.py: ")]
         assert starts and all(f"{done['machine']['cores']} cores" in line for line in starts)  # each attempt's
         tb_name = Path(done["tb_run"]).name
@@ -418,6 +419,20 @@ def test_machine_names_the_cpu_and_the_instruction_sets_that_set_its_speed(tmp_p
     host = sw.machine(str(cpuinfo))
     assert host["cpu"] == "AMD EPYC 9R14" and host["flags"] == ["avx2", "avx512f"] and host["cores"] >= 1
     assert sw.machine(str(tmp_path / "missing"))["flags"] == []
+
+
+def test_steal_share_is_the_hypervisors_part_of_the_cpu_time_between_two_samples(tmp_path):
+    """/proc/stat's first line: user nice system idle iowait irq softirq steal guest guest_nice (jiffies). Between
+    the two samples below 1,000 jiffies passed, 400 of them stolen: 0.4. Guest time is inside user, not added."""
+    import sweep as sw
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  1000 0 100 500 0 0 0 400 50 0\ncpu0 1 2 3\n")
+    first = sw.cpu_jiffies(str(stat))
+    assert first == (400, 2000)
+    stat.write_text("cpu  1300 0 150 750 0 0 0 800 70 0\n")
+    assert sw.steal_share(first, sw.cpu_jiffies(str(stat))) == 0.4
+    assert sw.cpu_jiffies(str(tmp_path / "missing")) is None and sw.steal_share(None, first) is None
+    assert sw.steal_share(first, first) is None  # no time passed: no share
 
 
 def test_attempt_spans_time_each_event_file_and_leave_out_the_gaps(tmp_path):

@@ -14,9 +14,9 @@ sweep skips those runs. Every other run continues from its checkpoint where it l
 scripts' --checkpoint-every among the flags) and starts afresh otherwise (its partial `runs/` is
 deleted). The script's output is appended to `{run_id}/log.txt`. With --results DIR, each run's
 TensorBoard files (no checkpoints, no models), done.json (with its wall time, the sum over its
-attempts, each attempt's span, the load average at the start and end of its last attempt and the
-machine that attempt ran on) and log.txt (each attempt's first line names its machine) are copied
-to DIR/{run_id}/ as soon as it ends, to be committed.
+attempts, each attempt's span, the load average at the start and end of its last attempt, the share
+of the CPU time the hypervisor stole during it and the machine it ran on) and log.txt (each attempt's
+first line names its machine) are copied to DIR/{run_id}/ as soon as it ends, to be committed.
 
 --games takes a preset (atari10, atari3, atari57) or a comma list: game names become
 `--env-id-format` ids (`Pong` -> `Pong-v5`); entries that already look like env ids
@@ -120,6 +120,24 @@ def machine(cpuinfo: str = "/proc/cpuinfo") -> dict:
     return {"cpu": name, "cores": cores, "flags": [flag for flag in CPU_FLAGS if flag in flags]}
 
 
+def cpu_jiffies(stat: str = "/proc/stat") -> tuple[int, int] | None:
+    """(steal, total) CPU time of the whole machine since boot, in jiffies; None off Linux. Steal is time the
+    hypervisor gave this VM's CPUs to others: on a shared host it slows a run with nothing else running here."""
+    try:
+        with open(stat) as f:
+            fields = [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    # user nice system idle iowait irq softirq steal [guest guest_nice]: guest time is already in user and nice
+    return (fields[7] if len(fields) > 7 else 0), sum(fields[:8])
+
+
+def steal_share(start: tuple[int, int] | None, end: tuple[int, int] | None) -> float | None:
+    if start is None or end is None or end[1] <= start[1]:
+        return None
+    return round((end[0] - start[0]) / (end[1] - start[1]), 3)
+
+
 def run_one(spec: dict) -> dict:
     """Train one run in its own folder and leave done.json; raises if the script failed.
 
@@ -138,7 +156,7 @@ def run_one(spec: dict) -> dict:
     else:
         shutil.rmtree(run_dir / "runs", ignore_errors=True)  # leftovers of an attempt killed before its first checkpoint
         cmd = command(spec)
-    start, load_start, host = time.time(), os.getloadavg(), machine()
+    start, load_start, host, jiffies_start = time.time(), os.getloadavg(), machine(), cpu_jiffies()
     with open(run_dir / "log.txt", "a") as log:  # appended: the log of a resumed run keeps its earlier attempts
         log.write(f"sweep.py: {'resuming from ' + str(checkpoints[0]) if checkpoints else 'starting'} on "
                   f"{host['cpu']}, {host['cores']} cores, {' '.join(host['flags']) or 'none of ' + ' '.join(CPU_FLAGS)}\n")
@@ -158,7 +176,8 @@ def run_one(spec: dict) -> dict:
               "wall_s": round(sum(a["wall_s"] for a in attempts), 1), "attempts": attempts,
               "last_attempt_wall_s": round(time.time() - start, 1), "machine": host,  # the last attempt's; log.txt has each
               # the load at the last attempt's start and end: what the run ran beside
-              "load_avg_start": [round(x, 2) for x in load_start], "load_avg_end": [round(x, 2) for x in os.getloadavg()]}
+              "load_avg_start": [round(x, 2) for x in load_start], "load_avg_end": [round(x, 2) for x in os.getloadavg()],
+              "steal_share": steal_share(jiffies_start, cpu_jiffies())}  # of the machine's CPU time, last attempt
     tmp = marker.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=2) + "\n")
     tmp.replace(marker)  # atomic: a marker is either complete or absent
