@@ -398,7 +398,8 @@ def test_gpu_check_header_lists_every_dependency():
     imports = set()
     for script in ["pqn_hadamax.py", "dqn_hadamax.py", "c51_hadamax.py", "rainbow_hadamax.py", "benchmarks/speed.py"]:
         imports |= set(re.findall(r"^\s*(?:import|from)\s+(\w+)", (ROOT / script).read_text(), re.M))
-    third_party = imports - set(sys.stdlib_module_names) - {"torch", "pqn_hadamax", "__future__"}
+    # the project's own modules: pqn_hadamax, and tools/sweep.py (speed.py's machine line; it needs numpy only)
+    third_party = imports - set(sys.stdlib_module_names) - {"torch", "pqn_hadamax", "sweep", "__future__"}
     named = {"gymnasium", "ale_py", "tyro", "tensorboard", "numpy", "moviepy", "wandb"}
     assert third_party <= named, third_party - named
 
