@@ -145,7 +145,8 @@ def main():
         print(f"{precision} end to end: {e2e[-1]['ratio']:.2f}x", flush=True)
     load_end = os.getloadavg()
     lines = [
-        f"Output of `python benchmarks/fused_hadamax.py` ({speed.cpu()}, torch {torch.__version__}, {torch.get_num_threads()} threads; load average "
+        f"Output of `python benchmarks/fused_hadamax.py` ({speed.cpu()}, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads; load average "
         f"{load_start[0]:.2f} at start, {load_end[0]:.2f} at end; {time.strftime('%Y-%m-%d %H:%M')}).",
         "",
         f"pqn_hadamax.py's Hadamax Q-network on 84x84 frames: `train_step` on a minibatch of {args.batch}, the "

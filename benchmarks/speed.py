@@ -699,8 +699,7 @@ def cpu() -> str:
     sys.path.insert(0, str(ROOT / "tools"))
     import sweep
 
-    host = sweep.machine()
-    return f"{host['cpu']} ({', '.join(host['flags']) or 'none of ' + ', '.join(sweep.CPU_FLAGS)}), {host['cores']} cores"
+    return sweep.describe(sweep.machine())
 
 
 def machine(device: str = "cpu") -> str:

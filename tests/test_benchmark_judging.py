@@ -23,18 +23,19 @@ speed = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(speed)
 
 PEAK = {"fp32": 100.0, "bf16": 400.0}
+IDLE = [0.1, 0.2, 0.2]
 
 
-def test_the_machine_line_names_the_instruction_sets_sweep_py_records():
+def test_the_machine_line_names_the_instruction_sets_sweep_py_records(monkeypatch):
     """Every benchmark's first line names the CPU as sweep.py's done.json does: two CPUs that both say
     "AMD EPYC" (one with AVX-512 and native bf16, one with AVX2 only) are told apart by their flags."""
     sys.path.insert(0, str(ROOT / "tools"))
     import sweep
-    host = sweep.machine()
-    flags = ", ".join(host["flags"]) or "none of " + ", ".join(sweep.CPU_FLAGS)
-    assert speed.cpu() == f"{host['cpu']} ({flags}), {host['cores']} cores"
-    assert speed.machine().startswith(speed.cpu() + ", torch " + torch.__version__)
-IDLE = [0.1, 0.2, 0.2]
+    monkeypatch.setattr(sweep, "machine", lambda: {"cpu": "AMD EPYC", "cores": 2, "flags": ["avx2", "avx512_bf16"]})
+    assert speed.cpu() == "AMD EPYC (avx2, avx512_bf16), 2 cores"
+    assert speed.machine().startswith("AMD EPYC (avx2, avx512_bf16), 2 cores, torch " + torch.__version__)
+    monkeypatch.setattr(sweep, "machine", lambda: {"cpu": "Xeon", "cores": 4, "flags": []})
+    assert speed.cpu() == "Xeon (none of avx2, avx512f, avx512_bf16, amx_bf16), 4 cores"
 
 
 # --------------------------------------------------------------------------------------------------

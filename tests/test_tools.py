@@ -368,6 +368,7 @@ def test_sweep_resumes_a_run_from_its_checkpoint(tmp_path, fake_script):
 
 
 def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path, fake_script):
+    import sweep as sw
     script, _, _ = fake_script
     grid = ["--name", "c", "--scripts", script, "--games", "CartPole-v1", "--seeds", 1, 2]
     flags = ["--", "--total-timesteps", 80]
@@ -386,7 +387,7 @@ def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path,
         assert set(done["machine"]) == {"cpu", "cores", "flags"} and done["machine"]["cores"] >= 1
         assert done["steal_share"] is None or 0 <= done["steal_share"] <= 1
         starts = [line for line in (run_dir / "log.txt").read_text().splitlines() if line.startswith("sweep.py: ")]
-        assert starts and all(f"{done['machine']['cores']} cores" in line for line in starts)  # each attempt's
+        assert starts and all(line.endswith(" on " + sw.describe(done["machine"])) for line in starts)  # each attempt's
         tb_name = Path(done["tb_run"]).name
         assert sorted(f.name for f in (copy / tb_name).iterdir()) == sorted(
             f.name for f in Path(done["tb_run"]).iterdir() if f.suffix != ".pt")

@@ -120,6 +120,11 @@ def machine(cpuinfo: str = "/proc/cpuinfo") -> dict:
     return {"cpu": name, "cores": cores, "flags": [flag for flag in CPU_FLAGS if flag in flags]}
 
 
+def describe(host: dict) -> str:
+    """machine()'s record as one line: "AMD EPYC (avx2, avx512f, avx512_bf16), 2 cores"."""
+    return f"{host['cpu']} ({', '.join(host['flags']) or 'none of ' + ', '.join(CPU_FLAGS)}), {host['cores']} cores"
+
+
 def cpu_jiffies(stat: str = "/proc/stat") -> tuple[int, int] | None:
     """(steal, total) CPU time of the whole machine since boot, in jiffies; None off Linux. Steal is time the
     hypervisor gave this VM's CPUs to others: on a shared host it slows a run with nothing else running here."""
@@ -159,7 +164,7 @@ def run_one(spec: dict) -> dict:
     start, load_start, host, jiffies_start = time.time(), os.getloadavg(), machine(), cpu_jiffies()
     with open(run_dir / "log.txt", "a") as log:  # appended: the log of a resumed run keeps its earlier attempts
         log.write(f"sweep.py: {'resuming from ' + str(checkpoints[0]) if checkpoints else 'starting'} on "
-                  f"{host['cpu']}, {host['cores']} cores, {' '.join(host['flags']) or 'none of ' + ' '.join(CPU_FLAGS)}\n")
+                  f"{describe(host)}\n")
         log.flush()
         rc = subprocess.run(cmd, cwd=run_dir, stdout=log, stderr=subprocess.STDOUT).returncode
     if os.environ.get("SUBMITIT_EXECUTOR") == "slurm" and -rc in (signal.SIGKILL, signal.SIGTERM, signal.SIGUSR2):
