@@ -369,7 +369,7 @@ def test_sweep_resumes_a_run_from_its_checkpoint(tmp_path, fake_script):
 
 def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path, fake_script):
     import sweep as sw
-    script, _, _ = fake_script
+    script, calls, _ = fake_script
     grid = ["--name", "c", "--scripts", script, "--games", "CartPole-v1", "--seeds", 1, 2]
     flags = ["--", "--total-timesteps", 80]
     (tmp_path / "crash_after_checkpoint").touch()  # one run crashes after its checkpoint, then resumes
@@ -400,6 +400,10 @@ def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path,
     assert ar.runs_to_scores(ar.read_runs(tmp_path / "later")) == {"fake_agent_hadamax": {"CartPole": [100.0, 200.0]}}
     # collect scores the copies from their own TensorBoard files once the sweep folder is gone (another machine)
     (tmp_path / "sweeps").rename(tmp_path / "elsewhere")
+    # and the sweep, run again on that machine, trains none of them twice: the committed copies mark them done
+    n_calls = len(calls.read_text().splitlines())
+    assert "2 runs, 2 already done, 0 to run" in sweep(tmp_path, *grid, "--results", tmp_path / "later", *flags).stdout
+    assert len(calls.read_text().splitlines()) == n_calls and not (tmp_path / "sweeps" / "c").exists()
     out = sweep(tmp_path, "collect", tmp_path / "later", "--returns", "training", "--csv-out", tmp_path / "t.csv").stdout
     assert "2 finished runs" in out and "scored on their training returns" in out
     with open(tmp_path / "t.csv") as f:

@@ -371,9 +371,13 @@ def sweep(argv: list[str]) -> int:
     if args.results:
         for s in specs:
             s["results_dir"] = str(args.results.resolve())
-    todo = [s for s in specs if not (Path(s["run_dir"]) / "done.json").exists()]
+    # A run is done when its sweep folder or its --results copy holds done.json: the copy, committed,
+    # outlives a sweep folder lost with its machine, and a run is never trained twice for that.
+    todo = [s for s in specs if not (Path(s["run_dir"]) / "done.json").exists()
+            and not (args.results and (args.results / s["run_id"] / "done.json").exists())]
     for s in specs:
-        if args.results and s not in todo:  # runs finished before --results was given
+        if args.results and s not in todo and (Path(s["run_dir"]) / "done.json").exists():
+            # runs finished before --results was given
             save_results(json.loads((Path(s["run_dir"]) / "done.json").read_text()) | {"results_dir": s["results_dir"]})
     print(f"sweep {args.name}: {len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to run",
           flush=True)
