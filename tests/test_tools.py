@@ -384,7 +384,7 @@ def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path,
         assert done == json.loads((run_dir / "done.json").read_text())
         assert len(done["load_avg_start"]) == 3 and len(done["load_avg_end"]) == 3 and done["wall_s"] >= 0
         assert done["wall_s"] == pytest.approx(sum(a["wall_s"] for a in done["attempts"]), abs=0.11)
-        assert set(done["machine"]) == {"cpu", "cores", "flags"} and done["machine"]["cores"] >= 1
+        assert set(done["machine"]) == {"cpu", "model", "cores", "flags"} and done["machine"]["cores"] >= 1
         assert done["steal_share"] is None or 0 <= done["steal_share"] <= 1
         starts = [line for line in (run_dir / "log.txt").read_text().splitlines() if line.startswith("sweep.py: ")]
         assert starts and all(line.endswith(" on " + sw.describe(done["machine"])) for line in starts)  # each attempt's
@@ -418,12 +418,18 @@ def test_machine_names_the_cpu_and_the_instruction_sets_that_set_its_speed(tmp_p
     """A run's wall time means little without its machine: the first processor's name and which of AVX2, AVX-512,
     AVX512-BF16 and AMX-BF16 it has, read from /proc/cpuinfo (only whole flags count: avx512f is not avx512_bf16)."""
     cpuinfo = tmp_path / "cpuinfo"
-    cpuinfo.write_text("processor\t: 0\nmodel name\t: AMD EPYC 9R14\nflags\t\t: fpu sse2 avx2 avx512f avx512bw\n\n"
-                       "processor\t: 1\nmodel name\t: other\nflags\t\t: amx_bf16\n")
+    cpuinfo.write_text("processor\t: 0\ncpu family\t: 25\nmodel\t\t: 17\nmodel name\t: AMD EPYC 9R14\n"
+                       "flags\t\t: fpu sse2 avx2 avx512f avx512bw\n\n"
+                       "processor\t: 1\ncpu family\t: 6\nmodel\t\t: 143\nmodel name\t: other\nflags\t\t: amx_bf16\n")
     import sweep as sw
     host = sw.machine(str(cpuinfo))
     assert host["cpu"] == "AMD EPYC 9R14" and host["flags"] == ["avx2", "avx512f"] and host["cores"] >= 1
-    assert sw.machine(str(tmp_path / "missing"))["flags"] == []
+    assert host["model"] == "family 25 model 17"  # the first processor's, as its name and flags
+    assert sw.describe(host) == f"AMD EPYC 9R14 (family 25 model 17; avx2, avx512f), {host['cores']} cores"
+    missing = sw.machine(str(tmp_path / "missing"))
+    assert missing["flags"] == [] and missing["model"] is None
+    # a record written before the model numbers were kept (done.json of 2026-12-21) reads as it did
+    assert sw.describe({"cpu": "AMD EPYC", "cores": 2, "flags": ["avx2"]}) == "AMD EPYC (avx2), 2 cores"
 
 
 def test_steal_share_is_the_hypervisors_part_of_the_cpu_time_between_two_samples(tmp_path):

@@ -103,26 +103,33 @@ CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
 
 
 def machine(cpuinfo: str = "/proc/cpuinfo") -> dict:
-    """What a run ran on, for its wall time: the CPU's name, the cores this process may use and CPU_FLAGS."""
-    name, flags = "unknown", set()
+    """What a run ran on, for its wall time: the CPU's name, its family and model numbers (a cloud CPU may be
+    named only "AMD EPYC", for a Zen 2, 3 or 4 alike), the cores this process may use and CPU_FLAGS."""
+    name, flags, numbers = "unknown", set(), {}
     try:
         with open(cpuinfo) as f:
             for line in f:
                 key, _, value = line.partition(":")
-                if key.strip() == "model name" and name == "unknown":
+                key = key.strip()
+                if key == "model name" and name == "unknown":
                     name = value.strip()
-                elif key.strip() == "flags" and not flags:
+                elif key == "flags" and not flags:
                     flags = set(value.split())
+                elif key in ("cpu family", "model"):
+                    numbers.setdefault(key, value.strip())
     except OSError:  # not Linux: the name alone
         import platform
         name = platform.processor() or platform.machine()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {"cpu": name, "cores": cores, "flags": [flag for flag in CPU_FLAGS if flag in flags]}
+    model = f"family {numbers['cpu family']} model {numbers['model']}" if len(numbers) == 2 else None
+    return {"cpu": name, "model": model, "cores": cores, "flags": [flag for flag in CPU_FLAGS if flag in flags]}
 
 
 def describe(host: dict) -> str:
-    """machine()'s record as one line: "AMD EPYC (avx2, avx512f, avx512_bf16), 2 cores"."""
-    return f"{host['cpu']} ({', '.join(host['flags']) or 'none of ' + ', '.join(CPU_FLAGS)}), {host['cores']} cores"
+    """machine()'s record as one line: "AMD EPYC (family 25 model 17; avx2, avx512f, avx512_bf16), 2 cores"
+    (records written before the model numbers were kept have none)."""
+    flags = ", ".join(host["flags"]) or "none of " + ", ".join(CPU_FLAGS)
+    return f"{host['cpu']} ({host['model'] + '; ' if host.get('model') else ''}{flags}), {host['cores']} cores"
 
 
 def cpu_jiffies(stat: str = "/proc/stat") -> tuple[int, int] | None:
