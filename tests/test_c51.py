@@ -171,4 +171,5 @@ def test_c51_learns_cartpole(tmp_path):
     train, greedy = cartpole_returns("c51_hadamax.py", CARTPOLE_FLAGS, tmp_path)
     print(f"C51 CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
           f"last 20 greedy games {np.mean(greedy[-20:]):.1f}")
+    # Seeds 2-5 on the Zen 2 of 12-22 (a seed learns differently on different CPUs): 250-500.
     assert np.mean(train[-20:]) >= 200  # random play: 22

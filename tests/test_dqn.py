@@ -139,4 +139,5 @@ def test_dqn_learns_cartpole(tmp_path):
     train, greedy = cartpole_returns("dqn_hadamax.py", CARTPOLE_FLAGS, tmp_path)
     print(f"DQN CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
           f"last 20 greedy games {np.mean(greedy[-20:]):.1f}")
+    # Seeds 2-5 on the Zen 2 of 12-22 (a seed learns differently on different CPUs): 312-476.
     assert np.mean(train[-20:]) >= 200  # random play: 22

@@ -146,6 +146,7 @@ def test_pqn_learns_cartpole(tmp_path):
     train, greedy = cartpole_returns("pqn_hadamax.py", CARTPOLE_FLAGS, tmp_path)
     print(f"PQN CartPole: mean of the last 50 training games {np.mean(train[-50:]):.1f}, "
           f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
+    # Seeds 1-4 on the Zen 2 of 12-22 (a seed learns differently on different CPUs): 424-494, greedy 500 each.
     assert np.mean(train[-50:]) >= 300  # with epsilon 0.2 still exploring
     assert np.mean(greedy[-10:]) >= 300
 

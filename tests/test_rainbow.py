@@ -932,7 +932,11 @@ def test_rainbow_learns_cartpole(tmp_path, monkeypatch):
     train, greedy = cartpole_returns("rainbow_hadamax.py", CARTPOLE_FLAGS, tmp_path)
     print(f"Rainbow CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
           f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
-    assert np.mean(train[-20:]) >= 300
+    # The same seed learns differently on different CPUs (their float kernels differ), so the thresholds come
+    # from seeds 1-6 on one machine (Zen 2, 12-22): last 20 training games 198-461 (seed 1: 261, as in CI,
+    # where 300 had failed), last 10 greedy games 256-478. Random play: 22; an untrained greedy agent: about 9.
+    assert np.mean(train[-20:]) >= 150
+    assert np.mean(greedy[-10:]) >= 200
 
 
 # --------------------------------------------------------------------------------------------------
