@@ -70,7 +70,9 @@ Plots and files written by --out DIR:
   null), per-game Z ("normalized"), per-game raw means ("raw_mean") and "per_game" ({agent: {game: {mean,
   ci, runs}}}: the per-game table below the aggregate one, the mean raw score over a game's runs with
   the 95% percentile bootstrap interval of that mean, its runs resampled with replacement; null with
-  one run).
+  one run); "runs" (one entry per run: agent, game, seed, score, "games" (how many games the score
+  averages), "fallback" (true where it is the last game before the window), "resumed_at", path; empty for
+  a scores CSV).
 
 A run's final score is the mean of its returns over the last 10% of training steps (steps >=
 0.9 * total_timesteps from args.json, or of the largest logged step without it). Which returns,
@@ -87,7 +89,8 @@ A run's final score is the mean of its returns over the last 10% of training ste
   folder of an --eval-model evaluation (args.json has eval_model: it evaluates another run's model). The
   learning curves still show the reference returns.
 The report's first line names the returns scored for each agent. If no episode ended inside that
-window, the last logged episode is used and a warning is printed. The agent label of a run is `{exp_name}_{encoder}` from its args.json, so one script
+window, the last logged episode is used and a warning is printed: a resumed Atari run loses its games
+in flight, so a game longer than the steps left after the resume ends nowhere in the window. The agent label of a run is `{exp_name}_{encoder}` from its args.json, so one script
 run with two encoders gives two agents.
 """
 from __future__ import annotations
@@ -496,8 +499,9 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
             tag = TRAIN_TAG
     else:
         tag = EVAL_TAG if returns == "eval" else TRAIN_TAG
+    resumed_at, fallback = resume_steps(run_dir), False
     if returns == "final":
-        final = final_evaluation_score(run_dir, args, acc, tags)
+        final, games = final_evaluation_score(run_dir, args, acc, tags)
         if tag not in tags:  # the learning curve only: a run scored on its final evaluation needs none
             tag = next((t for t in (TRAIN_TAG, EVAL_TAG) if t in tags), tag)
     elif tag not in tags:
@@ -509,12 +513,17 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
         last = args.get("total_timesteps") or max(acc.Scalars(t)[-1].step for t in tags)
         window = steps >= (1 - FINAL_FRACTION) * last
         if not window.any():
-            print(f"warning: {run_dir}: no episode ended in the last 10% of steps; using the last one",
-                  file=sys.stderr)
-            window = steps == steps.max()
-        final = float(values[window].mean())
+            # A resume loses the games in flight: a game longer than the steps left after it ends nowhere in
+            # the window, and the score falls back on the last game of the attempt before.
+            why = f" (resumed at {', '.join(f'{r:,}' for r in resumed_at)}: the games in flight were lost)" if resumed_at else ""
+            print(f"warning: {run_dir}: no episode ended in the last 10% of steps{why}; "
+                  f"scoring its last one, at step {int(steps.max()):,}", file=sys.stderr)
+            window, fallback = steps == steps.max(), True
+        final, games = float(values[window].mean()), int(window.sum())
     return {
-        "resumed_at": resume_steps(run_dir),
+        "resumed_at": resumed_at,
+        "games": games,  # how many games the score averages
+        "fallback": fallback,  # scored on its last game, before the window
         "path": str(run_dir),
         "label": f"{exp_name}_{encoder}" if encoder else exp_name,
         "game": game_name(env_id),
@@ -527,8 +536,8 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
     }
 
 
-def final_evaluation_score(run_dir: Path, args: dict, acc, tags) -> float:
-    """--returns final: the mean of the run's final evaluation games (--save-model's), from its eval.json,
+def final_evaluation_score(run_dir: Path, args: dict, acc, tags) -> tuple[float, int]:
+    """--returns final: the mean of the run's final evaluation games and their number (--save-model's), from its eval.json,
     else from its logged eval/final_episodic_return. ValueError (the run is skipped) without either, and for
     the folder of an --eval-model evaluation (another run's model; its training run holds the scores)."""
     if args.get("eval_model"):
@@ -545,7 +554,7 @@ def final_evaluation_score(run_dir: Path, args: dict, acc, tags) -> float:
         episodes = []
     if not episodes:
         raise ValueError(f"{run_dir}: no final evaluation (eval.json or {FINAL_TAG}; was it run with --save-model?)")
-    return float(np.mean(episodes))
+    return float(np.mean(episodes)), len(episodes)
 
 
 def resume_steps(run_dir: Path) -> list[int]:
@@ -812,7 +821,10 @@ def main(argv=None) -> None:
                                  "resampling": "stratified: the runs of each game, with replacement"},
                    "probability_of_improvement": poi, "normalized": z, "raw_mean": per_game_means(scores),
                    "per_game": {a: {g: {"mean": float(np.mean(runs)), "ci": game_intervals[a][g], "runs": len(runs)}
-                                    for g, runs in games.items()} for a, games in scores.items()}}
+                                    for g, runs in games.items()} for a, games in scores.items()},
+                   "runs": [{"agent": r["label"], "game": r["game"], "seed": r["seed"], "score": r["final"],
+                             "games": r["games"], "fallback": r["fallback"], "resumed_at": r["resumed_at"],
+                             "path": r["path"]} for r in sorted(runs, key=lambda r: (r["label"], r["game"], seed_order(r)))]}
         (args.out / "summary.json").write_text(json.dumps(payload, indent=2) + "\n")
         if any(z.values()):
             plot_profile(z, args.out / "score_profile.png")
