@@ -317,6 +317,7 @@ else:
     try:
         Path(CRASH_AFTER_CHECKPOINT).unlink()
         (run / "checkpoint.pt").write_text(json.dumps(vars(args)))
+        print(f"checkpoint saved to {run / 'checkpoint.pt'} at step {args.total_timesteps // 2:,}", flush=True)
         raise SystemExit("simulated crash after a checkpoint")
     except FileNotFoundError:
         pass
@@ -394,6 +395,62 @@ def test_sweep_resumes_a_run_from_its_checkpoint(tmp_path, fake_script):
     done = json.loads((run_dir / "done.json").read_text())
     assert Path(done["tb_run"]) == checkpoint.parent and done["final_score"] == 200.0
     assert [ln.split(" ")[1] for ln in log.read_text().splitlines() if ln.startswith("sweep.py:")] == ["starting", "resuming"]
+
+
+def test_carry_packs_a_run_at_its_checkpoint_and_a_sweep_on_another_machine_resumes_from_it(tmp_path, fake_script):
+    import tarfile
+
+    import sweep as sw
+    script, calls, _ = fake_script
+    grid = ["--name", "k", "--scripts", script, "--games", "CartPole-v1", "--seeds", 3, "--", "--total-timesteps", 4000]
+    (tmp_path / "crash_after_checkpoint").touch()
+    assert sweep(tmp_path, *grid, check=False).returncode == 1
+    (run_dir,) = (tmp_path / "sweeps" / "k").iterdir()
+    (checkpoint,) = run_dir.glob("runs/*/checkpoint.pt")
+    (checkpoint.parent / "fake_agent.pt").write_text("a final model: not carried")
+    carry_dir = tmp_path / "carry"
+    out = sweep(tmp_path, "carry", tmp_path / "sweeps" / "k", carry_dir).stdout
+    archive = carry_dir / f"{run_dir.name}.tar.xz"
+    assert f"packed at step 2,000 into {archive}" in out
+    with tarfile.open(archive) as tar:
+        names = tar.getnames()
+    tb = checkpoint.parent.relative_to(run_dir)
+    # the log first (read for the step without unpacking the rest), then the checkpoint before the events
+    assert names[:2] == ["log.txt", str(tb / "checkpoint.pt")] and str(tb / "fake_agent.pt") not in names
+    assert sorted(names) == sorted(str(p.relative_to(run_dir)) for p in run_dir.rglob("*")
+                                   if p.is_file() and p.name != "fake_agent.pt")
+    assert sw.archived_step(archive) == 2000
+    mtime = archive.stat().st_mtime_ns
+    assert "holds its checkpoint at step 2,000 already" in sweep(tmp_path, "carry", tmp_path / "sweeps" / "k", carry_dir).stdout
+    assert archive.stat().st_mtime_ns == mtime
+
+    (tmp_path / "sweeps").rename(tmp_path / "lost_machine")  # a new machine: only the committed archive is left
+    out = sweep(tmp_path, *grid[:-3], "--carry", carry_dir, *grid[-3:]).stdout
+    assert f"restored from {archive} at step 2,000 (the sweep folder's: 0)" in out
+    assert calls.read_text().splitlines()[-1] == f"{run_dir} --resume {checkpoint.relative_to(run_dir)}"
+    assert json.loads((run_dir / "done.json").read_text())["final_score"] == 300.0
+    log = (run_dir / "log.txt").read_text().splitlines()
+    assert [ln.split(" ")[1] for ln in log if ln.startswith("sweep.py:")] == ["starting", "restored", "resuming"]
+    assert not archive.exists()  # the run is done: nothing left to carry
+    assert "no checkpoint" not in out and "nothing to carry" not in sweep(tmp_path, "carry", tmp_path / "sweeps" / "k", carry_dir).stdout
+
+
+def test_a_sweep_keeps_its_own_checkpoint_where_it_is_as_far_on_as_the_carried_one(tmp_path):
+    import sweep as sw
+    run_dir = tmp_path / "sweeps" / "run"
+    (run_dir / "runs" / "tb").mkdir(parents=True)
+    (run_dir / "runs" / "tb" / "checkpoint.pt").write_text("carried")
+    (run_dir / "log.txt").write_text("checkpoint saved to runs/tb/checkpoint.pt at step 1,228,800\nstep 1,300,000\n")
+    sw.pack_run(run_dir, tmp_path / "carry" / "run.tar.xz")
+    assert sw.archived_step(tmp_path / "carry" / "run.tar.xz") == 1_228_800
+    assert sw.local_checkpoint_step(run_dir) == 1_228_800
+    (run_dir / "runs" / "tb" / "checkpoint.pt").unlink()  # a log's checkpoint line counts only beside a checkpoint
+    assert sw.local_checkpoint_step(run_dir) == 0
+    assert sw.checkpoint_step("step 4,096/500,000\ncheckpoint saved to x at step 50,000\n"
+                              "checkpoint saved to x at step 102,400\n") == 102_400 and sw.checkpoint_step("") == 0
+    sw.restore_run(tmp_path / "carry" / "run.tar.xz", run_dir)
+    assert (run_dir / "runs" / "tb" / "checkpoint.pt").read_text() == "carried"
+    assert (run_dir / "log.txt").read_text().splitlines()[-1].startswith("sweep.py: restored from ")
 
 
 def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path, fake_script):

@@ -4,6 +4,7 @@
         [--seeds 1 2 3] [--encoders hadamax nature] [--workers 2 | --launcher submitit ...]
         [-- FLAGS PASSED TO EVERY RUN]
     python tools/sweep.py collect sweeps/NAME [--csv-out scores.csv] [--returns final]
+    python tools/sweep.py carry sweeps/NAME CARRY_DIR
 
 Every run gets its own folder `sweeps/NAME/{run_id}/` and the script runs with that folder as its
 working directory, so its `runs/{run_name}/` lands there and no two runs can be confused. The
@@ -27,6 +28,14 @@ array job through submitit (one task per unfinished run, --slurm-* options) and 
 `submitit-local` uses submitit's LocalExecutor, which starts every run at once on this machine
 (for testing the cluster path). Interrupting the wait leaves Slurm jobs running; rerun the same
 command once they have ended to retry failures, or `collect` at any time.
+
+Carrying runs between machines: `carry SWEEP_DIR CARRY_DIR` packs each unfinished run that has a
+checkpoint into CARRY_DIR/{run_id}.tar.xz (its log, its checkpoint and its TensorBoard files, not its
+final model), to be committed where the sweep folder dies with its machine (a session's machine that
+the next session may not get back). A sweep given `--carry CARRY_DIR` unpacks each archive whose
+checkpoint is later than the run folder's own before it starts the runs, so the run resumes from it on
+any machine, and deletes a run's archive once the run is done. Pack while the sweep is stopped: a
+checkpoint written during the packing can be newer than the event files packed with it.
 
 On Slurm, a run whose job is requeued (preemption, `scontrol requeue`, a node failure) or whose
 training process is killed (SIGKILL, the OOM killer: the job then requeues itself, at most
@@ -84,6 +93,58 @@ def run_specs(args, extra: list[str]) -> list[dict]:
                                   "encoder": encoder, "seed": seed, "extra": extra,
                                   "run_dir": str(sweep_dir / run_id)})
     return specs
+
+
+CHECKPOINT_LINE = re.compile(r"^checkpoint saved to .* at step ([\d,]+)$", re.MULTILINE)
+
+
+def checkpoint_step(log_text: str) -> int:
+    """The step of the last checkpoint that a run's log reports (0: none)."""
+    steps = CHECKPOINT_LINE.findall(log_text)
+    return int(steps[-1].replace(",", "")) if steps else 0
+
+
+def local_checkpoint_step(run_dir: Path) -> int:
+    log = run_dir / "log.txt"
+    has_checkpoint = any(run_dir.glob("runs/*/checkpoint.pt"))
+    return checkpoint_step(log.read_text(errors="replace")) if has_checkpoint and log.exists() else 0
+
+
+def archived_step(archive: Path) -> int:
+    import tarfile
+
+    with tarfile.open(archive, "r:xz") as tar:  # log.txt is packed first: only it is decompressed
+        return checkpoint_step(tar.extractfile("log.txt").read().decode(errors="replace"))
+
+
+def pack_run(run_dir: Path, archive: Path) -> None:
+    """run_dir's log, checkpoint and TensorBoard files (no final model) into archive, written atomically."""
+    import tarfile
+
+    (checkpoint,) = run_dir.glob("runs/*/checkpoint.pt")
+    rest = sorted(p for p in run_dir.rglob("*") if p.is_file() and p.suffix not in (".pt", ".tmp")
+                  and p.name != "log.txt")
+    archive.parent.mkdir(parents=True, exist_ok=True)
+    tmp = archive.with_name(archive.name + ".tmp")
+    # preset 0: 53 MB of PQN-Hadamax checkpoint -> 42.6 MiB in 8 s on a 2-core EPYC; preset 1 gains nothing
+    with tarfile.open(tmp, "w:xz", preset=0) as tar:
+        for path in [run_dir / "log.txt", checkpoint, *rest]:  # the checkpoint before the events it must not outrun
+            tar.add(path, arcname=str(path.relative_to(run_dir)))
+    tmp.replace(archive)
+
+
+def restore_run(archive: Path, run_dir: Path) -> None:
+    """Replaces run_dir (an attempt with an older checkpoint or none) with the packed run."""
+    import tarfile
+
+    tmp = run_dir.with_name(run_dir.name + ".restoring")
+    shutil.rmtree(tmp, ignore_errors=True)
+    with tarfile.open(archive, "r:xz") as tar:
+        tar.extractall(tmp, filter="data")
+    shutil.rmtree(run_dir, ignore_errors=True)
+    tmp.rename(run_dir)
+    with open(run_dir / "log.txt", "a") as log:
+        log.write(f"sweep.py: restored from {archive} (checkpoint at step {checkpoint_step((run_dir / 'log.txt').read_text())})\n")
 
 
 def command(spec: dict) -> list[str]:
@@ -195,6 +256,8 @@ def run_one(spec: dict) -> dict:
     tmp.replace(marker)  # atomic: a marker is either complete or absent
     if spec.get("results_dir"):
         save_results(result)
+    if spec.get("carry_dir"):
+        (Path(spec["carry_dir"]) / f"{spec['run_id']}.tar.xz").unlink(missing_ok=True)  # nothing left to carry
     return result
 
 
@@ -365,6 +428,8 @@ def sweep(argv: list[str]) -> int:
     p.add_argument("--dry-run", action="store_true", help="print the commands of unfinished runs and stop")
     p.add_argument("--results", type=Path, help="copy each finished run's TensorBoard files (no checkpoints or "
                    "models), done.json and log.txt to RESULTS/{run_id}/ as soon as it ends, e.g. to commit them")
+    p.add_argument("--carry", type=Path, help="resume runs from the archives that `sweep.py carry` left in CARRY "
+                   "where they are further on than the sweep folder's, and delete a run's archive once it is done")
     g = p.add_argument_group("submitit")
     g.add_argument("--timeout-min", type=int, default=24 * 60, help="time limit of one run's job")
     g.add_argument("--cpus-per-task", type=int, default=8, help="CPUs of one run")
@@ -388,6 +453,16 @@ def sweep(argv: list[str]) -> int:
             save_results(json.loads((Path(s["run_dir"]) / "done.json").read_text()) | {"results_dir": s["results_dir"]})
     print(f"sweep {args.name}: {len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to run",
           flush=True)
+    for s in specs if args.carry else []:
+        s["carry_dir"] = str(args.carry.resolve())
+        archive = args.carry / f"{s['run_id']}.tar.xz"
+        if s not in todo and not args.dry_run:
+            archive.unlink(missing_ok=True)  # done, here or in its --results copy
+        elif archive.exists() and not args.dry_run:
+            step, here = archived_step(archive), local_checkpoint_step(Path(s["run_dir"]))
+            if step > here:
+                restore_run(archive, Path(s["run_dir"]))
+                print(f"{s['run_id']}: restored from {archive} at step {step:,} (the sweep folder's: {here:,})", flush=True)
     if args.dry_run:
         for s in todo:
             print(f"(cd {s['run_dir']} && {' '.join(command(s))})")
@@ -429,6 +504,33 @@ def collect(argv: list[str]) -> int:
     return 0
 
 
+def carry(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="sweep.py carry", description="Pack a sweep's unfinished runs, each from its "
+                                "last checkpoint, into CARRY_DIR/{run_id}.tar.xz for a sweep --carry CARRY_DIR "
+                                "on another machine; deletes the archives of runs that are done.")
+    p.add_argument("sweep_dir", type=Path)
+    p.add_argument("carry_dir", type=Path)
+    args = p.parse_args(argv)
+    if not args.sweep_dir.is_dir():
+        raise SystemExit(f"error: no sweep folder {args.sweep_dir}")
+    for run_dir in sorted(d for d in args.sweep_dir.iterdir() if d.is_dir() and d.name != "submitit"):
+        archive = args.carry_dir / f"{run_dir.name}.tar.xz"
+        step = local_checkpoint_step(run_dir)
+        if (run_dir / "done.json").exists():
+            if archive.exists():
+                archive.unlink()
+                print(f"{run_dir.name}: done, its archive deleted")
+        elif step == 0:
+            print(f"{run_dir.name}: no checkpoint yet, nothing to carry")
+        elif archive.exists() and archived_step(archive) >= step:
+            print(f"{run_dir.name}: {archive} holds its checkpoint at step {step:,} already")
+        else:
+            pack_run(run_dir, archive)
+            print(f"{run_dir.name}: packed at step {step:,} into {archive} ({archive.stat().st_size / 2**20:.1f} MiB)")
+    return 0
+
+
 if __name__ == "__main__":
     argv = sys.argv[1:]
-    sys.exit(collect(argv[1:]) if argv[:1] == ["collect"] else sweep(argv))
+    commands = {"collect": collect, "carry": carry}
+    sys.exit(commands[argv[0]](argv[1:]) if argv[:1] and argv[0] in commands else sweep(argv))
