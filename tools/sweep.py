@@ -56,6 +56,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tarfile
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
@@ -111,16 +112,12 @@ def local_checkpoint_step(run_dir: Path) -> int:
 
 
 def archived_step(archive: Path) -> int:
-    import tarfile
-
     with tarfile.open(archive, "r:xz") as tar:  # log.txt is packed first: only it is decompressed
         return checkpoint_step(tar.extractfile("log.txt").read().decode(errors="replace"))
 
 
 def pack_run(run_dir: Path, archive: Path) -> None:
     """run_dir's log, checkpoint and TensorBoard files (no final model) into archive, written atomically."""
-    import tarfile
-
     (checkpoint,) = run_dir.glob("runs/*/checkpoint.pt")
     rest = sorted(p for p in run_dir.rglob("*") if p.is_file() and p.suffix not in (".pt", ".tmp")
                   and p.name != "log.txt")
@@ -135,8 +132,6 @@ def pack_run(run_dir: Path, archive: Path) -> None:
 
 def restore_run(archive: Path, run_dir: Path) -> None:
     """Replaces run_dir (an attempt with an older checkpoint or none) with the packed run."""
-    import tarfile
-
     tmp = run_dir.with_name(run_dir.name + ".restoring")
     shutil.rmtree(tmp, ignore_errors=True)
     with tarfile.open(archive, "r:xz") as tar:
