@@ -435,7 +435,25 @@ def test_carry_packs_a_run_at_its_checkpoint_and_a_sweep_on_another_machine_resu
     assert "no checkpoint" not in out and "nothing to carry" not in sweep(tmp_path, "carry", tmp_path / "sweeps" / "k", carry_dir).stdout
 
 
-def test_a_sweep_keeps_its_own_checkpoint_where_it_is_as_far_on_as_the_carried_one(tmp_path):
+def test_a_sweep_keeps_its_own_checkpoint_where_it_is_later_than_the_carried_one(tmp_path, fake_script):
+    script, calls, _ = fake_script
+    grid = ["--name", "m", "--scripts", script, "--games", "CartPole-v1", "--seeds", 1, "--", "--total-timesteps", 600]
+    (tmp_path / "crash_after_checkpoint").touch()
+    assert sweep(tmp_path, *grid, check=False).returncode == 1
+    (run_dir,) = (tmp_path / "sweeps" / "m").iterdir()
+    sweep(tmp_path, "carry", tmp_path / "sweeps" / "m", tmp_path / "carry")
+    archive = tmp_path / "carry" / f"{run_dir.name}.tar.xz"
+    (checkpoint,) = run_dir.glob("runs/*/checkpoint.pt")
+    checkpoint.write_text(checkpoint.read_text())  # the same machine went on to a later checkpoint
+    with open(run_dir / "log.txt", "a") as log:
+        log.write(f"checkpoint saved to {checkpoint.relative_to(run_dir)} at step 450\n")
+    out = sweep(tmp_path, *grid[:-3], "--carry", tmp_path / "carry", *grid[-3:]).stdout
+    assert "restored" not in out and "restored" not in (run_dir / "log.txt").read_text()
+    assert calls.read_text().splitlines()[-1] == f"{run_dir} --resume {checkpoint.relative_to(run_dir)}"
+    assert (run_dir / "done.json").exists() and not archive.exists()
+
+
+def test_carry_helpers_read_the_last_checkpoint_step_and_restore_a_packed_run(tmp_path):
     import sweep as sw
     run_dir = tmp_path / "sweeps" / "run"
     (run_dir / "runs" / "tb").mkdir(parents=True)
