@@ -397,16 +397,22 @@ def test_sweep_resumes_a_run_from_its_checkpoint(tmp_path, fake_script):
     assert [ln.split(" ")[1] for ln in log.read_text().splitlines() if ln.startswith("sweep.py:")] == ["starting", "resuming"]
 
 
+def run_crashed_after_its_checkpoint(tmp_path, script, name, seed, steps):
+    """A sweep of one fake run that crashed after its checkpoint: (its grid, its run folder, its checkpoint)."""
+    grid = ["--name", name, "--scripts", script, "--games", "CartPole-v1", "--seeds", seed, "--", "--total-timesteps", steps]
+    (tmp_path / "crash_after_checkpoint").touch()
+    assert sweep(tmp_path, *grid, check=False).returncode == 1
+    (run_dir,) = (tmp_path / "sweeps" / name).iterdir()
+    (checkpoint,) = run_dir.glob("runs/*/checkpoint.pt")
+    return grid, run_dir, checkpoint
+
+
 def test_carry_packs_a_run_at_its_checkpoint_and_a_sweep_on_another_machine_resumes_from_it(tmp_path, fake_script):
     import tarfile
 
     import sweep as sw
     script, calls, _ = fake_script
-    grid = ["--name", "k", "--scripts", script, "--games", "CartPole-v1", "--seeds", 3, "--", "--total-timesteps", 4000]
-    (tmp_path / "crash_after_checkpoint").touch()
-    assert sweep(tmp_path, *grid, check=False).returncode == 1
-    (run_dir,) = (tmp_path / "sweeps" / "k").iterdir()
-    (checkpoint,) = run_dir.glob("runs/*/checkpoint.pt")
+    grid, run_dir, checkpoint = run_crashed_after_its_checkpoint(tmp_path, script, "k", 3, 4000)
     (checkpoint.parent / "fake_agent.pt").write_text("a final model: not carried")
     carry_dir = tmp_path / "carry"
     out = sweep(tmp_path, "carry", tmp_path / "sweeps" / "k", carry_dir).stdout
@@ -437,13 +443,9 @@ def test_carry_packs_a_run_at_its_checkpoint_and_a_sweep_on_another_machine_resu
 
 def test_a_sweep_keeps_its_own_checkpoint_where_it_is_later_than_the_carried_one(tmp_path, fake_script):
     script, calls, _ = fake_script
-    grid = ["--name", "m", "--scripts", script, "--games", "CartPole-v1", "--seeds", 1, "--", "--total-timesteps", 600]
-    (tmp_path / "crash_after_checkpoint").touch()
-    assert sweep(tmp_path, *grid, check=False).returncode == 1
-    (run_dir,) = (tmp_path / "sweeps" / "m").iterdir()
+    grid, run_dir, checkpoint = run_crashed_after_its_checkpoint(tmp_path, script, "m", 1, 600)
     sweep(tmp_path, "carry", tmp_path / "sweeps" / "m", tmp_path / "carry")
     archive = tmp_path / "carry" / f"{run_dir.name}.tar.xz"
-    (checkpoint,) = run_dir.glob("runs/*/checkpoint.pt")
     checkpoint.write_text(checkpoint.read_text())  # the same machine went on to a later checkpoint
     with open(run_dir / "log.txt", "a") as log:
         log.write(f"checkpoint saved to {checkpoint.relative_to(run_dir)} at step 450\n")
