@@ -1,5 +1,6 @@
 """Tests of tools/atari_report.py's interval estimates (stratified bootstrap, probability of improvement),
-checked against exact enumerations of every resample and hand-computed values, and of --returns final."""
+checked against exact enumerations of every resample and hand-computed values, and of --returns final; and
+that docs/results.md's table of the Atari-3 runs holds what the committed runs under results/runs/atari3 do."""
 import itertools
 import json
 import math
@@ -288,3 +289,42 @@ def test_returns_final_reads_eval_json(tmp_path, capsys):
     out = subprocess.run([sys.executable, TOOLS / "atari_report.py", tmp_path, "--returns", "final",
                           "--resamples", "200"], capture_output=True, text=True, check=True).stdout
     assert out.startswith("scored: dqn_hadamax_nature: eval/final_episodic_return (final evaluation, eval.json)")
+
+
+SUPERSCRIPTS = str.maketrans("", "", "⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def results_table_rows(page: Path, header: str) -> dict[tuple, list[str]]:
+    """{(game, encoder, seed): its cells, footnote marks dropped} of the Markdown table under `header`."""
+    lines = page.read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(header))
+    rows = {}
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip().translate(SUPERSCRIPTS).strip() for c in line.strip("|").split("|")]
+        rows[(cells[0], cells[1], int(cells[2]))] = cells[3:]
+    return rows
+
+
+def test_the_atari3_runs_table_is_the_committed_runs():
+    """docs/results.md's table of the Atari-3 runs says what each committed run under results/runs/atari3
+    holds, to its printed precision: a run without its row, a row without its run, or a score, wall time or
+    load copied wrong fails."""
+    rows = results_table_rows(REPO / "docs/results.md", "| game | encoder | seed | final evaluation")
+    run_dirs = sorted((REPO / "results/runs/atari3").iterdir())
+    assert run_dirs and len(rows) == len(run_dirs)
+    number = lambda cell: float(cell.replace(",", ""))  # noqa: E731
+    for run_dir in run_dirs:
+        done = json.loads((run_dir / "done.json").read_text())
+        key = (done["game"], done["encoder"], done["seed"])
+        assert key in rows, f"{run_dir.name} has no row"
+        final_cell, training_cell, wall_cell, load_cell, random_human_cell = rows[key]
+        tb_run = next(p.parent for p in run_dir.rglob("events.out.tfevents.*"))
+        final = ar.read_run(tb_run, "final")
+        assert final["games"] == 30 and number(final_cell) == round(final["final"], 1), key
+        assert number(training_cell) == round(ar.read_run(tb_run, "training")["final"], 1), key
+        wall, unit = wall_cell.split()
+        assert float(wall) == round(done["wall_s"] / {"min": 60, "h": 3600}[unit], 1), key
+        assert load_cell == f"{done['load_avg_start'][0]:.1f} / {done['load_avg_end'][0]:.1f}", key
+        assert random_human_cell == "{:,.0f} / {:,.0f}".format(*ar.RANDOM_HUMAN[done["game"]]), key
