@@ -238,14 +238,17 @@ def test_a_resumed_run_is_marked_where_it_was_resumed(tmp_path, figures):
     assert [line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == ":"] == [600]
 
 
-def test_a_run_resumed_too_late_for_a_game_to_end_is_scored_on_its_last_game_and_says_why(tmp_path, capsys):
+def test_a_run_resumed_too_late_for_a_game_to_end_is_scored_on_the_window_before_its_resume_and_says_why(
+        tmp_path, capsys):
     """NameThisGame's games last about 2,700 steps per env: resumed at 352k of 500k with 128 envs, no new
-    game ends before the run does. The score falls back on the last game before the resume, and says so."""
+    game ends before the run does. The 10% window then moves back to end at the last game before the
+    resume (here 750-850 of 1,000 steps: the games at 780 and 850, not the one at 300), and says so."""
     import time
 
     from torch.utils.tensorboard import SummaryWriter
 
-    write_fake_tb_run(tmp_path, "NameThisGame-v5", 1, "hadamax", [(300, 1000.0), (850, 2160.0)], total=1000)
+    write_fake_tb_run(tmp_path, "NameThisGame-v5", 1, "hadamax", [(300, 1000.0), (749, 500.0), (780, 1500.0), (850, 2160.0)],
+                      total=1000)
     (run_dir,) = tmp_path.iterdir()
     time.sleep(1.1)  # event files are ordered by the second they were opened in
     writer = SummaryWriter(str(run_dir), purge_step=861)  # resumed from a checkpoint at step 860
@@ -253,16 +256,16 @@ def test_a_run_resumed_too_late_for_a_game_to_end_is_scored_on_its_last_game_and
         writer.add_scalar("charts/SPS", 30.0, step)  # progress, but no game ends
     writer.close()
     run = ar.read_run(run_dir, "training")
-    assert run["final"] == 2160.0 and run["games"] == 1 and run["fallback"] and run["resumed_at"] == [880]
+    assert run["final"] == (1500.0 + 2160.0) / 2 and run["games"] == 2 and run["fallback"] and run["resumed_at"] == [880]
     assert ("no episode ended in the last 10% of steps (resumed at 880: the games in flight were lost); "
-            "scoring its last one, at step 850") in capsys.readouterr().err
+            "scoring the 2 that ended in the 10% of steps up to its last one, at step 850") in capsys.readouterr().err
     # a run with games in its window is scored on all of them, without the fallback
     write_fake_tb_run(tmp_path, "Phoenix-v5", 1, "hadamax", [(100, 1.0), (900, 3.0), (950, 5.0)], total=1000)
     out = tmp_path / "report"
     ar.main([str(tmp_path), "--returns", "training", "--out", str(out), "--resamples", "10"])
     runs = {r["game"]: r for r in json.loads((out / "summary.json").read_text())["runs"]}
     assert {k: runs["NameThisGame"][k] for k in ("score", "games", "fallback", "resumed_at")} == \
-        {"score": 2160.0, "games": 1, "fallback": True, "resumed_at": [880]}
+        {"score": 1830.0, "games": 2, "fallback": True, "resumed_at": [880]}
     assert {k: runs["Phoenix"][k] for k in ("score", "games", "fallback", "resumed_at")} == \
         {"score": 4.0, "games": 2, "fallback": False, "resumed_at": []}
 

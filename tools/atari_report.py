@@ -71,7 +71,7 @@ Plots and files written by --out DIR:
   ci, runs}}}: the per-game table below the aggregate one, the mean raw score over a game's runs with
   the 95% percentile bootstrap interval of that mean, its runs resampled with replacement; null with
   one run); "runs" (one entry per run: agent, game, seed, score, "games" (how many games the score
-  averages), "fallback" (true where it is the last game before the window), "resumed_at", path; empty for
+  averages), "fallback" (true where the window moved back, see below), "resumed_at", path; empty for
   a scores CSV).
 
 A run's final score is the mean of its returns over the last 10% of training steps (steps >=
@@ -89,8 +89,10 @@ A run's final score is the mean of its returns over the last 10% of training ste
   folder of an --eval-model evaluation (args.json has eval_model: it evaluates another run's model). The
   learning curves still show the reference returns.
 The report's first line names the returns scored for each agent. If no episode ended inside that
-window, the last logged episode is used and a warning is printed: a resumed Atari run loses its games
-in flight, so a game longer than the steps left after the resume ends nowhere in the window. The agent label of a run is `{exp_name}_{encoder}` from its args.json, so one script
+window, the window moves back to end at the last logged episode (the same width, 10% of the training
+steps) and a warning says so: a resumed Atari run loses its games in flight, so a game longer than the
+steps left after the resume ends nowhere in the last 10%, and the window before the resume scores the
+policy a little earlier on several games rather than on its last one alone. The agent label of a run is `{exp_name}_{encoder}` from its args.json, so one script
 run with two encoders gives two agents.
 """
 from __future__ import annotations
@@ -514,11 +516,13 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
         window = steps >= (1 - FINAL_FRACTION) * last
         if not window.any():
             # A resume loses the games in flight: a game longer than the steps left after it ends nowhere in
-            # the window, and the score falls back on the last game of the attempt before.
+            # the window. The window of the same width that ends at the last game ended (in the attempt
+            # before the resume) scores the policy a little earlier on several games, not on one.
+            window, fallback = steps >= steps.max() - FINAL_FRACTION * last, True
             why = f" (resumed at {', '.join(f'{r:,}' for r in resumed_at)}: the games in flight were lost)" if resumed_at else ""
-            print(f"warning: {run_dir}: no episode ended in the last 10% of steps{why}; "
-                  f"scoring its last one, at step {int(steps.max()):,}", file=sys.stderr)
-            window, fallback = steps == steps.max(), True
+            print(f"warning: {run_dir}: no episode ended in the last 10% of steps{why}; scoring the "
+                  f"{int(window.sum())} that ended in the 10% of steps up to its last one, at step {int(steps.max()):,}",
+                  file=sys.stderr)
         final, games = float(values[window].mean()), int(window.sum())
     return {
         "resumed_at": resumed_at,
