@@ -1,6 +1,7 @@
 """Tests of tools/atari_report.py's interval estimates (stratified bootstrap, probability of improvement),
 checked against exact enumerations of every resample and hand-computed values, and of --returns final; and
-that docs/results.md's table of the Atari-3 runs holds what the committed runs under results/runs/atari3 do."""
+that the Atari-3 tables (docs/results.md's of the runs, the README's of the report) hold what the committed
+runs under results/runs/atari3 do."""
 import itertools
 import json
 import math
@@ -328,3 +329,37 @@ def test_the_atari3_runs_table_is_the_committed_runs():
         assert float(wall) == round(done["wall_s"] / {"min": 60, "h": 3600}[unit], 1), key
         assert load_cell == f"{done['load_avg_start'][0]:.1f} / {done['load_avg_end'][0]:.1f}", key
         assert random_human_cell == "{:,.0f} / {:,.0f}".format(*ar.RANDOM_HUMAN[done["game"]]), key
+
+
+def test_the_readme_atari3_table_is_the_report_of_the_committed_runs():
+    """The README's Atari-3 table is what tools/atari_report.py computes from results/runs/atari3 with its
+    defaults (2,000 resamples, seed 0): per game and encoder the mean over seeds [95% interval] (no interval
+    with one run), the Atari-3 estimate [interval] and P(Hadamax > Nature) [interval], for --returns final
+    and --returns training; and each game's random and human scores."""
+    header = "| game | random / human | Hadamax-PQN | Nature-PQN | Hadamax, training | Nature, training |"
+    lines = (REPO / "README.md").read_text().splitlines()
+    start = lines.index(header)
+    table = {}
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        table[cells[0]] = cells[1:]
+    agents = ("pqn_hadamax_hadamax", "pqn_hadamax_nature")
+
+    def cell(mean, ci, digits=0):
+        return f"{mean:,.{digits}f}" + (f" [{ci[0]:,.{digits}f}, {ci[1]:,.{digits}f}]" if ci else "")
+
+    expected = {game: ["{:,.0f} / {:,.0f}".format(*ar.RANDOM_HUMAN[game])] for game in ar.ATARI3}
+    expected["Atari-3 estimate (%)"], expected["P(Hadamax > Nature)"] = [""], [""]
+    for returns in ("final", "training"):
+        scores = ar.runs_to_scores(ar.read_runs(REPO / "results/runs/atari3", returns))
+        assert set(scores) == set(agents) and all(set(scores[a]) == set(ar.ATARI3) for a in agents)
+        game_ci, summary, ci = ar.per_game_intervals(scores), ar.aggregate(scores), ar.interval_estimates(scores)
+        for agent in agents:
+            for game in ar.ATARI3:
+                expected[game].append(cell(np.mean(scores[agent][game]), game_ci[agent][game]))
+            expected["Atari-3 estimate (%)"].append(cell(summary[agent]["atari3_pct"], ci[agent]["atari3_pct"]))
+        poi = ar.improvement_estimate(scores, *agents)
+        expected["P(Hadamax > Nature)"] += [cell(poi["probability"], poi["ci"], 2), ""]
+    assert table == expected
