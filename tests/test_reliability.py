@@ -159,6 +159,28 @@ def test_a_diverged_run_stops_and_keeps_the_last_good_checkpoint(tmp_path, scrip
     assert "checkpoint saved" not in proc.stdout
 
 
+@pytest.mark.parametrize("script", sorted(DIVERGING))
+def test_a_run_killed_after_its_last_update_resumes_into_its_final_evaluation_alone(tmp_path, script):
+    """A run killed during --save-model's final evaluation (an hour of greedy Phoenix games) has its last
+    checkpoint at its last update: resumed from it, it trains no further and plays the same evaluation."""
+    import json
+
+    from conftest import run_script
+
+    run_script(script, *DIVERGING[script], "--save-model", "--eval-episodes", "2", "--seed", "2", cwd=tmp_path)
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    scores = json.loads((run_dir / "eval.json").read_text())
+    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    written = (run_dir / "checkpoint.pt").stat().st_mtime_ns
+    (run_dir / "eval.json").unlink()
+    (run_dir / f"{script[:-3]}.pt").unlink()  # what the kill left undone
+    run_script(script, "--resume", f"runs/{run_dir.name}/checkpoint.pt", cwd=tmp_path)
+    assert (run_dir / "checkpoint.pt").stat().st_mtime_ns == written  # no update ran: none wrote it again
+    assert json.loads((run_dir / "eval.json").read_text()) == scores
+    saved = torch.load(run_dir / f"{script[:-3]}.pt", weights_only=False)["model"]
+    assert all(torch.equal(saved[k], checkpoint["model"][k]) for k in checkpoint["model"])
+
+
 @pytest.mark.parametrize("script", sorted(RESUMABLE))
 def test_the_same_seed_gives_the_same_losses(tmp_path, script):
     from conftest import read_run, run_script
