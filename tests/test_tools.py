@@ -236,6 +236,12 @@ def test_a_resumed_run_is_marked_where_it_was_resumed(tmp_path, figures):
     ar.plot_curves([run], Path(os.devnull), bins=4, raw=True)
     (ax,) = figures[0].axes
     assert [line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == ":"] == [600]
+    time.sleep(1.1)
+    writer = SummaryWriter(str(run_dir))  # a run resumed after its last update plays only its final evaluation
+    for game, value in enumerate([3.0, 7.0]):
+        writer.add_scalar(ar.FINAL_TAG, value, game)
+    writer.close()
+    assert ar.resume_steps(run_dir) == [600]
 
 
 def test_a_run_resumed_too_late_for_a_game_to_end_is_scored_on_the_window_before_its_resume_and_says_why(

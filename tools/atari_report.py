@@ -562,13 +562,16 @@ def final_evaluation_score(run_dir: Path, args: dict, acc, tags) -> tuple[float,
 
 
 def resume_steps(run_dir: Path) -> list[int]:
-    """The steps at which a run was resumed: the first logged step of each event file after the first."""
+    """The steps at which a run was resumed: the first logged step of each event file after the first. The final
+    evaluation's scores are logged by game (steps 0-29), not by agent step: a file holding only those (a run
+    resumed into its final evaluation) lost no training game and marks no resume."""
     from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 
     steps = []
     files = sorted(Path(run_dir).glob("events.out.tfevents.*"), key=lambda f: int(f.name.split(".")[3]))
     for f in files[1:]:
-        first = next((e.step for e in EventFileLoader(str(f)).Load() if e.HasField("summary")), None)
+        first = next((e.step for e in EventFileLoader(str(f)).Load()
+                      if e.HasField("summary") and any(v.tag != FINAL_TAG for v in e.summary.value)), None)
         if first is not None:
             steps.append(int(first))
     return steps
