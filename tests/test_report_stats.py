@@ -233,7 +233,7 @@ def test_learning_curve_band_is_the_seed_interval(fake_runs, figures):  # noqa: 
     ys = band.get_paths()[0].vertices[:, 1]
     assert ys.min() == pytest.approx(lo.min()) and ys.max() == pytest.approx(hi.max())
     labels = [t.get_text() for t in ax.get_legend().get_texts()]
-    assert "pqn_hadamax_hadamax (2 seeds)" in labels and "pqn_hadamax_nature (1 seeds)" in labels
+    assert "pqn_hadamax_hadamax (2 seeds)" in labels and "pqn_hadamax_nature (1 seed)" in labels
 
 
 def test_cli_writes_intervals_plots_and_json(fake_runs, tmp_path):  # noqa: F811

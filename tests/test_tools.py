@@ -217,7 +217,21 @@ def test_raw_learning_curves_keep_game_scores_beside_random_and_human(fake_runs,
     assert max(max(c) for c in curves) > 1.5  # game scores, not normalized ones
 
 
-def test_a_resumed_run_is_marked_where_it_was_resumed(tmp_path, figures):
+def test_a_panel_whose_seed_counts_differ_from_the_first_gets_its_own_legend(fake_runs, figures):
+    """The legend names each agent's seed count; one legend (the first panel's) serves only the panels
+    with the same counts, so a game with fewer seeds of an agent shows its own."""
+    runs = ar.read_runs(fake_runs)  # CartPole: hadamax 1 seed; Pong: hadamax 2, nature 1
+    breakout = [dict(r, game="Breakout") for r in runs if r["game"] == "Pong"]  # Pong's counts
+    ar.plot_curves(breakout + runs, Path(os.devnull), bins=4)
+    by_title = {ax.get_title(): ax.get_legend() for ax in figures[0].axes}
+    assert by_title["Pong"] is None  # the same counts as Breakout, the first panel
+    labels = {title: sorted(t.get_text() for t in legend.get_texts())
+              for title, legend in by_title.items() if legend is not None}
+    assert labels == {"Breakout": ["pqn_hadamax_hadamax (2 seeds)", "pqn_hadamax_nature (1 seed)"],
+                      "CartPole": ["pqn_hadamax_hadamax (1 seed)"]}
+
+
+def test_a_resumed_run_is_marked_where_it_was_resumed(tmp_path, figures, caplog):
     import time
 
     from torch.utils.tensorboard import SummaryWriter
@@ -233,6 +247,7 @@ def test_a_resumed_run_is_marked_where_it_was_resumed(tmp_path, figures):
     assert ar.resume_steps(run_dir) == [600]
     (run,) = ar.read_runs(tmp_path)
     assert list(run["steps"]) == [100, 400, 600, 1000] and run["resumed_at"] == [600]
+    assert "TensorFlow restart" not in caplog.text  # TensorBoard's word for the purge, not shown
     ar.plot_curves([run], Path(os.devnull), bins=4, raw=True)
     (ax,) = figures[0].axes
     assert [line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == ":"] == [600]

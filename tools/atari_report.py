@@ -100,6 +100,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import logging
 import math
 import sys
 from collections import defaultdict
@@ -482,6 +483,9 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
     """One TensorBoard run -> label, game, seed, final score and its return curve (of `returns`, see above)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+    # A resumed run's new event file starts at its purge_step, which TensorBoard logs as an out-of-order
+    # step "likely caused by a TensorFlow restart"; the resumes are reported as resumed_at instead.
+    logging.getLogger("tensorboard").setLevel(logging.ERROR)
     run_dir = Path(run_dir)
     args_file = run_dir / "args.json"
     args = json.loads(args_file.read_text()) if args_file.exists() else {}
@@ -750,7 +754,7 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False,
             if known and not raw:
                 curves = normalize(game, curves)
             x = (edges[1:] + edges[:-1]) / 2
-            line, = ax.plot(x, curves.mean(0), label=f"{label} ({len(agent_runs)} seeds)")
+            line, = ax.plot(x, curves.mean(0), label=f"{label} ({len(agent_runs)} seed{'' if len(agent_runs) == 1 else 's'})")
             if len(curves) > 1:
                 ax.fill_between(x, *seed_interval(curves, resamples, rng), color=line.get_color(), alpha=0.2)
         for i, step in enumerate(sorted({s for r in runs_of_game for s in r["resumed_at"]})):
@@ -762,8 +766,11 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False,
                ylabel="human-normalized return" if known and not raw else "episodic return")
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
         ax.grid(alpha=0.3)
-    for ax in axes.flat[:len(games)] if raw else axes.flat[:1]:
-        ax.legend(fontsize=7)
+    # The first panel's legend serves every panel that has as many seeds of each agent as it has.
+    seeds = [{label: len(agent_runs) for label, agent_runs in by_game[game].items()} for game in games]
+    for ax, game_seeds in zip(axes.flat, seeds):
+        if raw or ax is axes.flat[0] or game_seeds != seeds[0]:
+            ax.legend(fontsize=7)
     tags = sorted({r.get("curve_tag", r["tag"]) for r in runs if len(r["steps"])})
     fig.suptitle(f"{', '.join(tags)} (mean over seeds, band: its 95% bootstrap interval over seeds)", fontsize=10)
     fig.tight_layout()
