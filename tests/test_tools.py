@@ -6,6 +6,7 @@ with charts/episodic_return), so they run in seconds and do not depend on the ag
 """
 import csv
 import json
+import logging
 import math
 import os
 import subprocess
@@ -248,6 +249,8 @@ def test_a_resumed_run_is_marked_where_it_was_resumed(tmp_path, figures, caplog)
     (run,) = ar.read_runs(tmp_path)
     assert list(run["steps"]) == [100, 400, 600, 1000] and run["resumed_at"] == [600]
     assert "TensorFlow restart" not in caplog.text  # TensorBoard's word for the purge, not shown
+    logging.getLogger("tensorboard").warning("a corrupt event file")  # its other warnings still show
+    assert "a corrupt event file" in caplog.text
     ar.plot_curves([run], Path(os.devnull), bins=4, raw=True)
     (ax,) = figures[0].axes
     assert [line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == ":"] == [600]

@@ -479,13 +479,18 @@ def write_scores_csv(scores: dict[str, dict[str, list[float]]], path: Path, per_
                             *(repr(float(c[i])) if i < len(c) else "" for c in cells)])
 
 
+def _not_a_purge_warning(record: logging.LogRecord) -> bool:
+    return "out of order event.step" not in record.getMessage()
+
+
 def read_run(run_dir: Path, returns: str = "reference") -> dict:
     """One TensorBoard run -> label, game, seed, final score and its return curve (of `returns`, see above)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     # A resumed run's new event file starts at its purge_step, which TensorBoard logs as an out-of-order
-    # step "likely caused by a TensorFlow restart"; the resumes are reported as resumed_at instead.
-    logging.getLogger("tensorboard").setLevel(logging.ERROR)
+    # step "likely caused by a TensorFlow restart"; the resumes are reported as resumed_at instead. Only
+    # that warning is dropped: TensorBoard's others (a corrupt file, ...) still show.
+    logging.getLogger("tensorboard").addFilter(_not_a_purge_warning)  # added once however often called
     run_dir = Path(run_dir)
     args_file = run_dir / "args.json"
     args = json.loads(args_file.read_text()) if args_file.exists() else {}
