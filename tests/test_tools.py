@@ -241,25 +241,31 @@ def test_a_resumed_run_is_marked_where_it_was_resumed(tmp_path, figures, caplog)
     (run_dir,) = tmp_path.iterdir()
     assert ar.resume_steps(run_dir) == []
     time.sleep(1.1)  # event files are ordered by the second they were opened in
-    writer = SummaryWriter(str(run_dir), purge_step=501)  # as a resumed script opens it
+    writer = SummaryWriter(str(run_dir), purge_step=501)  # as a script resumed from its checkpoint at 500 opens it
     for step, value in [(600, 4.0), (1000, 9.0)]:
         writer.add_scalar(ar.TRAIN_TAG, value, step)
     writer.close()
-    assert ar.resume_steps(run_dir) == [600]
+    assert ar.resume_steps(run_dir) == [500]  # the checkpoint's step, not the first one logged after it
     (run,) = ar.read_runs(tmp_path)
-    assert list(run["steps"]) == [100, 400, 600, 1000] and run["resumed_at"] == [600]
+    assert list(run["steps"]) == [100, 400, 600, 1000] and run["resumed_at"] == [500]
     assert "TensorFlow restart" not in caplog.text  # TensorBoard's word for the purge, not shown
     logging.getLogger("tensorboard").warning("a corrupt event file")  # its other warnings still show
     assert "a corrupt event file" in caplog.text
     ar.plot_curves([run], Path(os.devnull), bins=4, raw=True)
     (ax,) = figures[0].axes
-    assert [line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == ":"] == [600]
+    assert [line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == ":"] == [500]
     time.sleep(1.1)
-    writer = SummaryWriter(str(run_dir))  # a run resumed after its last update plays only its final evaluation
+    # a run resumed after its last update (checkpoint at 1000) plays only its final evaluation
+    writer = SummaryWriter(str(run_dir), purge_step=1001)
     for game, value in enumerate([3.0, 7.0]):
         writer.add_scalar(ar.FINAL_TAG, value, game)
     writer.close()
-    assert ar.resume_steps(run_dir) == [600]
+    assert ar.resume_steps(run_dir) == [500]
+    time.sleep(1.1)
+    writer = SummaryWriter(str(run_dir))  # a file opened without purge_step: its first logged step
+    writer.add_scalar(ar.TRAIN_TAG, 8.0, 1200)
+    writer.close()
+    assert ar.resume_steps(run_dir) == [500, 1200]
 
 
 def test_a_run_resumed_too_late_for_a_game_to_end_is_scored_on_the_window_before_its_resume_and_says_why(
@@ -280,8 +286,8 @@ def test_a_run_resumed_too_late_for_a_game_to_end_is_scored_on_the_window_before
         writer.add_scalar("charts/SPS", 30.0, step)  # progress, but no game ends
     writer.close()
     run = ar.read_run(run_dir, "training")
-    assert run["final"] == (1500.0 + 2160.0) / 2 and run["games"] == 2 and run["fallback"] and run["resumed_at"] == [880]
-    assert ("no episode ended in the last 10% of steps (resumed at 880: the games in flight were lost); "
+    assert run["final"] == (1500.0 + 2160.0) / 2 and run["games"] == 2 and run["fallback"] and run["resumed_at"] == [860]
+    assert ("no episode ended in the last 10% of steps (resumed at 860: the games in flight were lost); "
             "scoring the 2 that ended in the 10% of steps up to its last one, at step 850") in capsys.readouterr().err
     # a run with games in its window is scored on all of them, without the fallback
     write_fake_tb_run(tmp_path, "Phoenix-v5", 1, "hadamax", [(100, 1.0), (900, 3.0), (950, 5.0)], total=1000)
@@ -289,7 +295,7 @@ def test_a_run_resumed_too_late_for_a_game_to_end_is_scored_on_the_window_before
     ar.main([str(tmp_path), "--returns", "training", "--out", str(out), "--resamples", "10"])
     runs = {r["game"]: r for r in json.loads((out / "summary.json").read_text())["runs"]}
     assert {k: runs["NameThisGame"][k] for k in ("score", "games", "fallback", "resumed_at")} == \
-        {"score": 1830.0, "games": 2, "fallback": True, "resumed_at": [880]}
+        {"score": 1830.0, "games": 2, "fallback": True, "resumed_at": [860]}
     assert {k: runs["Phoenix"][k] for k in ("score", "games", "fallback", "resumed_at")} == \
         {"score": 4.0, "games": 2, "fallback": False, "resumed_at": []}
 

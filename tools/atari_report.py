@@ -571,18 +571,25 @@ def final_evaluation_score(run_dir: Path, args: dict, acc, tags) -> tuple[float,
 
 
 def resume_steps(run_dir: Path) -> list[int]:
-    """The steps at which a run was resumed: the first logged step of each event file after the first. The final
-    evaluation's scores are logged by game (steps 0-29), not by agent step: a file holding only those (a run
-    resumed into its final evaluation) lost no training game and marks no resume."""
+    """The steps at which a run was resumed, one per event file after the first: its checkpoint's step, which
+    the scripts' purge_step (checkpoint step + 1) writes at the file's start as a SessionLog START, else
+    (a file opened without purge_step) the file's first logged step. The final evaluation's scores are
+    logged by game (steps 0-29), not by agent step: a file holding only those (a run resumed into its final
+    evaluation) lost no training game and marks no resume."""
     from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 
     steps = []
     files = sorted(Path(run_dir).glob("events.out.tfevents.*"), key=lambda f: int(f.name.split(".")[3]))
     for f in files[1:]:
-        first = next((e.step for e in EventFileLoader(str(f)).Load()
-                      if e.HasField("summary") and any(v.tag != FINAL_TAG for v in e.summary.value)), None)
+        purge_step = first = None
+        for e in EventFileLoader(str(f)).Load():
+            if e.HasField("session_log") and e.session_log.status == e.session_log.START and purge_step is None:
+                purge_step = e.step
+            elif e.HasField("summary") and any(v.tag != FINAL_TAG for v in e.summary.value):
+                first = e.step
+                break
         if first is not None:
-            steps.append(int(first))
+            steps.append(int(purge_step - 1 if purge_step is not None else first))
     return steps
 
 
