@@ -27,7 +27,7 @@ SCHEME = re.compile(r"^[a-z][a-z0-9+.-]*:", re.I)
 # paths into the repository named in prose or commands (`tests/test_x.py`, `python tools/sweep.py ...`)
 REPO_PATH = re.compile(r"(?<![\w./{}-])((?:tests|tools|benchmarks|results|docs)/[\w./-]*|\w+_hadamax\.py)(?![\w{}])")
 # a command's output folder (`--results results/runs/atari3`) exists only once the command has run
-OUTPUT_FLAG = re.compile(r"--(?:results|out|root|csv-out|csv-runs-out)[ =]$")
+OUTPUT_FLAG = re.compile(r"--(?:results|out|root|carry|csv-out|csv-runs-out)[ =]$")
 
 
 def without_code(text: str) -> str:
@@ -156,10 +156,14 @@ def test_every_relative_link_and_image_resolves(path):
 
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
 def missing_paths(text: str) -> list[str]:
-    """Repository paths the text names that do not exist, except the output folders of its commands."""
-    return sorted({m.group(1).rstrip(".") for m in REPO_PATH.finditer(text)
-                   if not OUTPUT_FLAG.search(text[max(0, m.start() - 20):m.start()])
-                   and not (ROOT / m.group(1).rstrip(".")).exists()})
+    """Repository paths the text names that do not exist, except the output folders of its commands and
+    what lies in them, wherever the text names them (`--carry results/carry/atari3`, then
+    `results/carry/atari3/{run_id}.tar.xz`: the folder holds archives only while a run is in flight)."""
+    named = [(m.group(1).rstrip("."), m.start()) for m in REPO_PATH.finditer(text)]
+    outputs = {path.rstrip("/") for path, start in named if OUTPUT_FLAG.search(text[max(0, start - 20):start])}
+    return sorted({path for path, _ in named
+                   if not any(path.rstrip("/") == out or path.startswith(out + "/") for out in outputs)
+                   and not (ROOT / path).exists()})
 
 
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
@@ -173,7 +177,10 @@ def test_every_repository_path_named_exists(path):
 def test_the_path_checker_allows_only_a_commands_output_folder_to_be_missing():
     text = ("`tools/sweep.py --results results/runs/not_yet` then `python tools/atari_report.py "
             "results/runs/not_yet --out results/report_not_yet` and `tools/no_such_tool.py`")
-    assert missing_paths(text) == ["results/runs/not_yet", "tools/no_such_tool.py"]
+    assert missing_paths(text) == ["tools/no_such_tool.py"]  # the report reads what the sweep writes
+    text = ("`git add results/no_such/x` after `tools/sweep.py ... --carry results/no_such/x`: "
+            "`results/no_such/x/run.tar.xz`, not `results/no_such/y` nor `results/no_such`")
+    assert missing_paths(text) == ["results/no_such", "results/no_such/y"]
 
 
 def test_the_readme_indexes_every_page():
