@@ -154,7 +154,6 @@ def test_every_relative_link_and_image_resolves(path):
     assert not problems, "broken in " + path.name + ":\n" + "\n".join(problems)
 
 
-@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
 def missing_paths(text: str) -> list[str]:
     """Repository paths the text names that do not exist, except the output folders of its commands and
     what lies in them, wherever the text names them (`--carry results/carry/atari3`, then
