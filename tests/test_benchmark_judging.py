@@ -461,6 +461,8 @@ def test_gpu_wheels_are_what_the_gpu_image_lacks():
                 todo.append(req.name)
     assert set(versions) == seen - {"numpy", "cloudpickle", "typing-extensions"}
     for line in (ROOT / "requirements.txt").read_text().splitlines():
+        if not (line := line.split("#")[0].strip()):
+            continue
         req = Requirement(line)
         if key(req.name) in versions:
             assert req.specifier.contains(versions[key(req.name)]), (line, versions[key(req.name)])

@@ -179,9 +179,8 @@ def test_impala_initialization_is_flax_s_default():
     """The authors' flax ResNet-15 sets no kernel_init: every conv and the Linear 256 get flax's lecun_normal,
     variance_scaling(1, fan_in, truncated_normal): a unit normal cut at +-2, rescaled to variance 1/fan_in
     (flax's fan_in of a 3x3 conv is 9 x in_channels). Biases are zero. Checked per layer (std, mean, the
-    cut) and pooled against scipy's truncated normal; He init (scale 2) would be 41% too wide."""
-    from scipy import stats
-
+    cut) and pooled against the truncated normal by a Kolmogorov-Smirnov test; He init (scale 2) would be 41%
+    too wide."""
     torch.manual_seed(0)
     enc = pqn.make_encoder((4, 84, 84), encoder="impala")
     layers = [m for m in enc.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))]
@@ -199,9 +198,47 @@ def test_impala_initialization_is_flax_s_default():
         assert w.abs().max().item() <= bound + 1e-7 and w.abs().max().item() > 0.9 * bound, layer
         assert (layer.bias == 0).all()
         standardized.append(w / (std / cut_std))
-    pooled = torch.cat(standardized).numpy()
-    assert stats.kstest(pooled, stats.truncnorm(-2, 2).cdf).pvalue > 0.01
-    assert stats.kstest(pooled, stats.norm(scale=cut_std).cdf).pvalue < 1e-6  # the test can tell an uncut normal
+    pooled = torch.cat(standardized).double().sort().values
+
+    def normal_cdf(x):
+        return 0.5 * (1 + torch.erf(x / math.sqrt(2)))
+
+    truncated_cdf = (normal_cdf(pooled) - normal_cdf(torch.tensor(-2.0))) / (1 - 2 * normal_cdf(torch.tensor(-2.0)))
+    assert ks_pvalue(pooled, truncated_cdf) > 0.01
+    assert ks_pvalue(pooled, normal_cdf(pooled / cut_std)) < 1e-6  # the test can tell an uncut normal
+
+
+def ks_pvalue(sorted_sample: torch.Tensor, cdf: torch.Tensor) -> float:
+    """The one-sample Kolmogorov-Smirnov test of a sorted sample against its model CDF at each point: the
+    statistic D = sup |F_n - F|, and its p-value from Kolmogorov's distribution with Stephens' small-sample
+    correction, at x = (sqrt n + 0.12 + 0.11 / sqrt n) D."""
+    n = sorted_sample.numel()
+    ranks = torch.arange(1, n + 1, dtype=torch.float64)
+    d = max((ranks / n - cdf).max().item(), (cdf - (ranks - 1) / n).max().item())
+    return kolmogorov_sf((math.sqrt(n) + 0.12 + 0.11 / math.sqrt(n)) * d)
+
+
+def kolmogorov_sf(x: float) -> float:
+    """P(K > x) = 2 sum_k (-1)^(k-1) exp(-2 k^2 x^2), Kolmogorov's limit distribution of sqrt(n) D."""
+    return min(1.0, max(0.0, 2 * sum((-1) ** (k - 1) * math.exp(-2 * k * k * x * x) for k in range(1, 101))))
+
+
+def test_ks_test_against_known_values():
+    """Kolmogorov's distribution at its textbook critical values; the statistic against a brute-force sup over a
+    fine grid; a uniform sample passes against its own CDF and fails against a slightly wrong one."""
+    for x, p in ((1.224, 0.10), (1.358, 0.05), (1.628, 0.01), (1.949, 0.001)):
+        assert abs(kolmogorov_sf(x) - p) < 0.001 * max(1, 10 * p), (x, p)
+    torch.manual_seed(0)
+    sample = torch.rand(400, dtype=torch.float64).sort().values
+    grid = torch.linspace(0, 1, 200_001, dtype=torch.float64)
+    empirical = torch.searchsorted(sample, grid, right=True) / sample.numel()
+    brute = (empirical - grid).abs().max().item()
+    n = sample.numel()
+    corrected = (math.sqrt(n) + 0.12 + 0.11 / math.sqrt(n))
+    assert abs(ks_pvalue(sample, sample) - kolmogorov_sf(corrected * brute)) < 1e-3
+    uniform = torch.rand(5000, dtype=torch.float64).sort().values
+    assert ks_pvalue(uniform, uniform) > 0.01 and ks_pvalue(uniform, uniform ** 1.1) < 1e-6
+
 
 def test_uint8_input_is_scaled_by_255():
     torch.manual_seed(0)
