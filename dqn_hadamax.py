@@ -12,6 +12,30 @@ down-sampled by max-pooling. The defaults are CleanRL's Atari values. The replay
         --learning-rate 1e-3 --anneal-lr --exploration-fraction 0.16 --end-e 0.01 --reward-scale 0.1
 """
 
+# Map of this file, top to bottom:
+#   Args                 the flags; `--help` prints each one's line
+#   DQN                  QNetwork, make_network, linear_schedule, steps_due, make_optimizer (the update is in main)
+#   the Hadamax encoder  variance_scaling_, same_padding, pad_same, ChannelLayerNorm, HadamaxBlock, Hadamax
+#   main()               the training loop
+#   machinery            the replay memory (ReplayBuffer), environments (VecEnv), the baseline encoders and
+#                        make_encoder, run setup and logs, checkpoints and saved models, evaluation and video,
+#                        representation metrics, --compile
+#
+# What a copier may delete with each optional feature (by name, so this survives edits), with the lines of
+# main() that carry the feature's name in a comment:
+#   --compile (the fast path)   compile_networks, GELU_SIGMOID_SCALE, FUSED_INDUCTOR_OPTIONS, _pool_tiles,
+#                               _layer_norm, hadamax_pool_forward, hadamax_pool_backward, HadamaxPool,
+#                               FusedHadamaxBlock, fuse_hadamax_blocks; the flag compile
+#   representation metrics      srank, representation_metrics; the flags track_representation and
+#                               representation_every; lines marked `representation`
+#   --eval-model                EVAL_FLAGS, load_saved_model, evaluate_saved_model; the flag eval_model; lines
+#                               marked `--eval-model`
+#   video                       GameRecorder and evaluate's `record`; the flag capture_video
+#   checkpointing               load_checkpoint, rng_states, set_rng_states; ReplayBuffer.state, load_state and start_new_episodes; the flags
+#                               checkpoint_every and resume; lines marked `checkpointing`
+#   other encoders              NatureEncoder, ImpalaEncoder and make_encoder's branches for them (MLPEncoder
+#                               serves vector observations such as CartPole)
+
 import ctypes
 import difflib
 import json
@@ -124,9 +148,521 @@ class Args:
     """if toggled, the fast path: on the CPU the Hadamax blocks fused and compiled (else the acting and target passes compiled); on a GPU every pass compiled with CUDA graphs; slower to start"""
 
 
-# --------------------------------------------------------------------------------------------------
+# ==================================================================================================
+# DQN: the Q-network's head, the epsilon schedule, the update count; the TD update is in main().
+# ==================================================================================================
+
+RELAUNCH = "cleanrl"  # play after a life loss goes on as with CleanRL's wrappers: NOOP, FIRE, 2 (see VecEnv)
+
+
+class QNetwork(nn.Module):
+    def __init__(self, encoder: nn.Module, num_actions: int):
+        super().__init__()
+        self.encoder = encoder
+        self.q = nn.Linear(encoder.out_features, num_actions)
+        if not (isinstance(encoder, NatureEncoder) and not encoder.layer_norm):  # CleanRL's net keeps PyTorch's init
+            variance_scaling_(self.q.weight, 1.0, "fan_in")
+            nn.init.zeros_(self.q.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.q(self.encoder(x))
+
+
+def make_network(obs_shape, num_actions: int, args: Args) -> QNetwork:
+    """The network of the flags: the encoder of --encoder and its switches (the Nature CNN without PQN's
+    LayerNorm: CleanRL's), then the linear Q head (CleanRL's network with --encoder nature)."""
+    encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth,
+                           nature_layer_norm=False)
+    return QNetwork(encoder, num_actions)
+
+
+def linear_schedule(start_e: float, end_e: float, duration: float, t: int) -> float:
+    """CleanRL's epsilon schedule: linear from start_e to end_e over `duration` agent steps, then end_e."""
+    if duration <= 0:
+        return end_e
+    return max((end_e - start_e) / duration * t + start_e, end_e)
+
+
+def steps_due(global_step: int, learning_starts: int, every: int) -> int:
+    """How many updates of period `every` agent steps are due by global_step, counting from learning_starts.
+
+    With N envs a vector step adds N agent steps, so N / every updates fall in it on average: the
+    update-to-data ratio does not depend on N (with N = 1 this is CleanRL's `global_step % every == 0`).
+    """
+    return max(0, global_step - learning_starts) // every
+
+
+def make_optimizer(q_network: nn.Module, learning_rate: float, eps: float = 1e-8) -> torch.optim.Optimizer:
+    """Adam with the fused update: the same rule as the default per-tensor loop in one pass over each
+    tensor's memory (about 3x faster on the CPU); it differs from that loop only by rounding."""
+    return torch.optim.Adam(q_network.parameters(), lr=learning_rate, eps=eps, fused=True)
+
+
+# ==================================================================================================
+# The Hadamax encoder, as the authors' JAX reference builds it: SAME padding with the odd row and column
+# at the end, LayerNorm over the channels at every pixel, the tanh GELU, -inf padding for the pools, JAX's
+# truncated-normal inits. make_encoder (machinery) picks it or a baseline.
+# ==================================================================================================
+
+def variance_scaling_(weight: torch.Tensor, scale: float, mode: str) -> torch.Tensor:
+    """JAX's variance_scaling(scale, mode, "truncated_normal"): glorot=(1, fan_avg), he=(2, fan_in), lecun=(1, fan_in)."""
+    receptive = weight[0][0].numel() if weight.dim() > 2 else 1
+    fan_in, fan_out = weight.shape[1] * receptive, weight.shape[0] * receptive
+    fan = {"fan_in": fan_in, "fan_out": fan_out, "fan_avg": (fan_in + fan_out) / 2}[mode]
+    std = math.sqrt(scale / fan) / 0.87962566103423978  # the std of a unit normal truncated to [-2, 2]
+    with torch.no_grad():
+        return nn.init.trunc_normal_(weight, std=std, a=-2 * std, b=2 * std)
+
+
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """TensorFlow/JAX SAME padding of one axis: output ceil(size / stride), the odd pixel padded at the end."""
+    total = max((math.ceil(size / stride) - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+def pad_same(x: torch.Tensor, kernel: int, stride: int, value: float = 0.0) -> torch.Tensor:
+    """Pads an NCHW map for a SAME conv (value 0) or a SAME max-pool (value -inf)."""
+    top, bottom = same_padding(x.shape[2], kernel, stride)
+    left, right = same_padding(x.shape[3], kernel, stride)
+    return F.pad(x, (left, right, top, bottom), value=value)
+
+
+class ChannelLayerNorm(nn.Module):
+    """LayerNorm over the channels of an NCHW map, separately at every pixel (flax LayerNorm on NHWC)."""
+
+    def __init__(self, channels: int, eps: float = 1e-6):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # In channels_last memory both permutes are free views.
+        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps).permute(0, 3, 1, 2)
+
+
+class HadamaxBlock(nn.Module):
+    """MaxPool(act(LN(conv1(x))) * act(LN(conv2(x)))): two SAME conv branches multiplied element-wise."""
+
+    def __init__(self, in_channels, out_channels, kernel, stride=1, pool=0, pool_stride=1, pool_same=True,
+                 hadamard=True, activation="gelu"):
+        super().__init__()
+        self.kernel, self.stride = kernel, stride
+        self.pool, self.pool_stride, self.pool_same = pool, pool_stride, pool_same
+        self.convs = nn.ModuleList(nn.Conv2d(in_channels, out_channels, kernel, stride) for _ in range(2 if hadamard else 1))
+        self.norms = nn.ModuleList(ChannelLayerNorm(out_channels) for _ in self.convs)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        for conv in self.convs:
+            variance_scaling_(conv.weight, 1.0, "fan_avg")
+            nn.init.zeros_(conv.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = pad_same(x, self.kernel, self.stride)
+        out = None
+        for conv, norm in zip(self.convs, self.norms):
+            branch = self.act(norm(conv(x)))
+            out = branch if out is None else out * branch
+        if self.pool:
+            if self.pool_same:
+                out = pad_same(out, self.pool, self.pool_stride, float("-inf"))
+            out = F.max_pool2d(out, self.pool, self.pool_stride)
+        return out
+
+
+class Hadamax(nn.Module):
+    """The Hadamax encoder: uint8 (B, 4, 84, 84) -> 512 features (3 Hadamax blocks, Linear 512, LN, GELU)."""
+
+    def __init__(self, obs_shape, hadamard=True, maxpool=True, activation="gelu", depth=3):
+        super().__init__()
+        common = dict(hadamard=hadamard, activation=activation)
+        if maxpool:
+            first, second, third = (dict(stride=1, pool=4, pool_stride=4, pool_same=False),
+                                    dict(stride=1, pool=2, pool_stride=2), dict(stride=1, pool=3, pool_stride=1))
+        else:  # the Nature strides do the down-sampling
+            first, second, third = dict(stride=4), dict(stride=2), dict(stride=1)
+        repeats = (depth - 3) // 2
+        blocks = [HadamaxBlock(obs_shape[0], 32, 8, **first, **common), HadamaxBlock(32, 64, 4, **second, **common)]
+        blocks += [HadamaxBlock(64, 64, 4, **common) for _ in range(repeats)]
+        blocks += [HadamaxBlock(64, 64, 3, **third, **common)]
+        blocks += [HadamaxBlock(64, 64, 3, **common) for _ in range(repeats)]
+        self.blocks = nn.Sequential(*blocks, nn.Flatten())
+        with torch.no_grad():
+            flat = self.blocks(torch.zeros(1, *obs_shape)).shape[1]
+        self.fc = nn.Linear(flat, 512)
+        variance_scaling_(self.fc.weight, 2.0, "fan_in")
+        nn.init.zeros_(self.fc.bias)
+        self.norm = nn.LayerNorm(512, eps=1e-6)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        self.out_features = 512
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        return self.act(self.norm(self.fc(self.blocks(x))))
+
+
+# ==================================================================================================
+# main(): the flags, the envs and the network, the DQN loop, then the saved model and its evaluation.
+# The lines of an optional feature carry its name in a comment (see the map at the top).
+# ==================================================================================================
+
+def main():
+    args = tyro.cli(Args)
+    checkpoint = saved = None
+    if args.eval_model:  # --eval-model
+        args, saved = load_saved_model(args, sys.argv[1:], os.path.basename(__file__))
+    elif args.resume:  # checkpointing
+        checkpoint = load_checkpoint(args.resume, os.path.basename(__file__))
+        args = Args(**(checkpoint["args"] | {"resume": args.resume}))
+    check_args(args)
+    device = pick_device(args.cuda)
+    precision_note = set_precision(args.precision, device, args.torch_deterministic)
+    num_iterations = args.total_timesteps // args.num_envs
+    run_name = checkpoint["run_name"] if checkpoint else \
+        f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    checkpoint_path = f"runs/{run_name}/checkpoint.pt"
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if saved:  # --eval-model
+        return evaluate_saved_model(args, saved, device, precision_note)
+
+    # Training and greedy eval envs share one vector (the eval ones are the last num_eval_envs).
+    envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed, relaunch=RELAUNCH)
+    obs_shape = envs.single_observation_space.shape
+    obs_dtype = np.uint8 if envs.is_atari else np.float32
+    # The replay memory first: it checks that it fits, and its large arrays are mapped lazily before
+    # tune_malloc stops glibc from using mmap.
+    rb = ReplayBuffer(obs_shape, obs_dtype, args.num_envs, args.buffer_size, envs.num_actions, args.seed)
+    tune_malloc()
+    q_network = make_network(obs_shape, envs.num_actions, args).to(device, memory_format=torch.channels_last)
+    target_network = make_network(obs_shape, envs.num_actions, args).to(device, memory_format=torch.channels_last)
+    target_network.load_state_dict(q_network.state_dict())
+    optimizer = make_optimizer(q_network, args.learning_rate)
+    if checkpoint:  # checkpointing
+        q_network.load_state_dict(checkpoint["model"])
+        target_network.load_state_dict(checkpoint["target_network"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+    # --compile: the networks' passes, compiled ones sharing the eager networks' parameters (and state_dict keys).
+    acting_network, training_network, target_pass, compile_note = (
+        compile_networks(q_network, target_network, device) if args.compile
+        else (q_network, q_network, target_network, ""))
+    num_params = sum(p.numel() for p in q_network.parameters())
+    print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
+          f"replay memory {rb.nbytes / 1e9:.2f} GB, {args.total_timesteps:,} agent steps on {device}, {precision_note}"
+          + (f", {compile_note}" if compile_note else ""))
+
+    writer = open_run_logs(args, run_name, checkpoint["global_step"] if checkpoint else None)
+
+    n = args.num_envs
+    use_bf16 = args.precision == "bf16"
+    rng = np.random.default_rng(args.seed)
+    # --track-representation samples its batches with a generator of its own, so that turning it on
+    # draws nothing from the streams training uses (the replay memory's, rng, numpy's, torch's).
+    representation_rng = np.random.default_rng([args.seed, 1])
+    # The first non-finite loss, kept on the device (no host sync per step); checked at the logging
+    # sync every 100 gradient steps and before every checkpoint, so none is written after a NaN.
+    nonfinite_loss = torch.zeros((), device=device)
+
+    def stop_if_diverged():
+        value = nonfinite_loss.item()
+        if not math.isfinite(value):
+            kept = f"the last good checkpoint, {checkpoint_path}, is intact" if os.path.exists(checkpoint_path) else \
+                "no checkpoint was written (see --checkpoint-every)"
+            raise SystemExit(f"error: the TD loss became {value} at step {global_step:,}: training diverged; {kept}.")
+
+    global_step, gradient_steps, target_updates, first_iteration, recent_returns = 0, 0, 0, 1, []
+    if checkpoint:  # checkpointing
+        global_step, first_iteration = checkpoint["global_step"], checkpoint["iteration"] + 1
+        # The train and target-update credits: steps_due(global_step) less these is what is still owed.
+        gradient_steps, target_updates = checkpoint["gradient_steps"], checkpoint["target_updates"]
+        recent_returns = checkpoint["recent_returns"]
+        set_rng_states(checkpoint["rng"])
+        rng.bit_generator.state = checkpoint["action_rng"]
+        representation_rng.bit_generator.state = checkpoint["representation_rng"]
+        rb.load_state(checkpoint["replay"])
+        checkpoint["replay"] = None  # its copy of the memory is no longer needed
+    if checkpoint and checkpoint["envs"] is not None:  # checkpointing
+        # gymnasium envs were saved mid-game and continue exactly; ale-py's cannot be, so Atari
+        # resumes with fresh games (seeded by the step), losing only the games in flight.
+        envs.set_state(checkpoint["envs"])
+        obs = checkpoint["next_obs"]
+    else:
+        envs.seed = args.seed + global_step
+        obs = envs.reset()
+        if checkpoint:
+            rb.start_new_episodes()
+    start_step, start_time, last_print = global_step, time.time(), 0.0
+    for iteration in range(first_iteration, num_iterations + 1):
+        # ALGO LOGIC: one epsilon-greedy step of every env, stored in the replay memory
+        epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_fraction * args.total_timesteps, global_step)
+        actions = rng.integers(0, envs.num_actions, envs.num_envs)
+        greedy = rng.random(envs.num_envs) >= np.where(np.arange(envs.num_envs) < n, epsilon, args.eval_epsilon)
+        if greedy.any():  # only the envs that exploit need the network
+            # no_grad, not inference_mode: a compiled network run under inference_mode, then for training
+            # with CUDA graphs, fails (pytorch/pytorch#135892)
+            with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+                q_values = acting_network(torch.as_tensor(obs[greedy], device=device))
+            actions[greedy] = q_values.argmax(1).cpu().numpy()
+
+        next_obs, reward, terminated, truncated, final_obs, (ended, scores, lengths), actions = envs.step(actions)
+        global_step += n
+        reset = np.zeros(envs.num_envs, dtype=bool)
+        reset[ended] = True  # the envs that began a new episode (final_obs holds their real last obs)
+        train_reward = np.sign(reward[:n]) if envs.is_atari else reward[:n]
+        rb.add(obs[:n], actions[:n], train_reward * args.reward_scale, terminated[:n], final_obs[:n], reset[:n])
+        obs = next_obs
+        for env_index, score, length in zip(ended, scores, lengths):
+            tag = "charts" if env_index < n else "eval"
+            writer.add_scalar(f"{tag}/episodic_return", score, global_step)
+            writer.add_scalar(f"{tag}/episodic_length", length, global_step)
+            if env_index < n:
+                recent_returns = (recent_returns + [score])[-100:]
+
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - global_step / args.total_timesteps)
+        # ALGO LOGIC: one gradient step per train_frequency agent steps over all envs, after learning_starts
+        while gradient_steps < steps_due(global_step, args.learning_starts, args.train_frequency):
+            b_obs, b_actions, b_rewards, b_terminated, b_next_obs = (
+                torch.as_tensor(a, device=device) for a in rb.sample(args.batch_size))
+            with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+                target_max = target_pass(b_next_obs).float().max(1).values
+            td_target = b_rewards + args.gamma * target_max * (1.0 - b_terminated.float())
+            with torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
+                old_val = training_network(b_obs).float().gather(1, b_actions[:, None]).squeeze(1)
+            loss = F.mse_loss(td_target, old_val)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            nonfinite_loss = torch.where(torch.isfinite(loss.detach()), nonfinite_loss, loss.detach())
+            if gradient_steps % 100 == 0:  # the only host syncs of the update
+                stop_if_diverged()
+                writer.add_scalar("losses/td_loss", loss.item(), global_step)
+                writer.add_scalar("losses/q_values", old_val.mean().item(), global_step)
+            gradient_steps += 1
+        while target_updates < steps_due(global_step, args.learning_starts, args.target_network_frequency):
+            with torch.no_grad():
+                for target_param, param in zip(target_network.parameters(), q_network.parameters()):
+                    target_param.copy_(param) if args.tau == 1.0 else target_param.lerp_(param, args.tau)
+            target_updates += 1
+
+        if args.track_representation and crossed(global_step, n, args.representation_every):  # representation
+            env_index, slot = rb.sample_slots(256, representation_rng)
+            sample = torch.as_tensor(rb.gather(env_index, slot)[0], device=device)
+            for tag, value in representation_metrics(q_network.encoder, sample).items():
+                writer.add_scalar(tag, value, global_step)
+        if iteration % 100 == 0 or iteration == num_iterations:
+            sps = int((global_step - start_step) / (time.time() - start_time))
+            writer.add_scalar("charts/epsilon", epsilon, global_step)
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            if time.time() - last_print > 10 or iteration == num_iterations:
+                last_print = time.time()
+                print_progress(global_step, args.total_timesteps, sps, recent_returns, f"epsilon {epsilon:.3f}")
+
+        if args.checkpoint_every and (crossed(global_step, n, args.checkpoint_every) or iteration == num_iterations):
+            stop_if_diverged()
+            # The replay memory goes in whole, for an exact resume: on Atari that is about 7.1 KB per
+            # transition, so ~7 GB per checkpoint with the default 1M-transition buffer. As tensors sharing
+            # the arrays' memory, torch.save writes them without the copy that pickling numpy arrays makes.
+            writer.flush()  # every event up to this step goes to disk with the checkpoint
+            save_atomically({
+                "script": os.path.basename(__file__), "args": asdict(args), "run_name": run_name,
+                "global_step": global_step, "iteration": iteration, "model": q_network.state_dict(),
+                "target_network": target_network.state_dict(), "optimizer": optimizer.state_dict(),
+                "rng": rng_states(), "action_rng": rng.bit_generator.state,
+                "representation_rng": representation_rng.bit_generator.state,
+                "envs": envs.get_state(), "next_obs": obs,
+                "replay": rb.state(),
+                "gradient_steps": gradient_steps, "target_updates": target_updates, "recent_returns": recent_returns,
+            }, checkpoint_path)
+            print(f"checkpoint saved to {checkpoint_path} at step {global_step:,}", flush=True)
+
+    stop_if_diverged()
+    envs.close()
+    print(f"{global_step:,} agent steps, {gradient_steps:,} gradient steps, {target_updates:,} target updates "
+          f"in {time.time() - start_time:.0f} s")
+    if args.save_model:
+        save_model(q_network, args, run_name, envs.num_actions)
+        final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
+    writer.close()
+
+
+# ==================================================================================================
+# Machinery from here on: what the algorithm needs to run, not to be understood. First the replay memory.
+# ==================================================================================================
+
+def available_memory() -> int | None:
+    """Bytes this process may still allocate: MemAvailable, lowered to a cgroup limit; None when unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            available = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration, ValueError):
+        return None
+    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        try:
+            with open(limit_file) as f, open(usage_file) as g:
+                limit, usage = f.read().strip(), int(g.read())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) < 1 << 60:
+            available = min(available, int(limit) - usage)
+        break
+    return available
+
+
+class ReplayBuffer:
+    """Uniform replay over `buffer_size` transitions that keeps each observation frame once.
+
+    A stacked observation (4, 84, 84) shares 3 frames with the next one, so each env gets a ring of
+    slots holding only the newest frame of its successive observations; a transition at slot j is
+    (stack ending at j, action, reward, terminated, stack ending at j + 1), rebuilt at sample time.
+    Per slot it also keeps `age`: how many older frames of the ring belong to the same env episode
+    (capped at stack - 1). Right after a reset ale-py's stack holds zeros before the first frame, so
+    frames older than `age` are zeroed at sample time and a stack never mixes two episodes. A life
+    loss ends a training episode (terminated) but not the game: the env does not reset and its stack
+    goes on, so the ring does too.
+    When an env resets (game over or time limit), the observation after its last action is the real
+    final one (VecEnv's final_obs), not the new episode's first: its newest frame is kept in the slot
+    after the last transition, a slot that starts no transition (`valid` False), and the new episode
+    starts one slot further. So a truncated transition bootstraps from its real next observation,
+    and a terminated one keeps it too (masked out of the target by `terminated`); each reset costs
+    one slot. Vector observations are stored the same way with a stack of 1 (whole observations).
+    Memory: (84 * 84 + 8) bytes per slot on Atari, against 2 x 4 x 84 x 84 for an (obs, next_obs) pair.
+    """
+
+    # The arrays and ring positions a checkpoint keeps (with the sampling generator's state).
+    STATE = ("frames", "actions", "rewards", "terminated", "valid", "age", "head", "pending")
+
+    def __init__(self, obs_shape, obs_dtype, num_envs: int, buffer_size: int, num_actions: int, seed: int = 0):
+        self.stacked = len(obs_shape) == 3  # (stack, H, W) images; anything else is stored whole
+        self.stack = obs_shape[0] if self.stacked else 1
+        frame_shape = tuple(obs_shape[1:]) if self.stacked else tuple(obs_shape)
+        self.num_envs = num_envs
+        # One slot per env holds the current observation, which starts no transition yet.
+        self.capacity = -(-buffer_size // num_envs) + 1
+        action_dtype = np.uint8 if num_actions <= 256 else np.int64
+        per_slot = (int(np.prod(frame_shape)) * np.dtype(obs_dtype).itemsize + np.dtype(action_dtype).itemsize
+                    + 4 + 1 + 1 + 1)  # reward float32, terminated, valid, age
+        self.nbytes = num_envs * self.capacity * per_slot
+        available = available_memory()
+        reserve = 1 << 30  # for the network, the envs and the process itself
+        if available is not None and self.nbytes + reserve > available:
+            fits = max(0, (available - reserve) // per_slot - num_envs)
+            raise SystemExit(
+                f"error: a replay buffer of {buffer_size:,} transitions needs {self.nbytes / 1e9:.2f} GB "
+                f"({per_slot:,} bytes each) plus {reserve / 1e9:.1f} GB to spare, but only {available / 1e9:.2f} GB "
+                f"of memory is available; lower --buffer-size (about {fits:,} would fit)."
+            )
+        shape = (num_envs, self.capacity)
+        self.frames = np.zeros(shape + frame_shape, dtype=obs_dtype)
+        self.actions = np.zeros(shape, dtype=action_dtype)
+        self.rewards = np.zeros(shape, dtype=np.float32)
+        self.terminated = np.zeros(shape, dtype=bool)
+        self.valid = np.zeros(shape, dtype=bool)  # the slot starts a transition whose next frame is stored
+        self.age = np.zeros(shape, dtype=np.uint8)  # older frames of the same episode, capped at stack - 1
+        self.head = np.zeros(num_envs, dtype=np.int64)  # slots used so far; head % capacity holds the current obs
+        self.pending = np.ones(num_envs, dtype=bool)  # the current obs starts an episode and is not stored yet
+        self.env_index = np.arange(num_envs)
+        self.rng = np.random.default_rng(seed)
+
+    def state(self) -> dict:
+        """What a checkpoint keeps, for an exact resume: the arrays (as tensors sharing their memory, which
+        torch.save writes without the copy that pickling numpy arrays makes) and the sampler's state."""
+        return {name: torch.from_numpy(getattr(self, name)) for name in self.STATE} | {"rng": self.rng.bit_generator.state}
+
+    def load_state(self, state: dict):
+        for name in self.STATE:
+            getattr(self, name)[...] = state[name].numpy()
+        self.rng.bit_generator.state = state["rng"]
+
+    def start_new_episodes(self):
+        """Every env starts a new episode (fresh Atari games after a resume), as after a reset in add."""
+        self.head += ~self.pending  # (an env that reset in the checkpoint's last step already moved on)
+        self.valid[self.env_index, self.head % self.capacity] = False
+        self.pending[:] = True
+
+    def _newest(self, obs: np.ndarray) -> np.ndarray:
+        return obs[:, -1] if self.stacked else obs
+
+    def add(self, obs, actions, rewards, terminated, next_obs, reset):
+        """One vector step of every env: obs before the actions, the real next obs (VecEnv's final_obs,
+        so a time-limit truncation is no termination) and `reset`, the envs that began a new episode."""
+        e, slot = self.env_index, self.head % self.capacity
+        if self.pending.any():  # the first observation of an episode: zeros before its newest frame
+            p = self.pending
+            self.frames[e[p], slot[p]] = self._newest(obs[p])
+            self.age[e[p], slot[p]] = 0
+        self.actions[e, slot] = actions
+        self.rewards[e, slot] = rewards
+        self.terminated[e, slot] = terminated
+        after = (slot + 1) % self.capacity
+        self.frames[e, after] = self._newest(next_obs)
+        self.age[e, after] = np.minimum(self.age[e, slot] + 1, self.stack - 1)
+        self.valid[e, after] = False
+        self.valid[e, slot] = True
+        reset = np.asarray(reset, dtype=bool)
+        self.head += 1 + reset  # after a reset the final frame keeps its slot; the new episode takes the next
+        if reset.any():
+            self.valid[e[reset], self.head[reset] % self.capacity] = False
+        self.pending = reset.copy()
+
+    def __len__(self) -> int:
+        """The number of transitions that can be sampled."""
+        return int(self.sampleable().sum())
+
+    def _complete(self, env, slot) -> np.ndarray:
+        """Whether (env, slot) starts a transition whose frames are all still in the ring."""
+        ok = self.valid[env, slot]
+        wrapped = self.head[env] >= self.capacity
+        # In a ring that went round, the slots after the current one are the oldest: a slot's older
+        # frames may already be overwritten by the newest ones.
+        older_kept = (slot - self.head[env] - 1) % self.capacity
+        return ok & (~wrapped | (older_kept >= self.age[env, slot]))
+
+    def sampleable(self) -> np.ndarray:
+        """(num_envs, capacity) mask of the slots a sample may return."""
+        env, slot = np.meshgrid(self.env_index, np.arange(self.capacity), indexing="ij")
+        return self._complete(env, slot)
+
+    def sample(self, batch_size: int):
+        """Uniform with replacement: (obs, actions, rewards, terminated, next_obs) as numpy arrays."""
+        return self.gather(*self.sample_slots(batch_size))
+
+    def sample_slots(self, batch_size: int, rng: np.random.Generator | None = None):
+        """(env, slot) of batch_size transitions drawn uniformly, with replacement, among the complete ones
+        (drawn with `rng` where given, leaving the buffer's own generator untouched)."""
+        rng = self.rng if rng is None else rng
+        used = np.minimum(self.head, self.capacity)
+        ends = np.cumsum(used)
+        env, slot = np.zeros(batch_size, dtype=np.int64), np.zeros(batch_size, dtype=np.int64)
+        todo = np.arange(batch_size)
+        for _ in range(1000):  # redraw the few that fall on a slot that starts no complete transition
+            flat = rng.integers(0, ends[-1], len(todo))
+            env[todo] = np.searchsorted(ends, flat, side="right")
+            slot[todo] = flat - (ends[env[todo]] - used[env[todo]])
+            todo = todo[~self._complete(env[todo], slot[todo])]
+            if len(todo) == 0:
+                return env, slot
+        raise RuntimeError("the replay buffer holds no complete transition yet")
+
+    def gather(self, env, slot):
+        """The transitions starting at (env, slot): stacks rebuilt from the ring, zeros before an episode's start."""
+        back = np.arange(self.stack - 1, -2, -1)  # stack-1 ... 0 frames back from slot, then -1: the next frame
+        window = self.frames[env[:, None], (slot[:, None] - back) % self.capacity]
+        if self.stacked:
+            window[back[None, :] > self.age[env, slot][:, None]] = 0
+            obs, next_obs = window[:, :-1], window[:, 1:]
+        else:
+            obs, next_obs = window[:, 0], window[:, 1]
+        return obs, self.actions[env, slot].astype(np.int64), self.rewards[env, slot], self.terminated[env, slot], next_obs
+
+
+# ==================================================================================================
 # Environments: ale-py's C++ vector env for Atari, gymnasium's vector API for everything else.
-# --------------------------------------------------------------------------------------------------
+# ==================================================================================================
+
 ATARI_SETTINGS = dict(
     frameskip=4,
     maxpool=True,  # max over the last two frames of each skip
@@ -303,105 +839,9 @@ class VecEnv:
         self.envs.close()
 
 
-# --------------------------------------------------------------------------------------------------
-# Encoders. Hadamax follows the authors' JAX reference: SAME padding with the extra row at the end,
-# LayerNorm over channels at every pixel, tanh GELU, -inf pool padding, JAX's truncated-normal inits.
-# --------------------------------------------------------------------------------------------------
-def variance_scaling_(weight: torch.Tensor, scale: float, mode: str) -> torch.Tensor:
-    """JAX's variance_scaling(scale, mode, "truncated_normal"): glorot=(1, fan_avg), he=(2, fan_in), lecun=(1, fan_in)."""
-    receptive = weight[0][0].numel() if weight.dim() > 2 else 1
-    fan_in, fan_out = weight.shape[1] * receptive, weight.shape[0] * receptive
-    fan = {"fan_in": fan_in, "fan_out": fan_out, "fan_avg": (fan_in + fan_out) / 2}[mode]
-    std = math.sqrt(scale / fan) / 0.87962566103423978  # the std of a unit normal truncated to [-2, 2]
-    with torch.no_grad():
-        return nn.init.trunc_normal_(weight, std=std, a=-2 * std, b=2 * std)
-
-
-def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
-    """TensorFlow/JAX SAME padding of one axis: output ceil(size / stride), the odd pixel padded at the end."""
-    total = max((math.ceil(size / stride) - 1) * stride + kernel - size, 0)
-    return total // 2, total - total // 2
-
-
-def pad_same(x: torch.Tensor, kernel: int, stride: int, value: float = 0.0) -> torch.Tensor:
-    """Pads an NCHW map for a SAME conv (value 0) or a SAME max-pool (value -inf)."""
-    top, bottom = same_padding(x.shape[2], kernel, stride)
-    left, right = same_padding(x.shape[3], kernel, stride)
-    return F.pad(x, (left, right, top, bottom), value=value)
-
-
-class ChannelLayerNorm(nn.Module):
-    """LayerNorm over the channels of an NCHW map, separately at every pixel (flax LayerNorm on NHWC)."""
-
-    def __init__(self, channels: int, eps: float = 1e-6):
-        super().__init__()
-        self.weight = nn.Parameter(torch.ones(channels))
-        self.bias = nn.Parameter(torch.zeros(channels))
-        self.eps = eps
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # In channels_last memory both permutes are free views.
-        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps).permute(0, 3, 1, 2)
-
-
-class HadamaxBlock(nn.Module):
-    """MaxPool(act(LN(conv1(x))) * act(LN(conv2(x)))): two SAME conv branches multiplied element-wise."""
-
-    def __init__(self, in_channels, out_channels, kernel, stride=1, pool=0, pool_stride=1, pool_same=True,
-                 hadamard=True, activation="gelu"):
-        super().__init__()
-        self.kernel, self.stride = kernel, stride
-        self.pool, self.pool_stride, self.pool_same = pool, pool_stride, pool_same
-        self.convs = nn.ModuleList(nn.Conv2d(in_channels, out_channels, kernel, stride) for _ in range(2 if hadamard else 1))
-        self.norms = nn.ModuleList(ChannelLayerNorm(out_channels) for _ in self.convs)
-        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
-        for conv in self.convs:
-            variance_scaling_(conv.weight, 1.0, "fan_avg")
-            nn.init.zeros_(conv.bias)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = pad_same(x, self.kernel, self.stride)
-        out = None
-        for conv, norm in zip(self.convs, self.norms):
-            branch = self.act(norm(conv(x)))
-            out = branch if out is None else out * branch
-        if self.pool:
-            if self.pool_same:
-                out = pad_same(out, self.pool, self.pool_stride, float("-inf"))
-            out = F.max_pool2d(out, self.pool, self.pool_stride)
-        return out
-
-
-class Hadamax(nn.Module):
-    """The Hadamax encoder: uint8 (B, 4, 84, 84) -> 512 features (3 Hadamax blocks, Linear 512, LN, GELU)."""
-
-    def __init__(self, obs_shape, hadamard=True, maxpool=True, activation="gelu", depth=3):
-        super().__init__()
-        common = dict(hadamard=hadamard, activation=activation)
-        if maxpool:
-            first, second, third = (dict(stride=1, pool=4, pool_stride=4, pool_same=False),
-                                    dict(stride=1, pool=2, pool_stride=2), dict(stride=1, pool=3, pool_stride=1))
-        else:  # the Nature strides do the down-sampling
-            first, second, third = dict(stride=4), dict(stride=2), dict(stride=1)
-        repeats = (depth - 3) // 2
-        blocks = [HadamaxBlock(obs_shape[0], 32, 8, **first, **common), HadamaxBlock(32, 64, 4, **second, **common)]
-        blocks += [HadamaxBlock(64, 64, 4, **common) for _ in range(repeats)]
-        blocks += [HadamaxBlock(64, 64, 3, **third, **common)]
-        blocks += [HadamaxBlock(64, 64, 3, **common) for _ in range(repeats)]
-        self.blocks = nn.Sequential(*blocks, nn.Flatten())
-        with torch.no_grad():
-            flat = self.blocks(torch.zeros(1, *obs_shape)).shape[1]
-        self.fc = nn.Linear(flat, 512)
-        variance_scaling_(self.fc.weight, 2.0, "fan_in")
-        nn.init.zeros_(self.fc.bias)
-        self.norm = nn.LayerNorm(512, eps=1e-6)
-        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
-        self.out_features = 512
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
-        return self.act(self.norm(self.fc(self.blocks(x))))
-
+# ==================================================================================================
+# The baseline encoders (--encoder nature, impala; MLPs on vector observations) and the encoder switch.
+# ==================================================================================================
 
 class NatureEncoder(nn.Module):
     """The Nature CNN: 3 VALID convs (8/4, 4/2, 3/1) with ReLU, flatten, Linear 512, ReLU.
@@ -519,17 +959,408 @@ def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, acti
     return MLPEncoder(obs_shape[0], hadamard=hadamard, activation=activation)
 
 
-# --------------------------------------------------------------------------------------------------
-# --compile's fast path on the CPU. A Hadamax block spends most of its time in element-wise work at full
-# resolution (LayerNorm, GELU, the product, the pool), which eager PyTorch reads and writes many times.
-# FusedHadamaxBlock holds the same parameters as HadamaxBlock, which stays the reference: one convolution
-# for both branches, then one autograd function whose forward and backward are each compiled by Inductor
-# into a pass or two over the map. It saves the conv output and each window's argmax and recomputes the
-# rest in the backward, where only the argmax pixels need the GELU. It serves the blocks whose pool tiles
-# the map (4x4/4 and 2x2/2, most of the work); on the 3x3/1 pool's small map it ran slower than the
-# reference, which runs there. tests/test_fused_hadamax.py holds it equal to HadamaxBlock.
-# --------------------------------------------------------------------------------------------------
+# ==================================================================================================
+# Run setup: refusals of bad flags, threads and memory, device and precision, the run's logs.
+# ==================================================================================================
+
+def check_args(args: Args):
+    """Refuse sizes that cannot work before any env or network is built (and set --eval-epsilon's default)."""
+    if not 0.0 <= args.end_e <= 1.0 or not 0.0 <= args.start_e <= 1.0 or not 0.0 <= args.exploration_fraction <= 1.0:
+        raise SystemExit("error: --start-e, --end-e and --exploration-fraction must lie in [0, 1].")
+    if args.eval_epsilon is None:  # CleanRL evaluates at its final exploration epsilon
+        args.eval_epsilon = args.end_e
+    check_shared_args(args)
+    for name in ("total_timesteps", "num_envs", "buffer_size", "batch_size", "train_frequency",
+                 "target_network_frequency", "eval_episodes"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
+    if args.num_eval_envs < 0 or args.checkpoint_every < 0:
+        raise SystemExit("error: --num-eval-envs and --checkpoint-every must be 0 or more.")
+    if args.representation_every <= 0:
+        raise SystemExit(f"error: --representation-every must be positive, got {args.representation_every}.")
+    if args.learning_starts < args.batch_size:
+        raise SystemExit(f"error: --learning-starts {args.learning_starts} is less than --batch-size {args.batch_size}.")
+    if args.buffer_size < args.batch_size:
+        raise SystemExit(f"error: --buffer-size {args.buffer_size} is less than --batch-size {args.batch_size}.")
+    if args.buffer_size < 8 * args.num_envs:
+        raise SystemExit(f"error: --buffer-size {args.buffer_size} leaves under 8 transitions to each of the {args.num_envs} envs.")
+    if args.total_timesteps < args.num_envs:
+        raise SystemExit(f"error: --total-timesteps {args.total_timesteps} is less than one step of the {args.num_envs} envs.")
+    if not 0.0 <= args.gamma <= 1.0 or not 0.0 < args.tau <= 1.0:
+        raise SystemExit("error: --gamma must lie in [0, 1] and --tau in (0, 1].")
+    if args.learning_rate <= 0:
+        raise SystemExit(f"error: --learning-rate must be positive, got {args.learning_rate}.")
+
+
+def check_shared_args(args) -> None:
+    """Refuse, in one line, flags that every script shares and that cannot work together."""
+    # The ablation switches shape Hadamax alone: refused with another encoder instead of being ignored.
+    changed = [flag for flag, is_default in (("--no-hadamard", args.hadamard), ("--no-maxpool", args.maxpool),
+                                             (f"--activation {args.activation}", args.activation == "gelu"),
+                                             (f"--depth {args.depth}", args.depth == 3)) if not is_default]
+    if args.encoder != "hadamax" and changed:
+        raise SystemExit(f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax.")
+    if not 0.0 <= args.eval_epsilon <= 1.0:
+        raise SystemExit(f"error: --eval-epsilon must lie in [0, 1], got {args.eval_epsilon}.")
+    if args.capture_video and not (args.save_model or args.eval_model):
+        raise SystemExit("error: --capture-video records the final evaluation, which --save-model runs; add --save-model "
+                         "(or evaluate a saved model with --eval-model).")
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401
+        except ImportError:
+            raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
+
+
+def tune_malloc():
+    """Stop glibc from returning large blocks to the OS: the eager network allocates and frees
+    tens of MB per layer, and page faults on fresh memory dominate the CPU profile otherwise."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL("libc.so.6")
+        except OSError:
+            return
+        M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+        libc.mallopt(M_MMAP_MAX, 0)
+        libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+
+
+def pick_device(cuda: bool) -> torch.device:
+    if cuda and not torch.cuda.is_available():
+        print("warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)", file=sys.stderr)
+    return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+
+
+def set_precision(precision: str, device: torch.device, deterministic: bool) -> str:
+    """Sets the float32 math of matmuls and convolutions and how cuDNN picks its convolution algorithms;
+    returns how the network computes, for the log.
+
+    On a GPU, tf32 and bf16 allow TensorFloat-32 (what JAX/XLA, which the paper's PQN ran on, uses by default
+    on A100-class GPUs), and fp32 asks for strict IEEE fp32. The CPU has no TF32: fp32 and tf32 are the same.
+    cuDNN times its algorithms for each new conv shape and keeps the fastest (cudnn.benchmark; convolutions,
+    8x8 stride-1 ones at 84x84 first, are nearly all of Hadamax's FLOPs) unless `deterministic`: the
+    timings can pick another algorithm, with other rounding or atomics, in another run.
+    """
+    torch.backends.cudnn.deterministic = deterministic
+    torch.backends.cudnn.benchmark = device.type == "cuda" and not deterministic
+    if device.type == "cuda":
+        mode = "ieee" if precision == "fp32" else "tf32"
+        torch.backends.cuda.matmul.fp32_precision = mode
+        torch.backends.cudnn.conv.fp32_precision = mode
+        float32 = "TF32 matmuls and convolutions" if mode == "tf32" else "strict IEEE fp32"
+        float32 += ", deterministic cuDNN" if deterministic else ", cuDNN autotuned (cudnn.benchmark)"
+    else:
+        float32 = "fp32 (no TF32 on the CPU)"
+        if precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            # Measured on an AVX2-only AMD EPYC: Nature-PQN made 66 agent steps/s in bf16, 213 in fp32.
+            print("warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
+                  "emulates bf16, and a run is several times slower than in fp32 here", file=sys.stderr)
+    return f"{float32}, network under bf16 autocast" if precision == "bf16" else float32
+
+
+def open_run_logs(args, run_name: str, resumed_step: int | None = None) -> SummaryWriter:
+    """The run's logs: a W&B run with --track, TensorBoard's writer on runs/{run_name}, and for a new run its
+    hyperparameters and runs/{run_name}/args.json. A resumed run keeps its folder and drops the events the killed
+    run logged after its checkpoint's step (purge_step): those up to it were flushed before the checkpoint was
+    written, so the curves go on without a gap or a repeat."""
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(f"runs/{run_name}", purge_step=None if resumed_step is None else resumed_step + 1)
+    if resumed_step is None:
+        table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        with open(f"runs/{run_name}/args.json", "w") as f:
+            json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
+    return writer
+
+
+def crossed(global_step: int, stride: int, every: int) -> bool:
+    """Whether the last stride agent steps, up to global_step, crossed a multiple of every."""
+    return global_step // every != (global_step - stride) // every
+
+
+def format_duration(seconds: float) -> str:
+    days, rest = divmod(int(seconds), 86400)
+    return (f"{days}d " if days else "") + time.strftime("%H:%M:%S", time.gmtime(rest))
+
+
+def print_progress(global_step: int, total_timesteps: int, sps: int, recent_returns: list[float], state: str):
+    """The progress line: steps, SPS, the mean return of the last 100 training games, `state`, the ETA."""
+    recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+    eta = (total_timesteps - global_step) / max(sps, 1)
+    print(f"step {global_step:>10,}/{total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  {state}  "
+          f"ETA {format_duration(eta)}", flush=True)
+
+
+# ==================================================================================================
+# Checkpoints and saved models (--checkpoint-every, --resume, --save-model, --eval-model).
+# ==================================================================================================
+
+def save_atomically(obj, path: str):
+    """torch.save to a temporary file, fsync, then rename: a kill or a full disk mid-write leaves the
+    previous file at `path` intact (and no temporary file behind)."""
+    tmp = f"{path}.tmp"
+    try:
+        torch.save(obj, tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def load_checkpoint(path: str, script: str, flag: str = "--resume") -> dict:
+    """A checkpoint or saved model written by `script`; a missing, corrupt or foreign file exits with one line."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise SystemExit(f"error: {flag} {path}: no such file.")
+    except Exception as e:
+        raise SystemExit(f"error: {flag} {path} is not a readable checkpoint ({type(e).__name__}); pick an intact one.")
+    if not isinstance(checkpoint, dict) or "script" not in checkpoint:
+        raise SystemExit(f"error: {flag} {path} is not a checkpoint of these scripts.")
+    if checkpoint["script"] != script:
+        raise SystemExit(f"error: {flag} {path} was written by {checkpoint['script']}, not {script}.")
+    return checkpoint
+
+
+def rng_states() -> dict:
+    """Every random generator a run draws from, for checkpoints that resume bit for bit."""
+    states = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def set_rng_states(states: dict):
+    random.setstate(states["python"])
+    np.random.set_state(states["numpy"])
+    torch.set_rng_state(states["torch"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+# What --eval-model takes from the command line; the game, the network and every other flag come from the file.
+EVAL_FLAGS = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
+              "capture_video", "eval_episodes", "eval_epsilon", "eval_model", "precision")
+
+
+def load_saved_model(cli, argv: list[str], script: str):
+    """For --eval-model: (args, file) of a --save-model file or a checkpoint of `script`. The args are the run's,
+    with the evaluation flags of the command line `argv` over them (those not given keep the run's values, so
+    the same seed replays the run's final evaluation); a flag that would change the game or the network exits."""
+    path = cli.eval_model
+    if cli.resume:
+        raise SystemExit("error: --eval-model only evaluates a saved model and --resume trains on; give one of them.")
+    saved = load_checkpoint(path, script, "--eval-model")
+    if not isinstance(saved.get("args"), dict) or "model" not in saved:
+        raise SystemExit(f"error: --eval-model {path} holds no weights and args of a run.")
+    names = {field.name for field in fields(cli)}
+    run = type(cli)(**({k: v for k, v in saved["args"].items() if k in names} | {"resume": None, "eval_model": None}))
+    args = tyro.cli(type(cli), args=argv, default=run)
+    for name in sorted(names - set(EVAL_FLAGS)):
+        given, trained = getattr(args, name), getattr(run, name)
+        if name == "env_id" and given.removeprefix("ALE/") != trained.removeprefix("ALE/"):
+            raise SystemExit(f"error: --eval-model {path} holds a model of {trained}, not of {given}.")
+        if name != "env_id" and given != trained:
+            raise SystemExit(f"error: --eval-model {path} was trained with --{name.replace('_', '-')} {trained}; an "
+                             f"evaluation takes the game and the network from its file, drop --{name.replace('_', '-')}.")
+    return args, saved
+
+
+def save_model(q_network: nn.Module, args, run_name: str, num_actions: int):
+    """--save-model: the weights and the run's args to runs/{run_name}/{exp_name}.pt, written atomically."""
+    model_path = f"runs/{run_name}/{args.exp_name}.pt"
+    save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": num_actions,
+                     "script": os.path.basename(__file__)}, model_path)
+    print(f"model saved to {model_path}")
+
+
+def evaluate_saved_model(args, saved: dict, device: torch.device, precision_note: str):
+    """--eval-model: the network of the file plays the games of a final evaluation, in a run folder of its own;
+    no training envs, no replay memory."""
+    run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}-eval__{args.seed}__{int(time.time())}"
+    probe = VecEnv(args.env_id, 1, args.seed)  # the observation shape and the number of actions of the game
+    obs_shape, num_actions = probe.single_observation_space.shape, probe.num_actions
+    probe.close()
+    q_network = make_network(obs_shape, num_actions, args)
+    try:
+        q_network.load_state_dict(saved["model"])
+    except RuntimeError as e:
+        raise SystemExit(f"error: --eval-model {args.eval_model}: its weights do not fit the network of its args "
+                         f"({str(e).splitlines()[0]})")
+    q_network.to(device, memory_format=torch.channels_last)
+    what = f"checkpoint at step {saved['global_step']:,}" if "global_step" in saved else "final model"
+    print(f"{run_name}: evaluating the {what} of a {args.total_timesteps:,}-step run ({args.eval_model}), "
+          f"{args.encoder} encoder, on {device}, {precision_note}")
+    writer = open_run_logs(args, run_name)
+    final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
+    writer.close()
+
+
+# ==================================================================================================
+# Evaluation and video: the final evaluation of --save-model and --eval-model, --capture-video.
+# ==================================================================================================
+
+class GameRecorder:
+    """RGB frames of real play of env 0 of an Atari VecEnv, up to the end of its first game.
+
+    ale-py's vector env returns only the 84x84 network input, so an ALE emulator of the same ROM beside it
+    replays env 0's reset (FIRE where the game has it, then the no-ops its frame count shows) and every
+    executed action frame by frame. Without sticky actions the emulator is deterministic, so it plays the
+    same game; its rewards and lives are checked against the env's at every step, and recording stops with
+    a warning if they ever disagree.
+    """
+
+    def __init__(self, envs: VecEnv, rom: str):
+        from ale_py import ALEInterface, Action, LoggerMode, roms
+
+        ALEInterface.setLoggerMode(LoggerMode.Error)
+        self.ale = ALEInterface()
+        self.ale.setFloat("repeat_action_probability", ATARI_SETTINGS["repeat_action_probability"])
+        self.ale.loadROM(roms.get_rom_path(rom))
+        self.minimal_actions = list(self.ale.getMinimalActionSet())
+        self.ale.reset_game()
+        reset_frames = int(envs.episode_frame[0])
+        if ATARI_SETTINGS["use_fire_reset"] and Action.FIRE in self.minimal_actions:
+            self.ale.act(Action.FIRE)
+            reset_frames -= 1
+        for _ in range(reset_frames):
+            self.ale.act(Action.NOOP)
+        self.frames = [self.ale.getScreenRGB()]
+        self.recording = True
+
+    def step(self, action: int, reward: float, lives: int, game_over: bool):
+        """Plays env 0's executed action; reward, lives and game_over are what the env reported for it."""
+        if not self.recording:
+            return
+        played = 0.0
+        for _ in range(ATARI_SETTINGS["frameskip"]):
+            played += self.ale.act(self.minimal_actions[action])
+            if self.ale.game_over():
+                break
+        if played != reward or self.ale.game_over() != game_over or (not game_over and self.ale.lives() != lives):
+            print("warning: the video's emulator fell out of step with the env; the video stops here", file=sys.stderr)
+            self.recording = False
+            return
+        self.frames.append(self.ale.getScreenRGB())
+        self.recording = not game_over
+
+
+def evaluate(q_values, env_id: str, episodes: int, seed: int, device: torch.device, epsilon: float,
+             relaunch: str, bf16: bool = False, record: bool = False) -> tuple[list[float], list[np.ndarray]]:
+    """Whole-game scores of epsilon-greedy play on `q_values` (a batch of observations -> Q-values), and
+    with `record` the RGB frames of the first game of env 0 (Atari only).
+
+    Each of min(episodes, 8) envs plays a fixed share of the games and all of them are waited for: keeping
+    the first `episodes` games to end would favour short games (an env can end two or three short games
+    while another plays one long one).
+    """
+    num_envs = min(episodes, 8)
+    quota = np.full(num_envs, episodes // num_envs)
+    quota[: episodes % num_envs] += 1
+    envs = VecEnv(env_id, num_envs, seed, life_loss=False, relaunch=relaunch)
+    obs = envs.reset()
+    recorder = GameRecorder(envs, atari_rom(env_id)) if record and envs.is_atari else None
+    rng = np.random.default_rng(seed)
+    scores = [[] for _ in range(num_envs)]
+    while any(len(env_scores) < n for env_scores, n in zip(scores, quota)):
+        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
+            actions = q_values(torch.as_tensor(obs, device=device)).argmax(1).cpu().numpy()
+        explore = rng.random(num_envs) < epsilon
+        actions = np.where(explore, rng.integers(0, envs.num_actions, num_envs), actions)
+        obs, reward, _, _, _, (ended, game_scores, _), executed = envs.step(actions)
+        if recorder:
+            recorder.step(int(executed[0]), float(reward[0]), int(envs.lives[0]), 0 in ended)
+        for env_index, score in zip(ended, game_scores):
+            if len(scores[env_index]) < quota[env_index]:
+                scores[env_index].append(float(score))
+    envs.close()
+    return [score for env_scores in scores for score in env_scores], recorder.frames if recorder else []
+
+
+def final_evaluation(q_values, args, run_name: str, writer, device: torch.device, relaunch: str, note: str = ""):
+    """The evaluation of --save-model and --eval-model: --eval-episodes games at --eval-epsilon from seed
+    --seed + 10,000, logged as eval/final_episodic_return and to runs/{run_name}/eval.json, and with
+    --capture-video the first game (Atari only) saved to videos/{run_name}. Returns the scores."""
+    scores, frames = evaluate(q_values, args.env_id, args.eval_episodes, args.seed + 10_000, device, args.eval_epsilon,
+                              relaunch, args.precision == "bf16", record=args.capture_video)
+    for i, score in enumerate(scores):
+        writer.add_scalar("eval/final_episodic_return", score, i)
+    with open(f"runs/{run_name}/eval.json", "w") as f:
+        json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
+    print(f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon}{note}: {', '.join(f'{s:g}' for s in scores)}; "
+          f"mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
+    if args.capture_video and frames:
+        from gymnasium.utils.save_video import save_video
+
+        save_video(frames, f"videos/{run_name}", fps=15, name_prefix="eval")
+    return scores
+
+
+# ==================================================================================================
+# Representation metrics (--track-representation): srank and dead units of each hidden layer.
+# ==================================================================================================
+
+def srank(features: torch.Tensor, delta: float = 0.01) -> int:
+    """Effective rank: the fewest singular values whose sum reaches a (1 - delta) share of the total."""
+    singular_values = torch.linalg.svdvals(features.double())
+    cumulative = torch.cumsum(singular_values, 0)
+    return int((cumulative < (1.0 - delta) * cumulative[-1]).sum().item()) + 1
+
+
+def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, float]:
+    """The paper's representation analysis on one batch: srank of each Hadamax block's (or Nature conv
+    layer's) output and of the penultimate features, and the fraction of penultimate units whose
+    variance over the batch is below 1e-4 (dead units)."""
+    captured = []
+    hooked = [m for m in encoder.modules() if isinstance(m, HadamaxBlock)]
+    if isinstance(encoder, NatureEncoder):
+        hooked = [m for m in encoder.convs if isinstance(m, nn.ReLU)]
+    hooks = [m.register_forward_hook(lambda module, inputs, output: captured.append(output)) for m in hooked]
+    try:
+        with torch.no_grad():
+            penultimate = encoder(obs).float()
+    finally:
+        for hook in hooks:
+            hook.remove()
+    metrics = {f"representation/srank_layer{i + 1}": srank(h.float().flatten(1)) for i, h in enumerate(captured)}
+    metrics["representation/srank_penultimate"] = srank(penultimate)
+    metrics["representation/dead_fraction"] = (penultimate.var(0) < 1e-4).float().mean().item()
+    return metrics
+
+
+# ==================================================================================================
+# --compile, the fast path. On the CPU, FusedHadamaxBlock computes what HadamaxBlock computes (it stays
+# the reference) in fewer passes over memory: one conv for both branches, then one autograd function,
+# compiled by Inductor, for LayerNorm, GELU, the product and the pool. It serves the blocks whose pool
+# tiles the map (4x4/4 and 2x2/2); tests/test_fused_hadamax.py holds it equal to the reference.
+# ==================================================================================================
+
+def compile_networks(q_network: nn.Module, target_network: nn.Module, device: torch.device):
+    """The (acting, training, target) networks under --compile, sharing the eager networks' parameters, and
+    what --compile did. On a GPU all three are compiled with CUDA graphs ("reduce-overhead"). On the CPU the
+    Hadamax blocks of both networks are fused (fuse_hadamax_blocks); with another encoder only the no-grad
+    passes are compiled, since Inductor's backward of a whole network ran slower than eager there. Acting
+    batches vary (only exploiting envs need the network), so their shapes are left dynamic."""
+    if device.type == "cuda":
+        acting, target = torch.compile(q_network, mode="reduce-overhead"), torch.compile(target_network, mode="reduce-overhead")
+        return acting, acting, target, "--compile: compiled with CUDA graphs"
+    fused, note = fuse_hadamax_blocks(q_network)
+    if fused:
+        fuse_hadamax_blocks(target_network)
+        return q_network, q_network, target_network, f"--compile: {note} in both networks"
+    return torch.compile(q_network), q_network, torch.compile(target_network), f"--compile: {note}no-grad passes compiled"
+
+
 GELU_SIGMOID_SCALE = 2 * math.sqrt(2 / math.pi)  # 0.5 (1 + tanh u) = sigmoid(2u): the tanh GELU as z sigmoid(...)
+
+
 # Inductor writes a value with several readers to memory; recomputing it is cheaper than a trip through memory.
 FUSED_INDUCTOR_OPTIONS = {"realize_reads_threshold": 64, "realize_cpu_opcount_threshold": 1000,
                           "realize_cpu_acc_reads_threshold": 64}
@@ -674,743 +1505,5 @@ def fuse_hadamax_blocks(network: nn.Module) -> tuple[bool, str]:
     return True, f"{len(tiling)} of {len(blocks)} Hadamax blocks fused (those with a 4x4/4 or 2x2/2 pool)"
 
 
-def check_shared_args(args) -> None:
-    """Refuse, in one line, flags that every script shares and that cannot work together."""
-    # The ablation switches shape Hadamax alone: refused with another encoder instead of being ignored.
-    changed = [flag for flag, is_default in (("--no-hadamard", args.hadamard), ("--no-maxpool", args.maxpool),
-                                             (f"--activation {args.activation}", args.activation == "gelu"),
-                                             (f"--depth {args.depth}", args.depth == 3)) if not is_default]
-    if args.encoder != "hadamax" and changed:
-        raise SystemExit(f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax.")
-    if not 0.0 <= args.eval_epsilon <= 1.0:
-        raise SystemExit(f"error: --eval-epsilon must lie in [0, 1], got {args.eval_epsilon}.")
-    if args.capture_video and not (args.save_model or args.eval_model):
-        raise SystemExit("error: --capture-video records the final evaluation, which --save-model runs; add --save-model "
-                         "(or evaluate a saved model with --eval-model).")
-    if args.capture_video:
-        try:
-            import moviepy  # noqa: F401
-        except ImportError:
-            raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
-
-
-def tune_malloc():
-    """Stop glibc from returning large blocks to the OS: the eager network allocates and frees
-    tens of MB per layer, and page faults on fresh memory dominate the CPU profile otherwise."""
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL("libc.so.6")
-        except OSError:
-            return
-        M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
-        libc.mallopt(M_MMAP_MAX, 0)
-        libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
-
-
-def pick_device(cuda: bool) -> torch.device:
-    if cuda and not torch.cuda.is_available():
-        print("warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)", file=sys.stderr)
-    return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
-
-
-def set_precision(precision: str, device: torch.device, deterministic: bool) -> str:
-    """Sets the float32 math of matmuls and convolutions and how cuDNN picks its convolution algorithms;
-    returns how the network computes, for the log.
-
-    On a GPU, tf32 and bf16 allow TensorFloat-32 (what JAX/XLA, which the paper's PQN ran on, uses by default
-    on A100-class GPUs), and fp32 asks for strict IEEE fp32. The CPU has no TF32: fp32 and tf32 are the same.
-    cuDNN times its algorithms for each new conv shape and keeps the fastest (cudnn.benchmark; convolutions,
-    8x8 stride-1 ones at 84x84 first, are nearly all of Hadamax's FLOPs) unless `deterministic`: the
-    timings can pick another algorithm, with other rounding or atomics, in another run.
-    """
-    torch.backends.cudnn.deterministic = deterministic
-    torch.backends.cudnn.benchmark = device.type == "cuda" and not deterministic
-    if device.type == "cuda":
-        mode = "ieee" if precision == "fp32" else "tf32"
-        torch.backends.cuda.matmul.fp32_precision = mode
-        torch.backends.cudnn.conv.fp32_precision = mode
-        float32 = "TF32 matmuls and convolutions" if mode == "tf32" else "strict IEEE fp32"
-        float32 += ", deterministic cuDNN" if deterministic else ", cuDNN autotuned (cudnn.benchmark)"
-    else:
-        float32 = "fp32 (no TF32 on the CPU)"
-        if precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            # Measured on an AVX2-only AMD EPYC: Nature-PQN made 66 agent steps/s in bf16, 213 in fp32.
-            print("warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
-                  "emulates bf16, and a run is several times slower than in fp32 here", file=sys.stderr)
-    return f"{float32}, network under bf16 autocast" if precision == "bf16" else float32
-
-
-def save_atomically(obj, path: str):
-    """torch.save to a temporary file, fsync, then rename: a kill or a full disk mid-write leaves the
-    previous file at `path` intact (and no temporary file behind)."""
-    tmp = f"{path}.tmp"
-    try:
-        torch.save(obj, tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def load_checkpoint(path: str, script: str, flag: str = "--resume") -> dict:
-    """A checkpoint or saved model written by `script`; a missing, corrupt or foreign file exits with one line."""
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise SystemExit(f"error: {flag} {path}: no such file.")
-    except Exception as e:
-        raise SystemExit(f"error: {flag} {path} is not a readable checkpoint ({type(e).__name__}); pick an intact one.")
-    if not isinstance(checkpoint, dict) or "script" not in checkpoint:
-        raise SystemExit(f"error: {flag} {path} is not a checkpoint of these scripts.")
-    if checkpoint["script"] != script:
-        raise SystemExit(f"error: {flag} {path} was written by {checkpoint['script']}, not {script}.")
-    return checkpoint
-
-
-# What --eval-model takes from the command line; the game, the network and every other flag come from the file.
-EVAL_FLAGS = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
-              "capture_video", "eval_episodes", "eval_epsilon", "eval_model", "precision")
-
-
-def load_saved_model(cli, argv: list[str], script: str):
-    """For --eval-model: (args, file) of a --save-model file or a checkpoint of `script`. The args are the run's,
-    with the evaluation flags of the command line `argv` over them (those not given keep the run's values, so
-    the same seed replays the run's final evaluation); a flag that would change the game or the network exits."""
-    path = cli.eval_model
-    if cli.resume:
-        raise SystemExit("error: --eval-model only evaluates a saved model and --resume trains on; give one of them.")
-    saved = load_checkpoint(path, script, "--eval-model")
-    if not isinstance(saved.get("args"), dict) or "model" not in saved:
-        raise SystemExit(f"error: --eval-model {path} holds no weights and args of a run.")
-    names = {field.name for field in fields(cli)}
-    run = type(cli)(**({k: v for k, v in saved["args"].items() if k in names} | {"resume": None, "eval_model": None}))
-    args = tyro.cli(type(cli), args=argv, default=run)
-    for name in sorted(names - set(EVAL_FLAGS)):
-        given, trained = getattr(args, name), getattr(run, name)
-        if name == "env_id" and given.removeprefix("ALE/") != trained.removeprefix("ALE/"):
-            raise SystemExit(f"error: --eval-model {path} holds a model of {trained}, not of {given}.")
-        if name != "env_id" and given != trained:
-            raise SystemExit(f"error: --eval-model {path} was trained with --{name.replace('_', '-')} {trained}; an "
-                             f"evaluation takes the game and the network from its file, drop --{name.replace('_', '-')}.")
-    return args, saved
-
-
-def rng_states() -> dict:
-    """Every random generator a run draws from, for checkpoints that resume bit for bit."""
-    states = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        states["cuda"] = torch.cuda.get_rng_state_all()
-    return states
-
-
-def set_rng_states(states: dict):
-    random.setstate(states["python"])
-    np.random.set_state(states["numpy"])
-    torch.set_rng_state(states["torch"])
-    if "cuda" in states and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(states["cuda"])
-
-
-def srank(features: torch.Tensor, delta: float = 0.01) -> int:
-    """Effective rank: the fewest singular values whose sum reaches a (1 - delta) share of the total."""
-    singular_values = torch.linalg.svdvals(features.double())
-    cumulative = torch.cumsum(singular_values, 0)
-    return int((cumulative < (1.0 - delta) * cumulative[-1]).sum().item()) + 1
-
-
-def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, float]:
-    """The paper's representation analysis on one batch: srank of each Hadamax block's (or Nature conv
-    layer's) output and of the penultimate features, and the fraction of penultimate units whose
-    variance over the batch is below 1e-4 (dead units)."""
-    captured = []
-    hooked = [m for m in encoder.modules() if isinstance(m, HadamaxBlock)]
-    if isinstance(encoder, NatureEncoder):
-        hooked = [m for m in encoder.convs if isinstance(m, nn.ReLU)]
-    hooks = [m.register_forward_hook(lambda module, inputs, output: captured.append(output)) for m in hooked]
-    try:
-        with torch.no_grad():
-            penultimate = encoder(obs).float()
-    finally:
-        for hook in hooks:
-            hook.remove()
-    metrics = {f"representation/srank_layer{i + 1}": srank(h.float().flatten(1)) for i, h in enumerate(captured)}
-    metrics["representation/srank_penultimate"] = srank(penultimate)
-    metrics["representation/dead_fraction"] = (penultimate.var(0) < 1e-4).float().mean().item()
-    return metrics
-
-
-# --------------------------------------------------------------------------------------------------
-# Replay memory that stores every frame once.
-# --------------------------------------------------------------------------------------------------
-def available_memory() -> int | None:
-    """Bytes this process may still allocate: MemAvailable, lowered to a cgroup limit; None when unknown."""
-    try:
-        with open("/proc/meminfo") as f:
-            available = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
-    except (OSError, StopIteration, ValueError):
-        return None
-    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
-        try:
-            with open(limit_file) as f, open(usage_file) as g:
-                limit, usage = f.read().strip(), int(g.read())
-        except (OSError, ValueError):
-            continue
-        if limit.isdigit() and int(limit) < 1 << 60:
-            available = min(available, int(limit) - usage)
-        break
-    return available
-
-
-class ReplayBuffer:
-    """Uniform replay over `buffer_size` transitions that keeps each observation frame once.
-
-    A stacked observation (4, 84, 84) shares 3 frames with the next one, so each env gets a ring of
-    slots holding only the newest frame of its successive observations; a transition at slot j is
-    (stack ending at j, action, reward, terminated, stack ending at j + 1), rebuilt at sample time.
-    Per slot it also keeps `age`: how many older frames of the ring belong to the same env episode
-    (capped at stack - 1). Right after a reset ale-py's stack holds zeros before the first frame, so
-    frames older than `age` are zeroed at sample time and a stack never mixes two episodes. A life
-    loss ends a training episode (terminated) but not the game: the env does not reset and its stack
-    goes on, so the ring does too.
-    When an env resets (game over or time limit), the observation after its last action is the real
-    final one (VecEnv's final_obs), not the new episode's first: its newest frame is kept in the slot
-    after the last transition, a slot that starts no transition (`valid` False), and the new episode
-    starts one slot further. So a truncated transition bootstraps from its real next observation,
-    and a terminated one keeps it too (masked out of the target by `terminated`); each reset costs
-    one slot. Vector observations are stored the same way with a stack of 1 (whole observations).
-    Memory: (84 * 84 + 8) bytes per slot on Atari, against 2 x 4 x 84 x 84 for an (obs, next_obs) pair.
-    """
-
-    # The arrays and ring positions a checkpoint keeps (with the sampling generator's state).
-    STATE = ("frames", "actions", "rewards", "terminated", "valid", "age", "head", "pending")
-
-    def __init__(self, obs_shape, obs_dtype, num_envs: int, buffer_size: int, num_actions: int, seed: int = 0):
-        self.stacked = len(obs_shape) == 3  # (stack, H, W) images; anything else is stored whole
-        self.stack = obs_shape[0] if self.stacked else 1
-        frame_shape = tuple(obs_shape[1:]) if self.stacked else tuple(obs_shape)
-        self.num_envs = num_envs
-        # One slot per env holds the current observation, which starts no transition yet.
-        self.capacity = -(-buffer_size // num_envs) + 1
-        action_dtype = np.uint8 if num_actions <= 256 else np.int64
-        per_slot = (int(np.prod(frame_shape)) * np.dtype(obs_dtype).itemsize + np.dtype(action_dtype).itemsize
-                    + 4 + 1 + 1 + 1)  # reward float32, terminated, valid, age
-        self.nbytes = num_envs * self.capacity * per_slot
-        available = available_memory()
-        reserve = 1 << 30  # for the network, the envs and the process itself
-        if available is not None and self.nbytes + reserve > available:
-            fits = max(0, (available - reserve) // per_slot - num_envs)
-            raise SystemExit(
-                f"error: a replay buffer of {buffer_size:,} transitions needs {self.nbytes / 1e9:.2f} GB "
-                f"({per_slot:,} bytes each) plus {reserve / 1e9:.1f} GB to spare, but only {available / 1e9:.2f} GB "
-                f"of memory is available; lower --buffer-size (about {fits:,} would fit)."
-            )
-        shape = (num_envs, self.capacity)
-        self.frames = np.zeros(shape + frame_shape, dtype=obs_dtype)
-        self.actions = np.zeros(shape, dtype=action_dtype)
-        self.rewards = np.zeros(shape, dtype=np.float32)
-        self.terminated = np.zeros(shape, dtype=bool)
-        self.valid = np.zeros(shape, dtype=bool)  # the slot starts a transition whose next frame is stored
-        self.age = np.zeros(shape, dtype=np.uint8)  # older frames of the same episode, capped at stack - 1
-        self.head = np.zeros(num_envs, dtype=np.int64)  # slots used so far; head % capacity holds the current obs
-        self.pending = np.ones(num_envs, dtype=bool)  # the current obs starts an episode and is not stored yet
-        self.env_index = np.arange(num_envs)
-        self.rng = np.random.default_rng(seed)
-
-    def _newest(self, obs: np.ndarray) -> np.ndarray:
-        return obs[:, -1] if self.stacked else obs
-
-    def add(self, obs, actions, rewards, terminated, next_obs, reset):
-        """One vector step of every env: obs before the actions, the real next obs (VecEnv's final_obs,
-        so a time-limit truncation is no termination) and `reset`, the envs that began a new episode."""
-        e, slot = self.env_index, self.head % self.capacity
-        if self.pending.any():  # the first observation of an episode: zeros before its newest frame
-            p = self.pending
-            self.frames[e[p], slot[p]] = self._newest(obs[p])
-            self.age[e[p], slot[p]] = 0
-        self.actions[e, slot] = actions
-        self.rewards[e, slot] = rewards
-        self.terminated[e, slot] = terminated
-        after = (slot + 1) % self.capacity
-        self.frames[e, after] = self._newest(next_obs)
-        self.age[e, after] = np.minimum(self.age[e, slot] + 1, self.stack - 1)
-        self.valid[e, after] = False
-        self.valid[e, slot] = True
-        reset = np.asarray(reset, dtype=bool)
-        self.head += 1 + reset  # after a reset the final frame keeps its slot; the new episode takes the next
-        if reset.any():
-            self.valid[e[reset], self.head[reset] % self.capacity] = False
-        self.pending = reset.copy()
-
-    def __len__(self) -> int:
-        """The number of transitions that can be sampled."""
-        return int(self.sampleable().sum())
-
-    def _complete(self, env, slot) -> np.ndarray:
-        """Whether (env, slot) starts a transition whose frames are all still in the ring."""
-        ok = self.valid[env, slot]
-        wrapped = self.head[env] >= self.capacity
-        # In a ring that went round, the slots after the current one are the oldest: a slot's older
-        # frames may already be overwritten by the newest ones.
-        older_kept = (slot - self.head[env] - 1) % self.capacity
-        return ok & (~wrapped | (older_kept >= self.age[env, slot]))
-
-    def sampleable(self) -> np.ndarray:
-        """(num_envs, capacity) mask of the slots a sample may return."""
-        env, slot = np.meshgrid(self.env_index, np.arange(self.capacity), indexing="ij")
-        return self._complete(env, slot)
-
-    def sample(self, batch_size: int):
-        """Uniform with replacement: (obs, actions, rewards, terminated, next_obs) as numpy arrays."""
-        return self.gather(*self.sample_slots(batch_size))
-
-    def sample_slots(self, batch_size: int, rng: np.random.Generator | None = None):
-        """(env, slot) of batch_size transitions drawn uniformly, with replacement, among the complete ones
-        (drawn with `rng` where given, leaving the buffer's own generator untouched)."""
-        rng = self.rng if rng is None else rng
-        used = np.minimum(self.head, self.capacity)
-        ends = np.cumsum(used)
-        env, slot = np.zeros(batch_size, dtype=np.int64), np.zeros(batch_size, dtype=np.int64)
-        todo = np.arange(batch_size)
-        for _ in range(1000):  # redraw the few that fall on a slot that starts no complete transition
-            flat = rng.integers(0, ends[-1], len(todo))
-            env[todo] = np.searchsorted(ends, flat, side="right")
-            slot[todo] = flat - (ends[env[todo]] - used[env[todo]])
-            todo = todo[~self._complete(env[todo], slot[todo])]
-            if len(todo) == 0:
-                return env, slot
-        raise RuntimeError("the replay buffer holds no complete transition yet")
-
-    def gather(self, env, slot):
-        """The transitions starting at (env, slot): stacks rebuilt from the ring, zeros before an episode's start."""
-        back = np.arange(self.stack - 1, -2, -1)  # stack-1 ... 0 frames back from slot, then -1: the next frame
-        window = self.frames[env[:, None], (slot[:, None] - back) % self.capacity]
-        if self.stacked:
-            window[back[None, :] > self.age[env, slot][:, None]] = 0
-            obs, next_obs = window[:, :-1], window[:, 1:]
-        else:
-            obs, next_obs = window[:, 0], window[:, 1]
-        return obs, self.actions[env, slot].astype(np.int64), self.rewards[env, slot], self.terminated[env, slot], next_obs
-
-
-# --------------------------------------------------------------------------------------------------
-# DQN
-# --------------------------------------------------------------------------------------------------
-RELAUNCH = "cleanrl"  # play after a life loss goes on as with CleanRL's wrappers: NOOP, FIRE, 2 (see VecEnv)
-
-
-class QNetwork(nn.Module):
-    def __init__(self, encoder: nn.Module, num_actions: int):
-        super().__init__()
-        self.encoder = encoder
-        self.q = nn.Linear(encoder.out_features, num_actions)
-        if not (isinstance(encoder, NatureEncoder) and not encoder.layer_norm):  # CleanRL's net keeps PyTorch's init
-            variance_scaling_(self.q.weight, 1.0, "fan_in")
-            nn.init.zeros_(self.q.bias)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.q(self.encoder(x))
-
-
-def linear_schedule(start_e: float, end_e: float, duration: float, t: int) -> float:
-    """CleanRL's epsilon schedule: linear from start_e to end_e over `duration` agent steps, then end_e."""
-    if duration <= 0:
-        return end_e
-    return max((end_e - start_e) / duration * t + start_e, end_e)
-
-
-def steps_due(global_step: int, learning_starts: int, every: int) -> int:
-    """How many updates of period `every` agent steps are due by global_step, counting from learning_starts.
-
-    With N envs a vector step adds N agent steps, so N / every updates fall in it on average: the
-    update-to-data ratio does not depend on N (with N = 1 this is CleanRL's `global_step % every == 0`).
-    """
-    return max(0, global_step - learning_starts) // every
-
-
-def check_args(args: Args):
-    """Refuse sizes that cannot work before any env or network is built (and set --eval-epsilon's default)."""
-    if not 0.0 <= args.end_e <= 1.0 or not 0.0 <= args.start_e <= 1.0 or not 0.0 <= args.exploration_fraction <= 1.0:
-        raise SystemExit("error: --start-e, --end-e and --exploration-fraction must lie in [0, 1].")
-    if args.eval_epsilon is None:  # CleanRL evaluates at its final exploration epsilon
-        args.eval_epsilon = args.end_e
-    check_shared_args(args)
-    for name in ("total_timesteps", "num_envs", "buffer_size", "batch_size", "train_frequency",
-                 "target_network_frequency", "eval_episodes"):
-        if getattr(args, name) <= 0:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
-    if args.num_eval_envs < 0 or args.checkpoint_every < 0:
-        raise SystemExit("error: --num-eval-envs and --checkpoint-every must be 0 or more.")
-    if args.representation_every <= 0:
-        raise SystemExit(f"error: --representation-every must be positive, got {args.representation_every}.")
-    if args.learning_starts < args.batch_size:
-        raise SystemExit(f"error: --learning-starts {args.learning_starts} is less than --batch-size {args.batch_size}.")
-    if args.buffer_size < args.batch_size:
-        raise SystemExit(f"error: --buffer-size {args.buffer_size} is less than --batch-size {args.batch_size}.")
-    if args.buffer_size < 8 * args.num_envs:
-        raise SystemExit(f"error: --buffer-size {args.buffer_size} leaves under 8 transitions to each of the {args.num_envs} envs.")
-    if args.total_timesteps < args.num_envs:
-        raise SystemExit(f"error: --total-timesteps {args.total_timesteps} is less than one step of the {args.num_envs} envs.")
-    if not 0.0 <= args.gamma <= 1.0 or not 0.0 < args.tau <= 1.0:
-        raise SystemExit("error: --gamma must lie in [0, 1] and --tau in (0, 1].")
-    if args.learning_rate <= 0:
-        raise SystemExit(f"error: --learning-rate must be positive, got {args.learning_rate}.")
-
-
-def make_optimizer(q_network: nn.Module, learning_rate: float, eps: float = 1e-8) -> torch.optim.Optimizer:
-    """Adam with the fused update: the same rule as the default per-tensor loop in one pass over each
-    tensor's memory (about 3x faster on the CPU); it differs from that loop only by rounding."""
-    return torch.optim.Adam(q_network.parameters(), lr=learning_rate, eps=eps, fused=True)
-
-
-def compile_networks(q_network: nn.Module, target_network: nn.Module, device: torch.device):
-    """The (acting, training, target) networks under --compile, sharing the eager networks' parameters, and
-    what --compile did. On a GPU all three are compiled with CUDA graphs ("reduce-overhead"). On the CPU the
-    Hadamax blocks of both networks are fused (fuse_hadamax_blocks); with another encoder only the no-grad
-    passes are compiled, since Inductor's backward of a whole network ran slower than eager there. Acting
-    batches vary (only exploiting envs need the network), so their shapes are left dynamic."""
-    if device.type == "cuda":
-        acting, target = torch.compile(q_network, mode="reduce-overhead"), torch.compile(target_network, mode="reduce-overhead")
-        return acting, acting, target, "--compile: compiled with CUDA graphs"
-    fused, note = fuse_hadamax_blocks(q_network)
-    if fused:
-        fuse_hadamax_blocks(target_network)
-        return q_network, q_network, target_network, f"--compile: {note} in both networks"
-    return torch.compile(q_network), q_network, torch.compile(target_network), f"--compile: {note}no-grad passes compiled"
-
-
-class GameRecorder:
-    """RGB frames of real play of env 0 of an Atari VecEnv, up to the end of its first game.
-
-    ale-py's vector env returns only the 84x84 network input, so an ALE emulator of the same ROM beside it
-    replays env 0's reset (FIRE where the game has it, then the no-ops its frame count shows) and every
-    executed action frame by frame. Without sticky actions the emulator is deterministic, so it plays the
-    same game; its rewards and lives are checked against the env's at every step, and recording stops with
-    a warning if they ever disagree.
-    """
-
-    def __init__(self, envs: VecEnv, rom: str):
-        from ale_py import ALEInterface, Action, LoggerMode, roms
-
-        ALEInterface.setLoggerMode(LoggerMode.Error)
-        self.ale = ALEInterface()
-        self.ale.setFloat("repeat_action_probability", ATARI_SETTINGS["repeat_action_probability"])
-        self.ale.loadROM(roms.get_rom_path(rom))
-        self.minimal_actions = list(self.ale.getMinimalActionSet())
-        self.ale.reset_game()
-        reset_frames = int(envs.episode_frame[0])
-        if ATARI_SETTINGS["use_fire_reset"] and Action.FIRE in self.minimal_actions:
-            self.ale.act(Action.FIRE)
-            reset_frames -= 1
-        for _ in range(reset_frames):
-            self.ale.act(Action.NOOP)
-        self.frames = [self.ale.getScreenRGB()]
-        self.recording = True
-
-    def step(self, action: int, reward: float, lives: int, game_over: bool):
-        """Plays env 0's executed action; reward, lives and game_over are what the env reported for it."""
-        if not self.recording:
-            return
-        played = 0.0
-        for _ in range(ATARI_SETTINGS["frameskip"]):
-            played += self.ale.act(self.minimal_actions[action])
-            if self.ale.game_over():
-                break
-        if played != reward or self.ale.game_over() != game_over or (not game_over and self.ale.lives() != lives):
-            print("warning: the video's emulator fell out of step with the env; the video stops here", file=sys.stderr)
-            self.recording = False
-            return
-        self.frames.append(self.ale.getScreenRGB())
-        self.recording = not game_over
-
-
-def evaluate(q_values, env_id: str, episodes: int, seed: int, device: torch.device, epsilon: float,
-             relaunch: str, bf16: bool = False, record: bool = False) -> tuple[list[float], list[np.ndarray]]:
-    """Whole-game scores of epsilon-greedy play on `q_values` (a batch of observations -> Q-values), and
-    with `record` the RGB frames of the first game of env 0 (Atari only).
-
-    Each of min(episodes, 8) envs plays a fixed share of the games and all of them are waited for: keeping
-    the first `episodes` games to end would favour short games (an env can end two or three short games
-    while another plays one long one).
-    """
-    num_envs = min(episodes, 8)
-    quota = np.full(num_envs, episodes // num_envs)
-    quota[: episodes % num_envs] += 1
-    envs = VecEnv(env_id, num_envs, seed, life_loss=False, relaunch=relaunch)
-    obs = envs.reset()
-    recorder = GameRecorder(envs, atari_rom(env_id)) if record and envs.is_atari else None
-    rng = np.random.default_rng(seed)
-    scores = [[] for _ in range(num_envs)]
-    while any(len(env_scores) < n for env_scores, n in zip(scores, quota)):
-        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
-            actions = q_values(torch.as_tensor(obs, device=device)).argmax(1).cpu().numpy()
-        explore = rng.random(num_envs) < epsilon
-        actions = np.where(explore, rng.integers(0, envs.num_actions, num_envs), actions)
-        obs, reward, _, _, _, (ended, game_scores, _), executed = envs.step(actions)
-        if recorder:
-            recorder.step(int(executed[0]), float(reward[0]), int(envs.lives[0]), 0 in ended)
-        for env_index, score in zip(ended, game_scores):
-            if len(scores[env_index]) < quota[env_index]:
-                scores[env_index].append(float(score))
-    envs.close()
-    return [score for env_scores in scores for score in env_scores], recorder.frames if recorder else []
-
-
-def final_evaluation(q_values, args, run_name: str, writer, device: torch.device, relaunch: str, note: str = ""):
-    """The evaluation of --save-model and --eval-model: --eval-episodes games at --eval-epsilon from seed
-    --seed + 10,000, logged as eval/final_episodic_return and to runs/{run_name}/eval.json, and with
-    --capture-video the first game (Atari only) saved to videos/{run_name}. Returns the scores."""
-    scores, frames = evaluate(q_values, args.env_id, args.eval_episodes, args.seed + 10_000, device, args.eval_epsilon,
-                              relaunch, args.precision == "bf16", record=args.capture_video)
-    for i, score in enumerate(scores):
-        writer.add_scalar("eval/final_episodic_return", score, i)
-    with open(f"runs/{run_name}/eval.json", "w") as f:
-        json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
-    print(f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon}{note}: {', '.join(f'{s:g}' for s in scores)}; "
-          f"mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
-    if args.capture_video and frames:
-        from gymnasium.utils.save_video import save_video
-
-        save_video(frames, f"videos/{run_name}", fps=15, name_prefix="eval")
-    return scores
-
-
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    checkpoint = saved = None
-    if args.eval_model:
-        args, saved = load_saved_model(args, sys.argv[1:], os.path.basename(__file__))
-    elif args.resume:
-        checkpoint = load_checkpoint(args.resume, os.path.basename(__file__))
-        args = Args(**(checkpoint["args"] | {"resume": args.resume}))
-    check_args(args)
-    device = pick_device(args.cuda)
-    precision_note = set_precision(args.precision, device, args.torch_deterministic)
-    num_iterations = args.total_timesteps // args.num_envs
-    run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    if checkpoint:
-        run_name = checkpoint["run_name"]
-    checkpoint_path = f"runs/{run_name}/checkpoint.pt"
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-
-    if saved:
-        # --eval-model: the network of the file and the eval envs only; no training envs, no replay memory.
-        run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}-eval__{args.seed}__{int(time.time())}"
-        probe = VecEnv(args.env_id, 1, args.seed)  # the observation shape and the number of actions of the game
-        obs_shape, num_actions = probe.single_observation_space.shape, probe.num_actions
-        probe.close()
-        q_network = QNetwork(make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth,
-                                          nature_layer_norm=False), num_actions)
-        try:
-            q_network.load_state_dict(saved["model"])
-        except RuntimeError as e:
-            raise SystemExit(f"error: --eval-model {args.eval_model}: its weights do not fit the network of its args "
-                             f"({str(e).splitlines()[0]})")
-        q_network.to(device, memory_format=torch.channels_last)
-        what = f"checkpoint at step {saved['global_step']:,}" if "global_step" in saved else "final model"
-        print(f"{run_name}: evaluating the {what} of a {args.total_timesteps:,}-step run ({args.eval_model}), "
-              f"{args.encoder} encoder, on {device}, {precision_note}")
-        if args.track:
-            import wandb
-
-            wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                       config=vars(args), name=run_name, save_code=True)
-        writer = SummaryWriter(f"runs/{run_name}")
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-        with open(f"runs/{run_name}/args.json", "w") as f:
-            json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
-        final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
-        writer.close()
-        sys.exit()
-
-    # Training and greedy eval envs share one vector (the eval ones are the last num_eval_envs).
-    envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed, relaunch=RELAUNCH)
-    obs_shape = envs.single_observation_space.shape
-    obs_dtype = np.uint8 if envs.is_atari else np.float32
-    # The replay memory first: it checks that it fits, and its large arrays are mapped lazily before
-    # tune_malloc stops glibc from using mmap.
-    rb = ReplayBuffer(obs_shape, obs_dtype, args.num_envs, args.buffer_size, envs.num_actions, args.seed)
-    tune_malloc()
-    encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth,
-                           nature_layer_norm=False)
-    q_network = QNetwork(encoder, envs.num_actions).to(device, memory_format=torch.channels_last)
-    target_network = QNetwork(make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth,
-                                           nature_layer_norm=False),
-                              envs.num_actions).to(device, memory_format=torch.channels_last)
-    target_network.load_state_dict(q_network.state_dict())
-    optimizer = make_optimizer(q_network, args.learning_rate)
-    if checkpoint:
-        q_network.load_state_dict(checkpoint["model"])
-        target_network.load_state_dict(checkpoint["target_network"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-    # The networks' passes: compiled ones share the eager networks' parameters (state_dict keeps its keys).
-    acting_network, training_network, target_pass, compile_note = (
-        compile_networks(q_network, target_network, device) if args.compile
-        else (q_network, q_network, target_network, ""))
-    num_params = sum(p.numel() for p in q_network.parameters())
-    print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
-          f"replay memory {rb.nbytes / 1e9:.2f} GB, {args.total_timesteps:,} agent steps on {device}, {precision_note}"
-          + (f", {compile_note}" if compile_note else ""))
-
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=run_name, save_code=True)
-    # On resume, events the killed run logged after its checkpoint's step are dropped (purge_step): those up to
-    # it were flushed before the checkpoint was written, so the curve goes on without a gap or a repeat.
-    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] + 1 if checkpoint else None)
-    if not checkpoint:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-        with open(f"runs/{run_name}/args.json", "w") as f:
-            json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
-
-    n = args.num_envs
-    use_bf16 = args.precision == "bf16"
-    rng = np.random.default_rng(args.seed)
-    # --track-representation samples its batches with a generator of its own, so that turning it on
-    # draws nothing from the streams training uses (the replay memory's, rng, numpy's, torch's).
-    representation_rng = np.random.default_rng([args.seed, 1])
-    # The first non-finite loss, kept on the device (no host sync per step); checked at the logging
-    # sync every 100 gradient steps and before every checkpoint, so none is written after a NaN.
-    nonfinite_loss = torch.zeros((), device=device)
-
-    def stop_if_diverged():
-        value = nonfinite_loss.item()
-        if not math.isfinite(value):
-            kept = f"the last good checkpoint, {checkpoint_path}, is intact" if os.path.exists(checkpoint_path) else \
-                "no checkpoint was written (see --checkpoint-every)"
-            raise SystemExit(f"error: the TD loss became {value} at step {global_step:,}: training diverged; {kept}.")
-
-    global_step, gradient_steps, target_updates, first_iteration, recent_returns = 0, 0, 0, 1, []
-    if checkpoint:
-        global_step, first_iteration = checkpoint["global_step"], checkpoint["iteration"] + 1
-        # The train and target-update credits: steps_due(global_step) less these is what is still owed.
-        gradient_steps, target_updates = checkpoint["gradient_steps"], checkpoint["target_updates"]
-        recent_returns = checkpoint["recent_returns"]
-        set_rng_states(checkpoint["rng"])
-        rng.bit_generator.state = checkpoint["action_rng"]
-        representation_rng.bit_generator.state = checkpoint["representation_rng"]
-        replay = checkpoint["replay"]
-        for name in rb.STATE:
-            getattr(rb, name)[...] = replay[name].numpy()
-        rb.rng.bit_generator.state = replay["rng"]
-        checkpoint["replay"] = replay = None  # its copy of the memory is no longer needed
-    if checkpoint and checkpoint["envs"] is not None:
-        # gymnasium envs were saved mid-game and continue exactly; ale-py's cannot be, so Atari
-        # resumes with fresh games (seeded by the step), losing only the games in flight.
-        envs.set_state(checkpoint["envs"])
-        obs = checkpoint["next_obs"]
-    else:
-        envs.seed = args.seed + global_step
-        obs = envs.reset()
-        if checkpoint:  # every env starts a new episode, as after a reset in rb.add
-            rb.head += ~rb.pending  # (an env that reset in the checkpoint's last step already moved on)
-            rb.valid[rb.env_index, rb.head % rb.capacity] = False
-            rb.pending[:] = True
-    start_step, start_time, last_print = global_step, time.time(), 0.0
-    for iteration in range(first_iteration, num_iterations + 1):
-        epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_fraction * args.total_timesteps, global_step)
-        actions = rng.integers(0, envs.num_actions, envs.num_envs)
-        greedy = rng.random(envs.num_envs) >= np.where(np.arange(envs.num_envs) < n, epsilon, args.eval_epsilon)
-        if greedy.any():  # only the envs that exploit need the network
-            # no_grad, not inference_mode: a compiled network run under inference_mode, then for training
-            # with CUDA graphs, fails (pytorch/pytorch#135892)
-            with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                q_values = acting_network(torch.as_tensor(obs[greedy], device=device))
-            actions[greedy] = q_values.argmax(1).cpu().numpy()
-
-        next_obs, reward, terminated, truncated, final_obs, (ended, scores, lengths), actions = envs.step(actions)
-        global_step += n
-        reset = np.zeros(envs.num_envs, dtype=bool)
-        reset[ended] = True  # the envs that began a new episode (final_obs holds their real last obs)
-        train_reward = np.sign(reward[:n]) if envs.is_atari else reward[:n]
-        rb.add(obs[:n], actions[:n], train_reward * args.reward_scale, terminated[:n], final_obs[:n], reset[:n])
-        obs = next_obs
-        for env_index, score, length in zip(ended, scores, lengths):
-            tag = "charts" if env_index < n else "eval"
-            writer.add_scalar(f"{tag}/episodic_return", score, global_step)
-            writer.add_scalar(f"{tag}/episodic_length", length, global_step)
-            if env_index < n:
-                recent_returns = (recent_returns + [score])[-100:]
-
-        if args.anneal_lr:
-            optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - global_step / args.total_timesteps)
-        # One gradient step per train_frequency agent steps over all envs, after learning_starts.
-        while gradient_steps < steps_due(global_step, args.learning_starts, args.train_frequency):
-            b_obs, b_actions, b_rewards, b_terminated, b_next_obs = (
-                torch.as_tensor(a, device=device) for a in rb.sample(args.batch_size))
-            with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                target_max = target_pass(b_next_obs).float().max(1).values
-            td_target = b_rewards + args.gamma * target_max * (1.0 - b_terminated.float())
-            with torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
-                old_val = training_network(b_obs).float().gather(1, b_actions[:, None]).squeeze(1)
-            loss = F.mse_loss(td_target, old_val)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            nonfinite_loss = torch.where(torch.isfinite(loss.detach()), nonfinite_loss, loss.detach())
-            if gradient_steps % 100 == 0:  # the only host syncs of the update
-                stop_if_diverged()
-                writer.add_scalar("losses/td_loss", loss.item(), global_step)
-                writer.add_scalar("losses/q_values", old_val.mean().item(), global_step)
-            gradient_steps += 1
-        while target_updates < steps_due(global_step, args.learning_starts, args.target_network_frequency):
-            with torch.no_grad():
-                for target_param, param in zip(target_network.parameters(), q_network.parameters()):
-                    target_param.copy_(param) if args.tau == 1.0 else target_param.lerp_(param, args.tau)
-            target_updates += 1
-
-        if args.track_representation and global_step // args.representation_every != (global_step - n) // args.representation_every:
-            env_index, slot = rb.sample_slots(256, representation_rng)
-            sample = torch.as_tensor(rb.gather(env_index, slot)[0], device=device)
-            for tag, value in representation_metrics(q_network.encoder, sample).items():
-                writer.add_scalar(tag, value, global_step)
-        if iteration % 100 == 0 or iteration == num_iterations:
-            sps = int((global_step - start_step) / (time.time() - start_time))
-            writer.add_scalar("charts/epsilon", epsilon, global_step)
-            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-            writer.add_scalar("charts/SPS", sps, global_step)
-            if time.time() - last_print > 10 or iteration == num_iterations:
-                last_print = time.time()
-                recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-                eta = (args.total_timesteps - global_step) / max(sps, 1)
-                print(f"step {global_step:>10,}/{args.total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  "
-                      f"epsilon {epsilon:.3f}  ETA {int(eta // 86400)}d {time.strftime('%H:%M:%S', time.gmtime(eta))}", flush=True)
-
-        if args.checkpoint_every and (global_step // args.checkpoint_every != (global_step - n) // args.checkpoint_every
-                                      or iteration == num_iterations):
-            stop_if_diverged()
-            # The replay memory goes in whole, for an exact resume: on Atari that is about 7.1 KB per
-            # transition, so ~7 GB per checkpoint with the default 1M-transition buffer. As tensors sharing
-            # the arrays' memory, torch.save writes them without the copy that pickling numpy arrays makes.
-            writer.flush()  # every event up to this step goes to disk with the checkpoint
-            save_atomically({
-                "script": os.path.basename(__file__), "args": asdict(args), "run_name": run_name,
-                "global_step": global_step, "iteration": iteration, "model": q_network.state_dict(),
-                "target_network": target_network.state_dict(), "optimizer": optimizer.state_dict(),
-                "rng": rng_states(), "action_rng": rng.bit_generator.state,
-                "representation_rng": representation_rng.bit_generator.state,
-                "envs": envs.get_state(), "next_obs": obs,
-                "replay": {name: torch.from_numpy(getattr(rb, name)) for name in rb.STATE} | {"rng": rb.rng.bit_generator.state},
-                "gradient_steps": gradient_steps, "target_updates": target_updates, "recent_returns": recent_returns,
-            }, checkpoint_path)
-            print(f"checkpoint saved to {checkpoint_path} at step {global_step:,}", flush=True)
-
-    stop_if_diverged()
-    envs.close()
-    print(f"{global_step:,} agent steps, {gradient_steps:,} gradient steps, {target_updates:,} target updates "
-          f"in {time.time() - start_time:.0f} s")
-    if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.pt"
-        save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": envs.num_actions,
-                         "script": os.path.basename(__file__)}, model_path)
-        print(f"model saved to {model_path}")
-        final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
-    writer.close()
+    main()

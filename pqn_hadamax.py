@@ -9,6 +9,30 @@ with three blocks of Hadamard products of two GELU-activated conv branches, down
         --num-minibatches 16 --learning-rate 1e-4 --q-lambda 0.95 --end-e 0.2 --exploration-fraction 0.2
 """
 
+# Map of this file, top to bottom:
+#   Args                 the flags; `--help` prints each one's line
+#   PQN                  QNetwork, make_network, lambda_returns, make_optimizer, act, max_q, train_step,
+#                        train_on_rollout
+#   the Hadamax encoder  variance_scaling_, same_padding, pad_same, ChannelLayerNorm, HadamaxBlock, Hadamax
+#   main()               the training loop
+#   machinery            environments (VecEnv), the baseline encoders and make_encoder, run setup and logs,
+#                        checkpoints and saved models, evaluation and video, representation metrics, --compile
+#
+# What a copier may delete with each optional feature (by name, so this survives edits), with the lines of
+# main() that carry the feature's name in a comment:
+#   --compile (the fast path)   compile_networks, GELU_SIGMOID_SCALE, FUSED_INDUCTOR_OPTIONS, _pool_tiles,
+#                               _layer_norm, hadamax_pool_forward, hadamax_pool_backward, HadamaxPool,
+#                               FusedHadamaxBlock, fuse_hadamax_blocks; the flag compile
+#   representation metrics      srank, representation_metrics; the flags track_representation and
+#                               representation_every; lines marked `representation`
+#   --eval-model                EVAL_FLAGS, load_saved_model, evaluate_saved_model; the flag eval_model; lines
+#                               marked `--eval-model`
+#   video                       GameRecorder and evaluate's `record`; the flag capture_video
+#   checkpointing               load_checkpoint, rng_states, set_rng_states; the flags
+#                               checkpoint_every and resume; lines marked `checkpointing`
+#   other encoders              NatureEncoder, ImpalaEncoder and make_encoder's branches for them (MLPEncoder
+#                               serves vector observations such as CartPole)
+
 import ctypes
 import difflib
 import json
@@ -119,9 +143,353 @@ class Args:
     """if toggled, the fast path: on the CPU the Hadamax blocks fused and compiled (else acting compiled); on a GPU acting and training compiled with CUDA graphs; slower to start"""
 
 
-# --------------------------------------------------------------------------------------------------
-# Environments: ale-py's C++ vector env for Atari, gymnasium's vector API for everything else.
-# --------------------------------------------------------------------------------------------------
+# ==================================================================================================
+# PQN: the Q-network's head, λ-returns over a rollout, acting, and the updates of one rollout.
+# ==================================================================================================
+
+RELAUNCH = "envpool"  # play after a life loss goes on as in purejaxql's envpool: FIRE (see VecEnv)
+
+
+class QNetwork(nn.Module):
+    def __init__(self, encoder: nn.Module, num_actions: int):
+        super().__init__()
+        self.encoder = encoder
+        self.q = nn.Linear(encoder.out_features, num_actions)
+        variance_scaling_(self.q.weight, 1.0, "fan_in")
+        nn.init.zeros_(self.q.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.q(self.encoder(x))
+
+
+def make_network(obs_shape, num_actions: int, args: Args) -> QNetwork:
+    """The Q-network of the flags: the encoder of --encoder and its switches, then the linear Q head."""
+    encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
+    return QNetwork(encoder, num_actions)
+
+
+def lambda_returns(rewards, dones, q_max, last_q_max, gamma: float, q_lambda: float) -> torch.Tensor:
+    """λ-returns over a rollout of shape (T, N).
+
+    q_max[t] = max_a Q(o_t, a) as recorded while acting, last_q_max = max_a Q(o_T, a), dones[t] the
+    done flag after step t. The recursion starts from the one-step target of the last step.
+    """
+    returns = torch.empty_like(rewards)
+    next_return = rewards[-1] + gamma * (1.0 - dones[-1]) * last_q_max
+    returns[-1] = next_return
+    for t in range(rewards.shape[0] - 2, -1, -1):
+        bootstrap = (1.0 - q_lambda) * q_max[t + 1] + q_lambda * next_return
+        next_return = rewards[t] + gamma * (1.0 - dones[t]) * bootstrap
+        returns[t] = next_return
+    return returns
+
+
+def make_optimizer(q_network: nn.Module, learning_rate: float) -> torch.optim.Optimizer:
+    """RAdam with the multi-tensor (foreach) update: the same update rule as the per-tensor loop, in a
+    few kernels over all parameters instead of ~10 per tensor (it differs from that loop only by rounding)."""
+    return torch.optim.RAdam(q_network.parameters(), lr=learning_rate, foreach=True)
+
+
+def act(q_network: nn.Module, obs: torch.Tensor, epsilon: float, eval_epsilon: float, num_train: int,
+        num_actions: int, bf16: bool):
+    """One acting pass over all envs: epsilon-greedy actions for the first num_train (training) envs and
+    eval_epsilon-greedy ones for the eval envs after them, and max_a Q(o, a) of the training envs. Stays on
+    the device. no_grad, not inference_mode: a compiled network first run under inference_mode fails when it
+    is then run for training with CUDA graphs ("Inplace update to inference tensor", pytorch/pytorch#135892)."""
+    with torch.no_grad(), torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
+        q_max, actions = q_network(obs).float().max(1)
+        epsilons = torch.full(actions.shape, eval_epsilon, device=obs.device)
+        epsilons[:num_train] = epsilon
+        explore = torch.rand(actions.shape, device=obs.device) < epsilons
+        random_actions = torch.randint(0, num_actions, actions.shape, device=obs.device)
+        actions = torch.where(explore, random_actions, actions)
+    return actions, q_max[:num_train]
+
+
+def max_q(q_network: nn.Module, obs: torch.Tensor, bf16: bool) -> torch.Tensor:
+    """max_a Q(o, a) without gradient. Called on the whole env vector (the acting pass's batch), so that
+    --compile reuses the acting graph instead of compiling another one for the training envs alone. no_grad, as
+    in act()."""
+    with torch.no_grad(), torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
+        return q_network(obs).float().max(1).values
+
+
+def train_step(q_network: nn.Module, optimizer: torch.optim.Optimizer, obs: torch.Tensor, actions: torch.Tensor,
+               returns: torch.Tensor, max_grad_norm: float, bf16: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """One gradient step on 0.5 * mean (Q(o, a) - G)^2; returns the loss and the mean Q(o, a) (no host sync)."""
+    with torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
+        q = q_network(obs).float().gather(1, actions[:, None]).squeeze(1)
+    loss = 0.5 * F.mse_loss(q, returns)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(q_network.parameters(), max_grad_norm, foreach=True)
+    optimizer.step()
+    return loss.detach(), q.detach().mean()
+
+
+def train_on_rollout(q_network: nn.Module, optimizer: torch.optim.Optimizer, b_obs: torch.Tensor,
+                     b_actions: torch.Tensor, b_returns: torch.Tensor, update_epochs: int, num_minibatches: int,
+                     max_grad_norm: float, bf16: bool):
+    """update_epochs passes over the rollout in num_minibatches shuffled minibatches; mean loss and mean Q."""
+    batch_size = b_obs.shape[0]
+    minibatch_size = batch_size // num_minibatches
+    losses, q_taken = [], []
+    for epoch in range(update_epochs):
+        permutation = torch.randperm(batch_size, device=b_obs.device)
+        for start in range(0, batch_size, minibatch_size):
+            index = permutation[start:start + minibatch_size]
+            loss, q = train_step(q_network, optimizer, b_obs[index], b_actions[index], b_returns[index],
+                                 max_grad_norm, bf16)
+            losses.append(loss)
+            q_taken.append(q)
+    return torch.stack(losses).mean(), torch.stack(q_taken).mean()
+
+
+# ==================================================================================================
+# The Hadamax encoder, as the authors' JAX reference builds it: SAME padding with the odd row and column
+# at the end, LayerNorm over the channels at every pixel, the tanh GELU, -inf padding for the pools, JAX's
+# truncated-normal inits. make_encoder (machinery) picks it or a baseline.
+# ==================================================================================================
+
+def variance_scaling_(weight: torch.Tensor, scale: float, mode: str) -> torch.Tensor:
+    """JAX's variance_scaling(scale, mode, "truncated_normal"): glorot=(1, fan_avg), he=(2, fan_in), lecun=(1, fan_in)."""
+    receptive = weight[0][0].numel() if weight.dim() > 2 else 1
+    fan_in, fan_out = weight.shape[1] * receptive, weight.shape[0] * receptive
+    fan = {"fan_in": fan_in, "fan_out": fan_out, "fan_avg": (fan_in + fan_out) / 2}[mode]
+    std = math.sqrt(scale / fan) / 0.87962566103423978  # the std of a unit normal truncated to [-2, 2]
+    with torch.no_grad():
+        return nn.init.trunc_normal_(weight, std=std, a=-2 * std, b=2 * std)
+
+
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """TensorFlow/JAX SAME padding of one axis: output ceil(size / stride), the odd pixel padded at the end."""
+    total = max((math.ceil(size / stride) - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+def pad_same(x: torch.Tensor, kernel: int, stride: int, value: float = 0.0) -> torch.Tensor:
+    """Pads an NCHW map for a SAME conv (value 0) or a SAME max-pool (value -inf)."""
+    top, bottom = same_padding(x.shape[2], kernel, stride)
+    left, right = same_padding(x.shape[3], kernel, stride)
+    return F.pad(x, (left, right, top, bottom), value=value)
+
+
+class ChannelLayerNorm(nn.Module):
+    """LayerNorm over the channels of an NCHW map, separately at every pixel (flax LayerNorm on NHWC)."""
+
+    def __init__(self, channels: int, eps: float = 1e-6):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # In channels_last memory both permutes are free views.
+        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps).permute(0, 3, 1, 2)
+
+
+class HadamaxBlock(nn.Module):
+    """MaxPool(act(LN(conv1(x))) * act(LN(conv2(x)))): two SAME conv branches multiplied element-wise."""
+
+    def __init__(self, in_channels, out_channels, kernel, stride=1, pool=0, pool_stride=1, pool_same=True,
+                 hadamard=True, activation="gelu"):
+        super().__init__()
+        self.kernel, self.stride = kernel, stride
+        self.pool, self.pool_stride, self.pool_same = pool, pool_stride, pool_same
+        self.convs = nn.ModuleList(nn.Conv2d(in_channels, out_channels, kernel, stride) for _ in range(2 if hadamard else 1))
+        self.norms = nn.ModuleList(ChannelLayerNorm(out_channels) for _ in self.convs)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        for conv in self.convs:
+            variance_scaling_(conv.weight, 1.0, "fan_avg")
+            nn.init.zeros_(conv.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = pad_same(x, self.kernel, self.stride)
+        out = None
+        for conv, norm in zip(self.convs, self.norms):
+            branch = self.act(norm(conv(x)))
+            out = branch if out is None else out * branch
+        if self.pool:
+            if self.pool_same:
+                out = pad_same(out, self.pool, self.pool_stride, float("-inf"))
+            out = F.max_pool2d(out, self.pool, self.pool_stride)
+        return out
+
+
+class Hadamax(nn.Module):
+    """The Hadamax encoder: uint8 (B, 4, 84, 84) -> 512 features (3 Hadamax blocks, Linear 512, LN, GELU)."""
+
+    def __init__(self, obs_shape, hadamard=True, maxpool=True, activation="gelu", depth=3):
+        super().__init__()
+        common = dict(hadamard=hadamard, activation=activation)
+        if maxpool:
+            first, second, third = (dict(stride=1, pool=4, pool_stride=4, pool_same=False),
+                                    dict(stride=1, pool=2, pool_stride=2), dict(stride=1, pool=3, pool_stride=1))
+        else:  # the Nature strides do the down-sampling
+            first, second, third = dict(stride=4), dict(stride=2), dict(stride=1)
+        repeats = (depth - 3) // 2
+        blocks = [HadamaxBlock(obs_shape[0], 32, 8, **first, **common), HadamaxBlock(32, 64, 4, **second, **common)]
+        blocks += [HadamaxBlock(64, 64, 4, **common) for _ in range(repeats)]
+        blocks += [HadamaxBlock(64, 64, 3, **third, **common)]
+        blocks += [HadamaxBlock(64, 64, 3, **common) for _ in range(repeats)]
+        self.blocks = nn.Sequential(*blocks, nn.Flatten())
+        with torch.no_grad():
+            flat = self.blocks(torch.zeros(1, *obs_shape)).shape[1]
+        self.fc = nn.Linear(flat, 512)
+        variance_scaling_(self.fc.weight, 2.0, "fan_in")
+        nn.init.zeros_(self.fc.bias)
+        self.norm = nn.LayerNorm(512, eps=1e-6)
+        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
+        self.out_features = 512
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
+        return self.act(self.norm(self.fc(self.blocks(x))))
+
+
+# ==================================================================================================
+# main(): the flags, the envs and the network, the PQN loop, then the saved model and its evaluation.
+# The lines of an optional feature carry its name in a comment (see the map at the top).
+# ==================================================================================================
+
+def main():
+    args = tyro.cli(Args)
+    checkpoint = saved = None
+    if args.eval_model:  # --eval-model
+        args, saved = load_saved_model(args, sys.argv[1:], os.path.basename(__file__))
+    elif args.resume:  # checkpointing
+        checkpoint = load_checkpoint(args.resume, os.path.basename(__file__))
+        args = Args(**(checkpoint["args"] | {"resume": args.resume}))
+    check_args(args)
+    tune_malloc()
+    device = pick_device(args.cuda)
+    precision_note = set_precision(args.precision, device, args.torch_deterministic)
+    num_updates = args.total_timesteps // (args.num_envs * args.num_steps)
+    batch_size = args.num_envs * args.num_steps
+    run_name = checkpoint["run_name"] if checkpoint else \
+        f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    checkpoint_path = f"runs/{run_name}/checkpoint.pt"
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if saved:  # --eval-model
+        return evaluate_saved_model(args, saved, device, precision_note)
+
+    # Training and greedy eval envs share one vector (the eval ones are the last num_eval_envs).
+    if atari_rom(args.env_id):  # ale-py builds its envs one at a time, each loading the ROM
+        print(f"building {args.num_envs + args.num_eval_envs} {args.env_id} envs ...", flush=True)
+    envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed, relaunch=RELAUNCH)
+    obs_shape = envs.single_observation_space.shape
+    q_network = make_network(obs_shape, envs.num_actions, args).to(device, memory_format=torch.channels_last)
+    optimizer = make_optimizer(q_network, args.learning_rate)
+    if checkpoint:  # checkpointing
+        q_network.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+    # --compile: separate compiled networks for acting and training (sharing q_network's parameters).
+    acting_network, training_network, compile_note = (compile_networks(q_network, device) if args.compile
+                                                      else (q_network, q_network, ""))
+    num_params = sum(p.numel() for p in q_network.parameters())
+    print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
+          f"{num_updates} updates on {device}, {precision_note}" + (f", {compile_note}" if compile_note else ""))
+    writer = open_run_logs(args, run_name, checkpoint["global_step"] if checkpoint else None)
+
+    n = args.num_envs
+    obs_dtype = torch.uint8 if envs.is_atari else torch.float32
+    rollout_obs = torch.zeros((args.num_steps, n) + obs_shape, dtype=obs_dtype, device=device)
+    rollout_actions = torch.zeros((args.num_steps, n), dtype=torch.long, device=device)
+    rollout_rewards = torch.zeros((args.num_steps, n), device=device)
+    rollout_dones = torch.zeros((args.num_steps, n), device=device)
+    rollout_q_max = torch.zeros((args.num_steps, n), device=device)
+    use_bf16 = args.precision == "bf16"
+
+    global_step, first_update, recent_returns = 0, 1, []
+    if checkpoint:  # checkpointing
+        global_step, first_update = checkpoint["global_step"], checkpoint["update"] + 1
+        recent_returns = checkpoint["recent_returns"]
+        set_rng_states(checkpoint["rng"])
+    if checkpoint and checkpoint["envs"] is not None:  # checkpointing
+        # gymnasium envs were saved mid-game and continue exactly; ale-py's cannot be, so Atari
+        # resumes with fresh games (seeded by the step), losing only the games in flight.
+        envs.set_state(checkpoint["envs"])
+        next_obs = checkpoint["next_obs"].to(device)
+    else:
+        envs.seed = args.seed + global_step
+        next_obs = torch.as_tensor(envs.reset(), device=device)
+    start_step, start_time, last_print = global_step, time.time(), 0.0
+    for update in range(first_update, num_updates + 1):
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (update - 1.0) / num_updates)
+        # ALGO LOGIC: a rollout of num_steps steps in every env, acting epsilon-greedily
+        for step in range(args.num_steps):
+            epsilon = max(args.end_e, args.start_e + (args.end_e - args.start_e) * global_step
+                          / (args.exploration_fraction * args.total_timesteps))
+            actions, q_max = act(acting_network, next_obs, epsilon, args.eval_epsilon, n, envs.num_actions, use_bf16)
+            rollout_obs[step] = next_obs[:n]
+            rollout_q_max[step] = q_max
+
+            obs, reward, terminated, truncated, _, (ended, scores, lengths), executed = envs.step(actions.cpu().numpy())
+            rollout_actions[step] = torch.as_tensor(executed[:n], device=device)  # FIRE where play was relaunched
+            global_step += n
+            train_reward = np.sign(reward[:n]) if envs.is_atari else reward[:n]
+            rollout_rewards[step] = torch.as_tensor(train_reward * args.reward_scale, device=device)
+            rollout_dones[step] = torch.as_tensor((terminated | truncated)[:n], device=device)
+            next_obs = torch.as_tensor(obs, device=device)
+            for env_index, score, length in zip(ended, scores, lengths):
+                tag = "charts" if env_index < n else "eval"
+                writer.add_scalar(f"{tag}/episodic_return", score, global_step)
+                writer.add_scalar(f"{tag}/episodic_length", length, global_step)
+                if env_index < n:
+                    recent_returns = (recent_returns + [score])[-100:]
+
+        # ALGO LOGIC: λ-returns of the rollout, then update_epochs passes over it in minibatches
+        last_q_max = max_q(acting_network, next_obs, use_bf16)[:n]
+        returns = lambda_returns(rollout_rewards, rollout_dones, rollout_q_max, last_q_max, args.gamma, args.q_lambda)
+        b_obs = rollout_obs.reshape((-1,) + obs_shape)
+        b_actions, b_returns = rollout_actions.reshape(-1), returns.reshape(-1)
+        td_loss, q_taken = train_on_rollout(training_network, optimizer, b_obs, b_actions, b_returns,
+                                            args.update_epochs, args.num_minibatches, args.max_grad_norm, use_bf16)
+
+        td_loss = td_loss.item()  # one host sync per update
+        if not math.isfinite(td_loss):
+            kept = f"the last good checkpoint, {checkpoint_path}, is intact" if os.path.exists(checkpoint_path) else \
+                "no checkpoint was written (see --checkpoint-every)"
+            raise SystemExit(f"error: the TD loss became {td_loss} at step {global_step:,}: training diverged; {kept}.")
+        if args.track_representation and crossed(global_step, batch_size, args.representation_every):  # representation
+            for tag, value in representation_metrics(q_network.encoder, b_obs[:: max(1, batch_size // 256)][:256]).items():
+                writer.add_scalar(tag, value, global_step)
+        sps = int((global_step - start_step) / (time.time() - start_time))
+        writer.add_scalar("losses/td_loss", td_loss, global_step)
+        writer.add_scalar("losses/q_values", q_taken.item(), global_step)
+        writer.add_scalar("charts/epsilon", epsilon, global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/SPS", sps, global_step)
+        if time.time() - last_print > 10 or update == num_updates:
+            last_print = time.time()
+            print_progress(global_step, args.total_timesteps, sps, recent_returns, f"epsilon {epsilon:.3f}")
+
+        if args.checkpoint_every and (crossed(global_step, batch_size, args.checkpoint_every) or update == num_updates):
+            writer.flush()  # checkpointing: every event up to this step goes to disk with the checkpoint
+            save_atomically({
+                "script": os.path.basename(__file__), "args": asdict(args), "run_name": run_name,
+                "global_step": global_step, "update": update, "model": q_network.state_dict(),
+                "optimizer": optimizer.state_dict(), "rng": rng_states(), "envs": envs.get_state(),
+                "next_obs": next_obs.cpu(), "recent_returns": recent_returns,
+            }, checkpoint_path)
+            print(f"checkpoint saved to {checkpoint_path} at step {global_step:,}", flush=True)
+
+    envs.close()
+    if args.save_model:
+        save_model(q_network, args, run_name, envs.num_actions)
+        final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
+    writer.close()
+
+
+# ==================================================================================================
+# Machinery from here on: what the algorithm needs to run, not to be understood. First the environments:
+# ale-py's C++ vector env for Atari, gymnasium's vector API for everything else.
+# ==================================================================================================
+
 ATARI_SETTINGS = dict(
     frameskip=4,
     maxpool=True,  # max over the last two frames of each skip
@@ -298,105 +666,9 @@ class VecEnv:
         self.envs.close()
 
 
-# --------------------------------------------------------------------------------------------------
-# Encoders. Hadamax follows the authors' JAX reference: SAME padding with the extra row at the end,
-# LayerNorm over channels at every pixel, tanh GELU, -inf pool padding, JAX's truncated-normal inits.
-# --------------------------------------------------------------------------------------------------
-def variance_scaling_(weight: torch.Tensor, scale: float, mode: str) -> torch.Tensor:
-    """JAX's variance_scaling(scale, mode, "truncated_normal"): glorot=(1, fan_avg), he=(2, fan_in), lecun=(1, fan_in)."""
-    receptive = weight[0][0].numel() if weight.dim() > 2 else 1
-    fan_in, fan_out = weight.shape[1] * receptive, weight.shape[0] * receptive
-    fan = {"fan_in": fan_in, "fan_out": fan_out, "fan_avg": (fan_in + fan_out) / 2}[mode]
-    std = math.sqrt(scale / fan) / 0.87962566103423978  # the std of a unit normal truncated to [-2, 2]
-    with torch.no_grad():
-        return nn.init.trunc_normal_(weight, std=std, a=-2 * std, b=2 * std)
-
-
-def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
-    """TensorFlow/JAX SAME padding of one axis: output ceil(size / stride), the odd pixel padded at the end."""
-    total = max((math.ceil(size / stride) - 1) * stride + kernel - size, 0)
-    return total // 2, total - total // 2
-
-
-def pad_same(x: torch.Tensor, kernel: int, stride: int, value: float = 0.0) -> torch.Tensor:
-    """Pads an NCHW map for a SAME conv (value 0) or a SAME max-pool (value -inf)."""
-    top, bottom = same_padding(x.shape[2], kernel, stride)
-    left, right = same_padding(x.shape[3], kernel, stride)
-    return F.pad(x, (left, right, top, bottom), value=value)
-
-
-class ChannelLayerNorm(nn.Module):
-    """LayerNorm over the channels of an NCHW map, separately at every pixel (flax LayerNorm on NHWC)."""
-
-    def __init__(self, channels: int, eps: float = 1e-6):
-        super().__init__()
-        self.weight = nn.Parameter(torch.ones(channels))
-        self.bias = nn.Parameter(torch.zeros(channels))
-        self.eps = eps
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # In channels_last memory both permutes are free views.
-        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps).permute(0, 3, 1, 2)
-
-
-class HadamaxBlock(nn.Module):
-    """MaxPool(act(LN(conv1(x))) * act(LN(conv2(x)))): two SAME conv branches multiplied element-wise."""
-
-    def __init__(self, in_channels, out_channels, kernel, stride=1, pool=0, pool_stride=1, pool_same=True,
-                 hadamard=True, activation="gelu"):
-        super().__init__()
-        self.kernel, self.stride = kernel, stride
-        self.pool, self.pool_stride, self.pool_same = pool, pool_stride, pool_same
-        self.convs = nn.ModuleList(nn.Conv2d(in_channels, out_channels, kernel, stride) for _ in range(2 if hadamard else 1))
-        self.norms = nn.ModuleList(ChannelLayerNorm(out_channels) for _ in self.convs)
-        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
-        for conv in self.convs:
-            variance_scaling_(conv.weight, 1.0, "fan_avg")
-            nn.init.zeros_(conv.bias)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = pad_same(x, self.kernel, self.stride)
-        out = None
-        for conv, norm in zip(self.convs, self.norms):
-            branch = self.act(norm(conv(x)))
-            out = branch if out is None else out * branch
-        if self.pool:
-            if self.pool_same:
-                out = pad_same(out, self.pool, self.pool_stride, float("-inf"))
-            out = F.max_pool2d(out, self.pool, self.pool_stride)
-        return out
-
-
-class Hadamax(nn.Module):
-    """The Hadamax encoder: uint8 (B, 4, 84, 84) -> 512 features (3 Hadamax blocks, Linear 512, LN, GELU)."""
-
-    def __init__(self, obs_shape, hadamard=True, maxpool=True, activation="gelu", depth=3):
-        super().__init__()
-        common = dict(hadamard=hadamard, activation=activation)
-        if maxpool:
-            first, second, third = (dict(stride=1, pool=4, pool_stride=4, pool_same=False),
-                                    dict(stride=1, pool=2, pool_stride=2), dict(stride=1, pool=3, pool_stride=1))
-        else:  # the Nature strides do the down-sampling
-            first, second, third = dict(stride=4), dict(stride=2), dict(stride=1)
-        repeats = (depth - 3) // 2
-        blocks = [HadamaxBlock(obs_shape[0], 32, 8, **first, **common), HadamaxBlock(32, 64, 4, **second, **common)]
-        blocks += [HadamaxBlock(64, 64, 4, **common) for _ in range(repeats)]
-        blocks += [HadamaxBlock(64, 64, 3, **third, **common)]
-        blocks += [HadamaxBlock(64, 64, 3, **common) for _ in range(repeats)]
-        self.blocks = nn.Sequential(*blocks, nn.Flatten())
-        with torch.no_grad():
-            flat = self.blocks(torch.zeros(1, *obs_shape)).shape[1]
-        self.fc = nn.Linear(flat, 512)
-        variance_scaling_(self.fc.weight, 2.0, "fan_in")
-        nn.init.zeros_(self.fc.bias)
-        self.norm = nn.LayerNorm(512, eps=1e-6)
-        self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
-        self.out_features = 512
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = (x.float() / 255.0).contiguous(memory_format=torch.channels_last)
-        return self.act(self.norm(self.fc(self.blocks(x))))
-
+# ==================================================================================================
+# The baseline encoders (--encoder nature, impala; MLPs on vector observations) and the encoder switch.
+# ==================================================================================================
 
 class NatureEncoder(nn.Module):
     """The Nature CNN: 3 VALID convs (8/4, 4/2, 3/1) with ReLU, flatten, Linear 512, ReLU.
@@ -514,17 +786,400 @@ def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, acti
     return MLPEncoder(obs_shape[0], hadamard=hadamard, activation=activation)
 
 
-# --------------------------------------------------------------------------------------------------
-# --compile's fast path on the CPU. A Hadamax block spends most of its time in element-wise work at full
-# resolution (LayerNorm, GELU, the product, the pool), which eager PyTorch reads and writes many times.
-# FusedHadamaxBlock holds the same parameters as HadamaxBlock, which stays the reference: one convolution
-# for both branches, then one autograd function whose forward and backward are each compiled by Inductor
-# into a pass or two over the map. It saves the conv output and each window's argmax and recomputes the
-# rest in the backward, where only the argmax pixels need the GELU. It serves the blocks whose pool tiles
-# the map (4x4/4 and 2x2/2, most of the work); on the 3x3/1 pool's small map it ran slower than the
-# reference, which runs there. tests/test_fused_hadamax.py holds it equal to HadamaxBlock.
-# --------------------------------------------------------------------------------------------------
+# ==================================================================================================
+# Run setup: refusals of bad flags, threads and memory, device and precision, the run's logs.
+# ==================================================================================================
+
+def check_args(args: Args):
+    """Refuse sizes that cannot work before any env or network is built."""
+    check_shared_args(args)
+    for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "eval_episodes"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
+    if args.num_eval_envs < 0 or args.checkpoint_every < 0:
+        raise SystemExit("error: --num-eval-envs and --checkpoint-every must be 0 or more.")
+    if args.representation_every <= 0:
+        raise SystemExit(f"error: --representation-every must be positive, got {args.representation_every}.")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        raise SystemExit(
+            f"error: --num-minibatches {args.num_minibatches} does not divide the rollout of "
+            f"{args.num_envs} envs x {args.num_steps} steps = {batch_size} transitions."
+        )
+    if args.total_timesteps < batch_size:
+        raise SystemExit(f"error: --total-timesteps {args.total_timesteps} is less than one rollout ({batch_size}).")
+    if not 0.0 <= args.q_lambda <= 1.0 or not 0.0 <= args.gamma <= 1.0:
+        raise SystemExit("error: --gamma and --q-lambda must lie in [0, 1].")
+
+
+def open_run_logs(args, run_name: str, resumed_step: int | None = None) -> SummaryWriter:
+    """The run's logs: a W&B run with --track, TensorBoard's writer on runs/{run_name}, and for a new run its
+    hyperparameters and runs/{run_name}/args.json. A resumed run keeps its folder and drops the events the killed
+    run logged after its checkpoint's step (purge_step): those up to it were flushed before the checkpoint was
+    written, so the curves go on without a gap or a repeat."""
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(f"runs/{run_name}", purge_step=None if resumed_step is None else resumed_step + 1)
+    if resumed_step is None:
+        table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        with open(f"runs/{run_name}/args.json", "w") as f:
+            json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
+    return writer
+
+
+def crossed(global_step: int, stride: int, every: int) -> bool:
+    """Whether the last stride agent steps, up to global_step, crossed a multiple of every."""
+    return global_step // every != (global_step - stride) // every
+
+
+def format_duration(seconds: float) -> str:
+    days, rest = divmod(int(seconds), 86400)
+    return (f"{days}d " if days else "") + time.strftime("%H:%M:%S", time.gmtime(rest))
+
+
+def print_progress(global_step: int, total_timesteps: int, sps: int, recent_returns: list[float], state: str):
+    """The progress line: steps, SPS, the mean return of the last 100 training games, `state`, the ETA."""
+    recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+    eta = (total_timesteps - global_step) / max(sps, 1)
+    print(f"step {global_step:>10,}/{total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  {state}  "
+          f"ETA {format_duration(eta)}", flush=True)
+
+
+def check_shared_args(args) -> None:
+    """Refuse, in one line, flags that every script shares and that cannot work together."""
+    # The ablation switches shape Hadamax alone: refused with another encoder instead of being ignored.
+    changed = [flag for flag, is_default in (("--no-hadamard", args.hadamard), ("--no-maxpool", args.maxpool),
+                                             (f"--activation {args.activation}", args.activation == "gelu"),
+                                             (f"--depth {args.depth}", args.depth == 3)) if not is_default]
+    if args.encoder != "hadamax" and changed:
+        raise SystemExit(f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax.")
+    if not 0.0 <= args.eval_epsilon <= 1.0:
+        raise SystemExit(f"error: --eval-epsilon must lie in [0, 1], got {args.eval_epsilon}.")
+    if args.capture_video and not (args.save_model or args.eval_model):
+        raise SystemExit("error: --capture-video records the final evaluation, which --save-model runs; add --save-model "
+                         "(or evaluate a saved model with --eval-model).")
+    if args.capture_video:
+        try:
+            import moviepy  # noqa: F401
+        except ImportError:
+            raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
+
+
+def tune_malloc():
+    """Stop glibc from returning large blocks to the OS: the eager network allocates and frees
+    tens of MB per layer, and page faults on fresh memory dominate the CPU profile otherwise."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL("libc.so.6")
+        except OSError:
+            return
+        M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+        libc.mallopt(M_MMAP_MAX, 0)
+        libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+
+
+def pick_device(cuda: bool) -> torch.device:
+    if cuda and not torch.cuda.is_available():
+        print("warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)", file=sys.stderr)
+    return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+
+
+def set_precision(precision: str, device: torch.device, deterministic: bool) -> str:
+    """Sets the float32 math of matmuls and convolutions and how cuDNN picks its convolution algorithms;
+    returns how the network computes, for the log.
+
+    On a GPU, tf32 and bf16 allow TensorFloat-32 (what JAX/XLA, which the paper's PQN ran on, uses by default
+    on A100-class GPUs), and fp32 asks for strict IEEE fp32. The CPU has no TF32: fp32 and tf32 are the same.
+    cuDNN times its algorithms for each new conv shape and keeps the fastest (cudnn.benchmark; convolutions,
+    8x8 stride-1 ones at 84x84 first, are nearly all of Hadamax's FLOPs) unless `deterministic`: the
+    timings can pick another algorithm, with other rounding or atomics, in another run.
+    """
+    torch.backends.cudnn.deterministic = deterministic
+    torch.backends.cudnn.benchmark = device.type == "cuda" and not deterministic
+    if device.type == "cuda":
+        mode = "ieee" if precision == "fp32" else "tf32"
+        torch.backends.cuda.matmul.fp32_precision = mode
+        torch.backends.cudnn.conv.fp32_precision = mode
+        float32 = "TF32 matmuls and convolutions" if mode == "tf32" else "strict IEEE fp32"
+        float32 += ", deterministic cuDNN" if deterministic else ", cuDNN autotuned (cudnn.benchmark)"
+    else:
+        float32 = "fp32 (no TF32 on the CPU)"
+        if precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            # Measured on an AVX2-only AMD EPYC: Nature-PQN made 66 agent steps/s in bf16, 213 in fp32.
+            print("warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
+                  "emulates bf16, and a run is several times slower than in fp32 here", file=sys.stderr)
+    return f"{float32}, network under bf16 autocast" if precision == "bf16" else float32
+
+
+# ==================================================================================================
+# Checkpoints and saved models (--checkpoint-every, --resume, --save-model, --eval-model).
+# ==================================================================================================
+
+def save_atomically(obj, path: str):
+    """torch.save to a temporary file, fsync, then rename: a kill or a full disk mid-write leaves the
+    previous file at `path` intact (and no temporary file behind)."""
+    tmp = f"{path}.tmp"
+    try:
+        torch.save(obj, tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def load_checkpoint(path: str, script: str, flag: str = "--resume") -> dict:
+    """A checkpoint or saved model written by `script`; a missing, corrupt or foreign file exits with one line."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise SystemExit(f"error: {flag} {path}: no such file.")
+    except Exception as e:
+        raise SystemExit(f"error: {flag} {path} is not a readable checkpoint ({type(e).__name__}); pick an intact one.")
+    if not isinstance(checkpoint, dict) or "script" not in checkpoint:
+        raise SystemExit(f"error: {flag} {path} is not a checkpoint of these scripts.")
+    if checkpoint["script"] != script:
+        raise SystemExit(f"error: {flag} {path} was written by {checkpoint['script']}, not {script}.")
+    return checkpoint
+
+
+def save_model(q_network: nn.Module, args, run_name: str, num_actions: int):
+    """--save-model: the weights and the run's args to runs/{run_name}/{exp_name}.pt, written atomically."""
+    model_path = f"runs/{run_name}/{args.exp_name}.pt"
+    save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": num_actions,
+                     "script": os.path.basename(__file__)}, model_path)
+    print(f"model saved to {model_path}")
+
+
+def evaluate_saved_model(args, saved: dict, device: torch.device, precision_note: str):
+    """--eval-model: the network of the file plays the games of a final evaluation, in a run folder of its own;
+    no training envs, no replay memory."""
+    run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}-eval__{args.seed}__{int(time.time())}"
+    probe = VecEnv(args.env_id, 1, args.seed)  # the observation shape and the number of actions of the game
+    obs_shape, num_actions = probe.single_observation_space.shape, probe.num_actions
+    probe.close()
+    q_network = make_network(obs_shape, num_actions, args)
+    try:
+        q_network.load_state_dict(saved["model"])
+    except RuntimeError as e:
+        raise SystemExit(f"error: --eval-model {args.eval_model}: its weights do not fit the network of its args "
+                         f"({str(e).splitlines()[0]})")
+    q_network.to(device, memory_format=torch.channels_last)
+    what = f"checkpoint at step {saved['global_step']:,}" if "global_step" in saved else "final model"
+    print(f"{run_name}: evaluating the {what} of a {args.total_timesteps:,}-step run ({args.eval_model}), "
+          f"{args.encoder} encoder, on {device}, {precision_note}")
+    writer = open_run_logs(args, run_name)
+    final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
+    writer.close()
+
+
+def rng_states() -> dict:
+    """Every random generator a run draws from, for checkpoints that resume bit for bit."""
+    states = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def set_rng_states(states: dict):
+    random.setstate(states["python"])
+    np.random.set_state(states["numpy"])
+    torch.set_rng_state(states["torch"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+# What --eval-model takes from the command line; the game, the network and every other flag come from the file.
+EVAL_FLAGS = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
+              "capture_video", "eval_episodes", "eval_epsilon", "eval_model", "precision")
+
+
+def load_saved_model(cli, argv: list[str], script: str):
+    """For --eval-model: (args, file) of a --save-model file or a checkpoint of `script`. The args are the run's,
+    with the evaluation flags of the command line `argv` over them (those not given keep the run's values, so
+    the same seed replays the run's final evaluation); a flag that would change the game or the network exits."""
+    path = cli.eval_model
+    if cli.resume:
+        raise SystemExit("error: --eval-model only evaluates a saved model and --resume trains on; give one of them.")
+    saved = load_checkpoint(path, script, "--eval-model")
+    if not isinstance(saved.get("args"), dict) or "model" not in saved:
+        raise SystemExit(f"error: --eval-model {path} holds no weights and args of a run.")
+    names = {field.name for field in fields(cli)}
+    run = type(cli)(**({k: v for k, v in saved["args"].items() if k in names} | {"resume": None, "eval_model": None}))
+    args = tyro.cli(type(cli), args=argv, default=run)
+    for name in sorted(names - set(EVAL_FLAGS)):
+        given, trained = getattr(args, name), getattr(run, name)
+        if name == "env_id" and given.removeprefix("ALE/") != trained.removeprefix("ALE/"):
+            raise SystemExit(f"error: --eval-model {path} holds a model of {trained}, not of {given}.")
+        if name != "env_id" and given != trained:
+            raise SystemExit(f"error: --eval-model {path} was trained with --{name.replace('_', '-')} {trained}; an "
+                             f"evaluation takes the game and the network from its file, drop --{name.replace('_', '-')}.")
+    return args, saved
+
+
+# ==================================================================================================
+# Evaluation and video: the final evaluation of --save-model and --eval-model, --capture-video.
+# ==================================================================================================
+
+class GameRecorder:
+    """RGB frames of real play of env 0 of an Atari VecEnv, up to the end of its first game.
+
+    ale-py's vector env returns only the 84x84 network input, so an ALE emulator of the same ROM beside it
+    replays env 0's reset (FIRE where the game has it, then the no-ops its frame count shows) and every
+    executed action frame by frame. Without sticky actions the emulator is deterministic, so it plays the
+    same game; its rewards and lives are checked against the env's at every step, and recording stops with
+    a warning if they ever disagree.
+    """
+
+    def __init__(self, envs: VecEnv, rom: str):
+        from ale_py import ALEInterface, Action, LoggerMode, roms
+
+        ALEInterface.setLoggerMode(LoggerMode.Error)
+        self.ale = ALEInterface()
+        self.ale.setFloat("repeat_action_probability", ATARI_SETTINGS["repeat_action_probability"])
+        self.ale.loadROM(roms.get_rom_path(rom))
+        self.minimal_actions = list(self.ale.getMinimalActionSet())
+        self.ale.reset_game()
+        reset_frames = int(envs.episode_frame[0])
+        if ATARI_SETTINGS["use_fire_reset"] and Action.FIRE in self.minimal_actions:
+            self.ale.act(Action.FIRE)
+            reset_frames -= 1
+        for _ in range(reset_frames):
+            self.ale.act(Action.NOOP)
+        self.frames = [self.ale.getScreenRGB()]
+        self.recording = True
+
+    def step(self, action: int, reward: float, lives: int, game_over: bool):
+        """Plays env 0's executed action; reward, lives and game_over are what the env reported for it."""
+        if not self.recording:
+            return
+        played = 0.0
+        for _ in range(ATARI_SETTINGS["frameskip"]):
+            played += self.ale.act(self.minimal_actions[action])
+            if self.ale.game_over():
+                break
+        if played != reward or self.ale.game_over() != game_over or (not game_over and self.ale.lives() != lives):
+            print("warning: the video's emulator fell out of step with the env; the video stops here", file=sys.stderr)
+            self.recording = False
+            return
+        self.frames.append(self.ale.getScreenRGB())
+        self.recording = not game_over
+
+
+def evaluate(q_values, env_id: str, episodes: int, seed: int, device: torch.device, epsilon: float,
+             relaunch: str, bf16: bool = False, record: bool = False) -> tuple[list[float], list[np.ndarray]]:
+    """Whole-game scores of epsilon-greedy play on `q_values` (a batch of observations -> Q-values), and
+    with `record` the RGB frames of the first game of env 0 (Atari only).
+
+    Each of min(episodes, 8) envs plays a fixed share of the games and all of them are waited for: keeping
+    the first `episodes` games to end would favour short games (an env can end two or three short games
+    while another plays one long one).
+    """
+    num_envs = min(episodes, 8)
+    quota = np.full(num_envs, episodes // num_envs)
+    quota[: episodes % num_envs] += 1
+    envs = VecEnv(env_id, num_envs, seed, life_loss=False, relaunch=relaunch)
+    obs = envs.reset()
+    recorder = GameRecorder(envs, atari_rom(env_id)) if record and envs.is_atari else None
+    rng = np.random.default_rng(seed)
+    scores = [[] for _ in range(num_envs)]
+    while any(len(env_scores) < n for env_scores, n in zip(scores, quota)):
+        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
+            actions = q_values(torch.as_tensor(obs, device=device)).argmax(1).cpu().numpy()
+        explore = rng.random(num_envs) < epsilon
+        actions = np.where(explore, rng.integers(0, envs.num_actions, num_envs), actions)
+        obs, reward, _, _, _, (ended, game_scores, _), executed = envs.step(actions)
+        if recorder:
+            recorder.step(int(executed[0]), float(reward[0]), int(envs.lives[0]), 0 in ended)
+        for env_index, score in zip(ended, game_scores):
+            if len(scores[env_index]) < quota[env_index]:
+                scores[env_index].append(float(score))
+    envs.close()
+    return [score for env_scores in scores for score in env_scores], recorder.frames if recorder else []
+
+
+def final_evaluation(q_values, args, run_name: str, writer, device: torch.device, relaunch: str, note: str = ""):
+    """The evaluation of --save-model and --eval-model: --eval-episodes games at --eval-epsilon from seed
+    --seed + 10,000, logged as eval/final_episodic_return and to runs/{run_name}/eval.json, and with
+    --capture-video the first game (Atari only) saved to videos/{run_name}. Returns the scores."""
+    scores, frames = evaluate(q_values, args.env_id, args.eval_episodes, args.seed + 10_000, device, args.eval_epsilon,
+                              relaunch, args.precision == "bf16", record=args.capture_video)
+    for i, score in enumerate(scores):
+        writer.add_scalar("eval/final_episodic_return", score, i)
+    with open(f"runs/{run_name}/eval.json", "w") as f:
+        json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
+    print(f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon}{note}: {', '.join(f'{s:g}' for s in scores)}; "
+          f"mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
+    if args.capture_video and frames:
+        from gymnasium.utils.save_video import save_video
+
+        save_video(frames, f"videos/{run_name}", fps=15, name_prefix="eval")
+    return scores
+
+
+# ==================================================================================================
+# Representation metrics (--track-representation): srank and dead units of each hidden layer.
+# ==================================================================================================
+
+def srank(features: torch.Tensor, delta: float = 0.01) -> int:
+    """Effective rank: the fewest singular values whose sum reaches a (1 - delta) share of the total."""
+    singular_values = torch.linalg.svdvals(features.double())
+    cumulative = torch.cumsum(singular_values, 0)
+    return int((cumulative < (1.0 - delta) * cumulative[-1]).sum().item()) + 1
+
+
+def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, float]:
+    """The paper's representation analysis on one batch: srank of each Hadamax block's (or Nature conv
+    layer's) output and of the penultimate features, and the fraction of penultimate units whose
+    variance over the batch is below 1e-4 (dead units)."""
+    captured = []
+    hooked = [m for m in encoder.modules() if isinstance(m, HadamaxBlock)]
+    if isinstance(encoder, NatureEncoder):
+        hooked = [m for m in encoder.convs if isinstance(m, nn.ReLU)]
+    hooks = [m.register_forward_hook(lambda module, inputs, output: captured.append(output)) for m in hooked]
+    try:
+        with torch.no_grad():
+            penultimate = encoder(obs).float()
+    finally:
+        for hook in hooks:
+            hook.remove()
+    metrics = {f"representation/srank_layer{i + 1}": srank(h.float().flatten(1)) for i, h in enumerate(captured)}
+    metrics["representation/srank_penultimate"] = srank(penultimate)
+    metrics["representation/dead_fraction"] = (penultimate.var(0) < 1e-4).float().mean().item()
+    return metrics
+
+
+# ==================================================================================================
+# --compile, the fast path. On the CPU, FusedHadamaxBlock computes what HadamaxBlock computes (it stays
+# the reference) in fewer passes over memory: one conv for both branches, then one autograd function,
+# compiled by Inductor, for LayerNorm, GELU, the product and the pool. It serves the blocks whose pool
+# tiles the map (4x4/4 and 2x2/2); tests/test_fused_hadamax.py holds it equal to the reference.
+# ==================================================================================================
+
+def compile_networks(q_network: nn.Module, device: torch.device) -> tuple[nn.Module, nn.Module, str]:
+    """The networks for acting and for training under --compile, and what --compile did. On a GPU one module
+    compiled with CUDA graphs ("reduce-overhead") does both: acting runs under no_grad (not inference_mode,
+    see act()), so its graph and the training one are two entries of the same cache. On the CPU the Hadamax
+    blocks are fused for both (fuse_hadamax_blocks); with another encoder only acting is compiled, since
+    Inductor's backward of a whole network ran slower than the eager one there (benchmarks/speed.py)."""
+    if device.type == "cuda":
+        compiled = torch.compile(q_network, mode="reduce-overhead", dynamic=False)
+        return compiled, compiled, "--compile: compiled with CUDA graphs"
+    fused, note = fuse_hadamax_blocks(q_network)
+    if fused:
+        return q_network, q_network, f"--compile: {note}"
+    return torch.compile(q_network, dynamic=False), q_network, f"--compile: {note}acting compiled"
+
+
 GELU_SIGMOID_SCALE = 2 * math.sqrt(2 / math.pi)  # 0.5 (1 + tanh u) = sigmoid(2u): the tanh GELU as z sigmoid(...)
+
+
 # Inductor writes a value with several readers to memory; recomputing it is cheaper than a trip through memory.
 FUSED_INDUCTOR_OPTIONS = {"realize_reads_threshold": 64, "realize_cpu_opcount_threshold": 1000,
                           "realize_cpu_acc_reads_threshold": 64}
@@ -669,578 +1324,5 @@ def fuse_hadamax_blocks(network: nn.Module) -> tuple[bool, str]:
     return True, f"{len(tiling)} of {len(blocks)} Hadamax blocks fused (those with a 4x4/4 or 2x2/2 pool)"
 
 
-def check_shared_args(args) -> None:
-    """Refuse, in one line, flags that every script shares and that cannot work together."""
-    # The ablation switches shape Hadamax alone: refused with another encoder instead of being ignored.
-    changed = [flag for flag, is_default in (("--no-hadamard", args.hadamard), ("--no-maxpool", args.maxpool),
-                                             (f"--activation {args.activation}", args.activation == "gelu"),
-                                             (f"--depth {args.depth}", args.depth == 3)) if not is_default]
-    if args.encoder != "hadamax" and changed:
-        raise SystemExit(f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax.")
-    if not 0.0 <= args.eval_epsilon <= 1.0:
-        raise SystemExit(f"error: --eval-epsilon must lie in [0, 1], got {args.eval_epsilon}.")
-    if args.capture_video and not (args.save_model or args.eval_model):
-        raise SystemExit("error: --capture-video records the final evaluation, which --save-model runs; add --save-model "
-                         "(or evaluate a saved model with --eval-model).")
-    if args.capture_video:
-        try:
-            import moviepy  # noqa: F401
-        except ImportError:
-            raise SystemExit("error: --capture-video needs moviepy: pip install moviepy")
-
-
-def tune_malloc():
-    """Stop glibc from returning large blocks to the OS: the eager network allocates and frees
-    tens of MB per layer, and page faults on fresh memory dominate the CPU profile otherwise."""
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL("libc.so.6")
-        except OSError:
-            return
-        M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
-        libc.mallopt(M_MMAP_MAX, 0)
-        libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
-
-
-def pick_device(cuda: bool) -> torch.device:
-    if cuda and not torch.cuda.is_available():
-        print("warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)", file=sys.stderr)
-    return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
-
-
-def set_precision(precision: str, device: torch.device, deterministic: bool) -> str:
-    """Sets the float32 math of matmuls and convolutions and how cuDNN picks its convolution algorithms;
-    returns how the network computes, for the log.
-
-    On a GPU, tf32 and bf16 allow TensorFloat-32 (what JAX/XLA, which the paper's PQN ran on, uses by default
-    on A100-class GPUs), and fp32 asks for strict IEEE fp32. The CPU has no TF32: fp32 and tf32 are the same.
-    cuDNN times its algorithms for each new conv shape and keeps the fastest (cudnn.benchmark; convolutions,
-    8x8 stride-1 ones at 84x84 first, are nearly all of Hadamax's FLOPs) unless `deterministic`: the
-    timings can pick another algorithm, with other rounding or atomics, in another run.
-    """
-    torch.backends.cudnn.deterministic = deterministic
-    torch.backends.cudnn.benchmark = device.type == "cuda" and not deterministic
-    if device.type == "cuda":
-        mode = "ieee" if precision == "fp32" else "tf32"
-        torch.backends.cuda.matmul.fp32_precision = mode
-        torch.backends.cudnn.conv.fp32_precision = mode
-        float32 = "TF32 matmuls and convolutions" if mode == "tf32" else "strict IEEE fp32"
-        float32 += ", deterministic cuDNN" if deterministic else ", cuDNN autotuned (cudnn.benchmark)"
-    else:
-        float32 = "fp32 (no TF32 on the CPU)"
-        if precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            # Measured on an AVX2-only AMD EPYC: Nature-PQN made 66 agent steps/s in bf16, 213 in fp32.
-            print("warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
-                  "emulates bf16, and a run is several times slower than in fp32 here", file=sys.stderr)
-    return f"{float32}, network under bf16 autocast" if precision == "bf16" else float32
-
-
-def save_atomically(obj, path: str):
-    """torch.save to a temporary file, fsync, then rename: a kill or a full disk mid-write leaves the
-    previous file at `path` intact (and no temporary file behind)."""
-    tmp = f"{path}.tmp"
-    try:
-        torch.save(obj, tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def load_checkpoint(path: str, script: str, flag: str = "--resume") -> dict:
-    """A checkpoint or saved model written by `script`; a missing, corrupt or foreign file exits with one line."""
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise SystemExit(f"error: {flag} {path}: no such file.")
-    except Exception as e:
-        raise SystemExit(f"error: {flag} {path} is not a readable checkpoint ({type(e).__name__}); pick an intact one.")
-    if not isinstance(checkpoint, dict) or "script" not in checkpoint:
-        raise SystemExit(f"error: {flag} {path} is not a checkpoint of these scripts.")
-    if checkpoint["script"] != script:
-        raise SystemExit(f"error: {flag} {path} was written by {checkpoint['script']}, not {script}.")
-    return checkpoint
-
-
-# What --eval-model takes from the command line; the game, the network and every other flag come from the file.
-EVAL_FLAGS = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
-              "capture_video", "eval_episodes", "eval_epsilon", "eval_model", "precision")
-
-
-def load_saved_model(cli, argv: list[str], script: str):
-    """For --eval-model: (args, file) of a --save-model file or a checkpoint of `script`. The args are the run's,
-    with the evaluation flags of the command line `argv` over them (those not given keep the run's values, so
-    the same seed replays the run's final evaluation); a flag that would change the game or the network exits."""
-    path = cli.eval_model
-    if cli.resume:
-        raise SystemExit("error: --eval-model only evaluates a saved model and --resume trains on; give one of them.")
-    saved = load_checkpoint(path, script, "--eval-model")
-    if not isinstance(saved.get("args"), dict) or "model" not in saved:
-        raise SystemExit(f"error: --eval-model {path} holds no weights and args of a run.")
-    names = {field.name for field in fields(cli)}
-    run = type(cli)(**({k: v for k, v in saved["args"].items() if k in names} | {"resume": None, "eval_model": None}))
-    args = tyro.cli(type(cli), args=argv, default=run)
-    for name in sorted(names - set(EVAL_FLAGS)):
-        given, trained = getattr(args, name), getattr(run, name)
-        if name == "env_id" and given.removeprefix("ALE/") != trained.removeprefix("ALE/"):
-            raise SystemExit(f"error: --eval-model {path} holds a model of {trained}, not of {given}.")
-        if name != "env_id" and given != trained:
-            raise SystemExit(f"error: --eval-model {path} was trained with --{name.replace('_', '-')} {trained}; an "
-                             f"evaluation takes the game and the network from its file, drop --{name.replace('_', '-')}.")
-    return args, saved
-
-
-def rng_states() -> dict:
-    """Every random generator a run draws from, for checkpoints that resume bit for bit."""
-    states = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        states["cuda"] = torch.cuda.get_rng_state_all()
-    return states
-
-
-def set_rng_states(states: dict):
-    random.setstate(states["python"])
-    np.random.set_state(states["numpy"])
-    torch.set_rng_state(states["torch"])
-    if "cuda" in states and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(states["cuda"])
-
-
-def srank(features: torch.Tensor, delta: float = 0.01) -> int:
-    """Effective rank: the fewest singular values whose sum reaches a (1 - delta) share of the total."""
-    singular_values = torch.linalg.svdvals(features.double())
-    cumulative = torch.cumsum(singular_values, 0)
-    return int((cumulative < (1.0 - delta) * cumulative[-1]).sum().item()) + 1
-
-
-def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, float]:
-    """The paper's representation analysis on one batch: srank of each Hadamax block's (or Nature conv
-    layer's) output and of the penultimate features, and the fraction of penultimate units whose
-    variance over the batch is below 1e-4 (dead units)."""
-    captured = []
-    hooked = [m for m in encoder.modules() if isinstance(m, HadamaxBlock)]
-    if isinstance(encoder, NatureEncoder):
-        hooked = [m for m in encoder.convs if isinstance(m, nn.ReLU)]
-    hooks = [m.register_forward_hook(lambda module, inputs, output: captured.append(output)) for m in hooked]
-    try:
-        with torch.no_grad():
-            penultimate = encoder(obs).float()
-    finally:
-        for hook in hooks:
-            hook.remove()
-    metrics = {f"representation/srank_layer{i + 1}": srank(h.float().flatten(1)) for i, h in enumerate(captured)}
-    metrics["representation/srank_penultimate"] = srank(penultimate)
-    metrics["representation/dead_fraction"] = (penultimate.var(0) < 1e-4).float().mean().item()
-    return metrics
-
-
-# --------------------------------------------------------------------------------------------------
-# PQN
-# --------------------------------------------------------------------------------------------------
-RELAUNCH = "envpool"  # play after a life loss goes on as in purejaxql's envpool: FIRE (see VecEnv)
-
-
-class QNetwork(nn.Module):
-    def __init__(self, encoder: nn.Module, num_actions: int):
-        super().__init__()
-        self.encoder = encoder
-        self.q = nn.Linear(encoder.out_features, num_actions)
-        variance_scaling_(self.q.weight, 1.0, "fan_in")
-        nn.init.zeros_(self.q.bias)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.q(self.encoder(x))
-
-
-def lambda_returns(rewards, dones, q_max, last_q_max, gamma: float, q_lambda: float) -> torch.Tensor:
-    """λ-returns over a rollout of shape (T, N).
-
-    q_max[t] = max_a Q(o_t, a) as recorded while acting, last_q_max = max_a Q(o_T, a), dones[t] the
-    done flag after step t. The recursion starts from the one-step target of the last step.
-    """
-    returns = torch.empty_like(rewards)
-    next_return = rewards[-1] + gamma * (1.0 - dones[-1]) * last_q_max
-    returns[-1] = next_return
-    for t in range(rewards.shape[0] - 2, -1, -1):
-        bootstrap = (1.0 - q_lambda) * q_max[t + 1] + q_lambda * next_return
-        next_return = rewards[t] + gamma * (1.0 - dones[t]) * bootstrap
-        returns[t] = next_return
-    return returns
-
-
-def make_optimizer(q_network: nn.Module, learning_rate: float) -> torch.optim.Optimizer:
-    """RAdam with the multi-tensor (foreach) update: the same update rule as the per-tensor loop, in a
-    few kernels over all parameters instead of ~10 per tensor (it differs from that loop only by rounding)."""
-    return torch.optim.RAdam(q_network.parameters(), lr=learning_rate, foreach=True)
-
-
-def act(q_network: nn.Module, obs: torch.Tensor, epsilon: float, eval_epsilon: float, num_train: int,
-        num_actions: int, bf16: bool):
-    """One acting pass over all envs: epsilon-greedy actions for the first num_train (training) envs and
-    eval_epsilon-greedy ones for the eval envs after them, and max_a Q(o, a) of the training envs. Stays on
-    the device. no_grad, not inference_mode: a compiled network first run under inference_mode fails when it
-    is then run for training with CUDA graphs ("Inplace update to inference tensor", pytorch/pytorch#135892)."""
-    with torch.no_grad(), torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
-        q_max, actions = q_network(obs).float().max(1)
-        epsilons = torch.full(actions.shape, eval_epsilon, device=obs.device)
-        epsilons[:num_train] = epsilon
-        explore = torch.rand(actions.shape, device=obs.device) < epsilons
-        random_actions = torch.randint(0, num_actions, actions.shape, device=obs.device)
-        actions = torch.where(explore, random_actions, actions)
-    return actions, q_max[:num_train]
-
-
-def max_q(q_network: nn.Module, obs: torch.Tensor, bf16: bool) -> torch.Tensor:
-    """max_a Q(o, a) without gradient. Called on the whole env vector (the acting pass's batch), so that
-    --compile reuses the acting graph instead of compiling another one for the training envs alone. no_grad, as
-    in act()."""
-    with torch.no_grad(), torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
-        return q_network(obs).float().max(1).values
-
-
-def train_step(q_network: nn.Module, optimizer: torch.optim.Optimizer, obs: torch.Tensor, actions: torch.Tensor,
-               returns: torch.Tensor, max_grad_norm: float, bf16: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """One gradient step on 0.5 * mean (Q(o, a) - G)^2; returns the loss and the mean Q(o, a) (no host sync)."""
-    with torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
-        q = q_network(obs).float().gather(1, actions[:, None]).squeeze(1)
-    loss = 0.5 * F.mse_loss(q, returns)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    nn.utils.clip_grad_norm_(q_network.parameters(), max_grad_norm, foreach=True)
-    optimizer.step()
-    return loss.detach(), q.detach().mean()
-
-
-def train_on_rollout(q_network: nn.Module, optimizer: torch.optim.Optimizer, b_obs: torch.Tensor,
-                     b_actions: torch.Tensor, b_returns: torch.Tensor, update_epochs: int, num_minibatches: int,
-                     max_grad_norm: float, bf16: bool):
-    """update_epochs passes over the rollout in num_minibatches shuffled minibatches; mean loss and mean Q."""
-    batch_size = b_obs.shape[0]
-    minibatch_size = batch_size // num_minibatches
-    losses, q_taken = [], []
-    for epoch in range(update_epochs):
-        permutation = torch.randperm(batch_size, device=b_obs.device)
-        for start in range(0, batch_size, minibatch_size):
-            index = permutation[start:start + minibatch_size]
-            loss, q = train_step(q_network, optimizer, b_obs[index], b_actions[index], b_returns[index],
-                                 max_grad_norm, bf16)
-            losses.append(loss)
-            q_taken.append(q)
-    return torch.stack(losses).mean(), torch.stack(q_taken).mean()
-
-
-def compile_networks(q_network: nn.Module, device: torch.device) -> tuple[nn.Module, nn.Module, str]:
-    """The networks for acting and for training under --compile, and what --compile did. On a GPU one module
-    compiled with CUDA graphs ("reduce-overhead") does both: acting runs under no_grad (not inference_mode,
-    see act()), so its graph and the training one are two entries of the same cache. On the CPU the Hadamax
-    blocks are fused for both (fuse_hadamax_blocks); with another encoder only acting is compiled, since
-    Inductor's backward of a whole network ran slower than the eager one there (benchmarks/speed.py)."""
-    if device.type == "cuda":
-        compiled = torch.compile(q_network, mode="reduce-overhead", dynamic=False)
-        return compiled, compiled, "--compile: compiled with CUDA graphs"
-    fused, note = fuse_hadamax_blocks(q_network)
-    if fused:
-        return q_network, q_network, f"--compile: {note}"
-    return torch.compile(q_network, dynamic=False), q_network, f"--compile: {note}acting compiled"
-
-
-def check_args(args: Args):
-    """Refuse sizes that cannot work before any env or network is built."""
-    check_shared_args(args)
-    for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "eval_episodes"):
-        if getattr(args, name) <= 0:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
-    if args.num_eval_envs < 0 or args.checkpoint_every < 0:
-        raise SystemExit("error: --num-eval-envs and --checkpoint-every must be 0 or more.")
-    if args.representation_every <= 0:
-        raise SystemExit(f"error: --representation-every must be positive, got {args.representation_every}.")
-    batch_size = args.num_envs * args.num_steps
-    if batch_size % args.num_minibatches:
-        raise SystemExit(
-            f"error: --num-minibatches {args.num_minibatches} does not divide the rollout of "
-            f"{args.num_envs} envs x {args.num_steps} steps = {batch_size} transitions."
-        )
-    if args.total_timesteps < batch_size:
-        raise SystemExit(f"error: --total-timesteps {args.total_timesteps} is less than one rollout ({batch_size}).")
-    if not 0.0 <= args.q_lambda <= 1.0 or not 0.0 <= args.gamma <= 1.0:
-        raise SystemExit("error: --gamma and --q-lambda must lie in [0, 1].")
-
-
-class GameRecorder:
-    """RGB frames of real play of env 0 of an Atari VecEnv, up to the end of its first game.
-
-    ale-py's vector env returns only the 84x84 network input, so an ALE emulator of the same ROM beside it
-    replays env 0's reset (FIRE where the game has it, then the no-ops its frame count shows) and every
-    executed action frame by frame. Without sticky actions the emulator is deterministic, so it plays the
-    same game; its rewards and lives are checked against the env's at every step, and recording stops with
-    a warning if they ever disagree.
-    """
-
-    def __init__(self, envs: VecEnv, rom: str):
-        from ale_py import ALEInterface, Action, LoggerMode, roms
-
-        ALEInterface.setLoggerMode(LoggerMode.Error)
-        self.ale = ALEInterface()
-        self.ale.setFloat("repeat_action_probability", ATARI_SETTINGS["repeat_action_probability"])
-        self.ale.loadROM(roms.get_rom_path(rom))
-        self.minimal_actions = list(self.ale.getMinimalActionSet())
-        self.ale.reset_game()
-        reset_frames = int(envs.episode_frame[0])
-        if ATARI_SETTINGS["use_fire_reset"] and Action.FIRE in self.minimal_actions:
-            self.ale.act(Action.FIRE)
-            reset_frames -= 1
-        for _ in range(reset_frames):
-            self.ale.act(Action.NOOP)
-        self.frames = [self.ale.getScreenRGB()]
-        self.recording = True
-
-    def step(self, action: int, reward: float, lives: int, game_over: bool):
-        """Plays env 0's executed action; reward, lives and game_over are what the env reported for it."""
-        if not self.recording:
-            return
-        played = 0.0
-        for _ in range(ATARI_SETTINGS["frameskip"]):
-            played += self.ale.act(self.minimal_actions[action])
-            if self.ale.game_over():
-                break
-        if played != reward or self.ale.game_over() != game_over or (not game_over and self.ale.lives() != lives):
-            print("warning: the video's emulator fell out of step with the env; the video stops here", file=sys.stderr)
-            self.recording = False
-            return
-        self.frames.append(self.ale.getScreenRGB())
-        self.recording = not game_over
-
-
-def evaluate(q_values, env_id: str, episodes: int, seed: int, device: torch.device, epsilon: float,
-             relaunch: str, bf16: bool = False, record: bool = False) -> tuple[list[float], list[np.ndarray]]:
-    """Whole-game scores of epsilon-greedy play on `q_values` (a batch of observations -> Q-values), and
-    with `record` the RGB frames of the first game of env 0 (Atari only).
-
-    Each of min(episodes, 8) envs plays a fixed share of the games and all of them are waited for: keeping
-    the first `episodes` games to end would favour short games (an env can end two or three short games
-    while another plays one long one).
-    """
-    num_envs = min(episodes, 8)
-    quota = np.full(num_envs, episodes // num_envs)
-    quota[: episodes % num_envs] += 1
-    envs = VecEnv(env_id, num_envs, seed, life_loss=False, relaunch=relaunch)
-    obs = envs.reset()
-    recorder = GameRecorder(envs, atari_rom(env_id)) if record and envs.is_atari else None
-    rng = np.random.default_rng(seed)
-    scores = [[] for _ in range(num_envs)]
-    while any(len(env_scores) < n for env_scores, n in zip(scores, quota)):
-        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=bf16):
-            actions = q_values(torch.as_tensor(obs, device=device)).argmax(1).cpu().numpy()
-        explore = rng.random(num_envs) < epsilon
-        actions = np.where(explore, rng.integers(0, envs.num_actions, num_envs), actions)
-        obs, reward, _, _, _, (ended, game_scores, _), executed = envs.step(actions)
-        if recorder:
-            recorder.step(int(executed[0]), float(reward[0]), int(envs.lives[0]), 0 in ended)
-        for env_index, score in zip(ended, game_scores):
-            if len(scores[env_index]) < quota[env_index]:
-                scores[env_index].append(float(score))
-    envs.close()
-    return [score for env_scores in scores for score in env_scores], recorder.frames if recorder else []
-
-
-def final_evaluation(q_values, args, run_name: str, writer, device: torch.device, relaunch: str, note: str = ""):
-    """The evaluation of --save-model and --eval-model: --eval-episodes games at --eval-epsilon from seed
-    --seed + 10,000, logged as eval/final_episodic_return and to runs/{run_name}/eval.json, and with
-    --capture-video the first game (Atari only) saved to videos/{run_name}. Returns the scores."""
-    scores, frames = evaluate(q_values, args.env_id, args.eval_episodes, args.seed + 10_000, device, args.eval_epsilon,
-                              relaunch, args.precision == "bf16", record=args.capture_video)
-    for i, score in enumerate(scores):
-        writer.add_scalar("eval/final_episodic_return", score, i)
-    with open(f"runs/{run_name}/eval.json", "w") as f:
-        json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
-    print(f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon}{note}: {', '.join(f'{s:g}' for s in scores)}; "
-          f"mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
-    if args.capture_video and frames:
-        from gymnasium.utils.save_video import save_video
-
-        save_video(frames, f"videos/{run_name}", fps=15, name_prefix="eval")
-    return scores
-
-
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    checkpoint = saved = None
-    if args.eval_model:
-        args, saved = load_saved_model(args, sys.argv[1:], os.path.basename(__file__))
-    elif args.resume:
-        checkpoint = load_checkpoint(args.resume, os.path.basename(__file__))
-        args = Args(**(checkpoint["args"] | {"resume": args.resume}))
-    check_args(args)
-    tune_malloc()
-    device = pick_device(args.cuda)
-    precision_note = set_precision(args.precision, device, args.torch_deterministic)
-    num_updates = args.total_timesteps // (args.num_envs * args.num_steps)
-    batch_size = args.num_envs * args.num_steps
-    run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    if checkpoint:
-        run_name = checkpoint["run_name"]
-    checkpoint_path = f"runs/{run_name}/checkpoint.pt"
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-
-    if saved:
-        # --eval-model: the network of the file and the eval envs only; no training envs, no replay memory.
-        run_name = f"{args.env_id.replace('ALE/', '')}__{args.exp_name}-eval__{args.seed}__{int(time.time())}"
-        probe = VecEnv(args.env_id, 1, args.seed)  # the observation shape and the number of actions of the game
-        obs_shape, num_actions = probe.single_observation_space.shape, probe.num_actions
-        probe.close()
-        q_network = QNetwork(make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth),
-                             num_actions)
-        try:
-            q_network.load_state_dict(saved["model"])
-        except RuntimeError as e:
-            raise SystemExit(f"error: --eval-model {args.eval_model}: its weights do not fit the network of its args "
-                             f"({str(e).splitlines()[0]})")
-        q_network.to(device, memory_format=torch.channels_last)
-        what = f"checkpoint at step {saved['global_step']:,}" if "global_step" in saved else "final model"
-        print(f"{run_name}: evaluating the {what} of a {args.total_timesteps:,}-step run ({args.eval_model}), "
-              f"{args.encoder} encoder, on {device}, {precision_note}")
-        if args.track:
-            import wandb
-
-            wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                       config=vars(args), name=run_name, save_code=True)
-        writer = SummaryWriter(f"runs/{run_name}")
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-        with open(f"runs/{run_name}/args.json", "w") as f:
-            json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
-        final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
-        writer.close()
-        sys.exit()
-
-    # Training and greedy eval envs share one vector (the eval ones are the last num_eval_envs).
-    if atari_rom(args.env_id):  # ale-py builds its envs one at a time, each loading the ROM (benchmarks/startup.md)
-        print(f"building {args.num_envs + args.num_eval_envs} {args.env_id} envs ...", flush=True)
-    envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed, relaunch=RELAUNCH)
-    obs_shape = envs.single_observation_space.shape
-    encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth)
-    q_network = QNetwork(encoder, envs.num_actions).to(device, memory_format=torch.channels_last)
-    optimizer = make_optimizer(q_network, args.learning_rate)
-    if checkpoint:
-        q_network.load_state_dict(checkpoint["model"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-    # --compile: separate compiled networks for acting and training (sharing q_network's parameters).
-    acting_network, training_network, compile_note = (compile_networks(q_network, device) if args.compile
-                                                      else (q_network, q_network, ""))
-    num_params = sum(p.numel() for p in q_network.parameters())
-    print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
-          f"{num_updates} updates on {device}, {precision_note}"
-          + (f", {compile_note}" if compile_note else ""))
-
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=run_name, save_code=True)
-    # On resume, events the killed run logged after its checkpoint's step are dropped (purge_step): those up to
-    # it were flushed before the checkpoint was written, so the curve goes on without a gap or a repeat.
-    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] + 1 if checkpoint else None)
-    if not checkpoint:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-        with open(f"runs/{run_name}/args.json", "w") as f:
-            json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
-
-    n, eval_slice = args.num_envs, slice(args.num_envs, None)
-    obs_dtype = torch.uint8 if envs.is_atari else torch.float32
-    rollout_obs = torch.zeros((args.num_steps, n) + obs_shape, dtype=obs_dtype, device=device)
-    rollout_actions = torch.zeros((args.num_steps, n), dtype=torch.long, device=device)
-    rollout_rewards = torch.zeros((args.num_steps, n), device=device)
-    rollout_dones = torch.zeros((args.num_steps, n), device=device)
-    rollout_q_max = torch.zeros((args.num_steps, n), device=device)
-    use_bf16 = args.precision == "bf16"
-
-    global_step, first_update, recent_returns = 0, 1, []
-    if checkpoint:
-        global_step, first_update, recent_returns = checkpoint["global_step"], checkpoint["update"] + 1, checkpoint["recent_returns"]
-        set_rng_states(checkpoint["rng"])
-    if checkpoint and checkpoint["envs"] is not None:
-        # gymnasium envs were saved mid-game and continue exactly; ale-py's cannot be, so Atari
-        # resumes with fresh games (seeded by the step), losing only the games in flight.
-        envs.set_state(checkpoint["envs"])
-        next_obs = checkpoint["next_obs"].to(device)
-    else:
-        envs.seed = args.seed + global_step
-        next_obs = torch.as_tensor(envs.reset(), device=device)
-    start_step, start_time, last_print = global_step, time.time(), 0.0
-    for update in range(first_update, num_updates + 1):
-        if args.anneal_lr:
-            optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (update - 1.0) / num_updates)
-        for step in range(args.num_steps):
-            epsilon = max(args.end_e, args.start_e + (args.end_e - args.start_e) * global_step
-                          / (args.exploration_fraction * args.total_timesteps))
-            actions, q_max = act(acting_network, next_obs, epsilon, args.eval_epsilon, n, envs.num_actions, use_bf16)
-            rollout_obs[step] = next_obs[:n]
-            rollout_q_max[step] = q_max
-
-            obs, reward, terminated, truncated, _, (ended, scores, lengths), executed = envs.step(actions.cpu().numpy())
-            rollout_actions[step] = torch.as_tensor(executed[:n], device=device)  # FIRE where play was relaunched
-            global_step += n
-            train_reward = np.sign(reward[:n]) if envs.is_atari else reward[:n]
-            rollout_rewards[step] = torch.as_tensor(train_reward * args.reward_scale, device=device)
-            rollout_dones[step] = torch.as_tensor((terminated | truncated)[:n], device=device)
-            next_obs = torch.as_tensor(obs, device=device)
-            for env_index, score, length in zip(ended, scores, lengths):
-                tag = "charts" if env_index < n else "eval"
-                writer.add_scalar(f"{tag}/episodic_return", score, global_step)
-                writer.add_scalar(f"{tag}/episodic_length", length, global_step)
-                if env_index < n:
-                    recent_returns = (recent_returns + [score])[-100:]
-
-        last_q_max = max_q(acting_network, next_obs, use_bf16)[:n]
-        returns = lambda_returns(rollout_rewards, rollout_dones, rollout_q_max, last_q_max, args.gamma, args.q_lambda)
-
-        b_obs = rollout_obs.reshape((-1,) + obs_shape)
-        b_actions, b_returns = rollout_actions.reshape(-1), returns.reshape(-1)
-        td_loss, q_taken = train_on_rollout(training_network, optimizer, b_obs, b_actions, b_returns,
-                                            args.update_epochs, args.num_minibatches, args.max_grad_norm, use_bf16)
-
-        td_loss = td_loss.item()  # one host sync per update
-        if not math.isfinite(td_loss):
-            kept = f"the last good checkpoint, {checkpoint_path}, is intact" if os.path.exists(checkpoint_path) else \
-                "no checkpoint was written (see --checkpoint-every)"
-            raise SystemExit(f"error: the TD loss became {td_loss} at step {global_step:,}: training diverged; {kept}.")
-        if args.track_representation and global_step // args.representation_every != (global_step - batch_size) // args.representation_every:
-            for tag, value in representation_metrics(q_network.encoder, b_obs[:: max(1, batch_size // 256)][:256]).items():
-                writer.add_scalar(tag, value, global_step)
-        sps = int((global_step - start_step) / (time.time() - start_time))
-        writer.add_scalar("losses/td_loss", td_loss, global_step)
-        writer.add_scalar("losses/q_values", q_taken.item(), global_step)
-        writer.add_scalar("charts/epsilon", epsilon, global_step)
-        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-        writer.add_scalar("charts/SPS", sps, global_step)
-        if time.time() - last_print > 10 or update == num_updates:
-            last_print = time.time()
-            recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-            eta = (args.total_timesteps - global_step) / max(sps, 1)
-            print(f"step {global_step:>10,}/{args.total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  "
-                  f"epsilon {epsilon:.3f}  ETA {int(eta // 86400)}d {time.strftime('%H:%M:%S', time.gmtime(eta))}", flush=True)
-
-        if args.checkpoint_every and (global_step // args.checkpoint_every != (global_step - batch_size) // args.checkpoint_every
-                                      or update == num_updates):
-            writer.flush()  # every event up to this step goes to disk with the checkpoint
-            save_atomically({
-                "script": os.path.basename(__file__), "args": asdict(args), "run_name": run_name,
-                "global_step": global_step, "update": update, "model": q_network.state_dict(),
-                "optimizer": optimizer.state_dict(), "rng": rng_states(), "envs": envs.get_state(),
-                "next_obs": next_obs.cpu(), "recent_returns": recent_returns,
-            }, checkpoint_path)
-            print(f"checkpoint saved to {checkpoint_path} at step {global_step:,}", flush=True)
-
-    envs.close()
-    if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.pt"
-        save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": envs.num_actions,
-                         "script": os.path.basename(__file__)}, model_path)
-        print(f"model saved to {model_path}")
-        final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
-    writer.close()
+    main()
