@@ -31,8 +31,8 @@ down-sampled by max-pooling. The defaults are CleanRL's Atari values. The replay
 #   --eval-model                EVAL_FLAGS, load_saved_model, evaluate_saved_model; the flag eval_model; lines
 #                               marked `--eval-model`
 #   video                       GameRecorder and evaluate's `record`; the flag capture_video
-#   checkpointing               load_checkpoint, rng_states, set_rng_states; ReplayBuffer.state, load_state and start_new_episodes; the flags
-#                               checkpoint_every and resume; lines marked `checkpointing`
+#   checkpointing               load_checkpoint, rng_states, set_rng_states; ReplayBuffer.state, load_state and
+#                               start_new_episodes; the flags checkpoint_every and resume; lines marked `checkpointing`
 #   other encoders              NatureEncoder, ImpalaEncoder and make_encoder's branches for them (MLPEncoder
 #                               serves vector observations such as CartPole)
 
@@ -65,7 +65,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (envs, exploration and weights)"""
     torch_deterministic: bool = True
-    """if toggled, cuDNN uses deterministic conv algorithms, not autotuned ones (cudnn.benchmark); a seed repeats a run exactly on the CPU, not on a GPU (CUDA adds with atomics in gather's and indexing's backward, index_add_, scatter_add_)"""
+    """if toggled, cuDNN's deterministic convs, not autotuned ones (a seed repeats a run exactly on the CPU only)"""
     cuda: bool = True
     """if toggled, use the GPU when one is visible (a warning, then the CPU, when none is)"""
     track: bool = False
@@ -75,11 +75,11 @@ class Args:
     wandb_entity: str | None = None
     """the Weights and Biases entity (team)"""
     capture_video: bool = False
-    """if toggled, save an RGB video of the first game of the final evaluation to `videos/{run_name}` (Atari; needs --save-model or --eval-model, and `pip install moviepy`)"""
+    """if toggled, save the first game of the final evaluation to `videos/{run_name}` (Atari; needs moviepy)"""
     save_model: bool = False
     """if toggled, save the weights and args to `runs/{run_name}` and evaluate them (at --eval-epsilon)"""
     eval_model: str | None = None
-    """only evaluate this --save-model file or checkpoint of this script (its game, network and seed unless --seed), no training"""
+    """only evaluate this --save-model file or checkpoint (its game, network and seed unless --seed); no training"""
     eval_episodes: int = 10
     """number of games played by the evaluation after `--save-model` and by `--eval-model`"""
     eval_epsilon: float | None = None
@@ -93,7 +93,7 @@ class Args:
     num_envs: int = 1
     """the number of parallel training environments"""
     num_eval_envs: int = 0
-    """the number of extra environments played at --eval-epsilon alongside training (logged as eval/episodic_return; CleanRL runs none)"""
+    """extra envs played at --eval-epsilon beside training (eval/episodic_return; CleanRL runs none)"""
 
     # Encoder
     encoder: Literal["hadamax", "nature", "impala"] = "hadamax"
@@ -107,7 +107,7 @@ class Args:
     depth: Literal[3, 5, 7] = 3
     """Hadamax conv layers: 5 or 7 duplicate blocks 2 and 3 (without pooling the duplicates)"""
     precision: Literal["tf32", "fp32", "bf16"] = "tf32"
-    """tf32: TensorFloat-32 matmuls and convs on a GPU (the paper's JAX default); fp32: strict IEEE; bf16: autocast (on the CPU tf32 is fp32)"""
+    """tf32: TF32 matmuls and convs on a GPU (JAX's default); fp32: strict IEEE; bf16: autocast (CPU: tf32 = fp32)"""
     checkpoint_every: int = 0
     """agent steps between checkpoints to runs/{run_name}/checkpoint.pt, written atomically (0: none)"""
     resume: str | None = None
@@ -145,7 +145,7 @@ class Args:
     reward_scale: float = 1.0
     """training rewards are multiplied by this (after sign-clipping on Atari); logged returns are raw"""
     compile: bool = False
-    """if toggled, the fast path: on the CPU the Hadamax blocks fused and compiled (else the acting and target passes compiled); on a GPU every pass compiled with CUDA graphs; slower to start"""
+    """if toggled, the fast path: fused Hadamax blocks on the CPU, CUDA graphs on a GPU (slower to start)"""
 
 
 # ==================================================================================================
@@ -171,8 +171,9 @@ class QNetwork(nn.Module):
 def make_network(obs_shape, num_actions: int, args: Args) -> QNetwork:
     """The network of the flags: the encoder of --encoder and its switches (the Nature CNN without PQN's
     LayerNorm: CleanRL's), then the linear Q head (CleanRL's network with --encoder nature)."""
-    encoder = make_encoder(obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth,
-                           nature_layer_norm=False)
+    encoder = make_encoder(
+        obs_shape, args.encoder, args.hadamard, args.maxpool, args.activation, args.depth, nature_layer_norm=False
+    )
     return QNetwork(encoder, num_actions)
 
 
@@ -204,8 +205,9 @@ def make_optimizer(q_network: nn.Module, learning_rate: float, eps: float = 1e-8
 # truncated-normal inits. make_encoder (machinery) picks it or a baseline.
 # ==================================================================================================
 
+
 def variance_scaling_(weight: torch.Tensor, scale: float, mode: str) -> torch.Tensor:
-    """JAX's variance_scaling(scale, mode, "truncated_normal"): glorot=(1, fan_avg), he=(2, fan_in), lecun=(1, fan_in)."""
+    """JAX variance_scaling(scale, mode, "truncated_normal"): glorot (1, fan_avg), he (2, fan_in), lecun (1, fan_in)"""
     receptive = weight[0][0].numel() if weight.dim() > 2 else 1
     fan_in, fan_out = weight.shape[1] * receptive, weight.shape[0] * receptive
     fan = {"fan_in": fan_in, "fan_out": fan_out, "fan_avg": (fan_in + fan_out) / 2}[mode]
@@ -238,18 +240,32 @@ class ChannelLayerNorm(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # In channels_last memory both permutes are free views.
-        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps).permute(0, 3, 1, 2)
+        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps).permute(
+            0, 3, 1, 2
+        )
 
 
 class HadamaxBlock(nn.Module):
     """MaxPool(act(LN(conv1(x))) * act(LN(conv2(x)))): two SAME conv branches multiplied element-wise."""
 
-    def __init__(self, in_channels, out_channels, kernel, stride=1, pool=0, pool_stride=1, pool_same=True,
-                 hadamard=True, activation="gelu"):
+    def __init__(
+        self,
+        in_channels,
+        out_channels,
+        kernel,
+        stride=1,
+        pool=0,
+        pool_stride=1,
+        pool_same=True,
+        hadamard=True,
+        activation="gelu",
+    ):
         super().__init__()
         self.kernel, self.stride = kernel, stride
         self.pool, self.pool_stride, self.pool_same = pool, pool_stride, pool_same
-        self.convs = nn.ModuleList(nn.Conv2d(in_channels, out_channels, kernel, stride) for _ in range(2 if hadamard else 1))
+        self.convs = nn.ModuleList(
+            nn.Conv2d(in_channels, out_channels, kernel, stride) for _ in range(2 if hadamard else 1)
+        )
         self.norms = nn.ModuleList(ChannelLayerNorm(out_channels) for _ in self.convs)
         self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
         for conv in self.convs:
@@ -276,8 +292,11 @@ class Hadamax(nn.Module):
         super().__init__()
         common = dict(hadamard=hadamard, activation=activation)
         if maxpool:
-            first, second, third = (dict(stride=1, pool=4, pool_stride=4, pool_same=False),
-                                    dict(stride=1, pool=2, pool_stride=2), dict(stride=1, pool=3, pool_stride=1))
+            first, second, third = (
+                dict(stride=1, pool=4, pool_stride=4, pool_same=False),
+                dict(stride=1, pool=2, pool_stride=2),
+                dict(stride=1, pool=3, pool_stride=1),
+            )
         else:  # the Nature strides do the down-sampling
             first, second, third = dict(stride=4), dict(stride=2), dict(stride=1)
         repeats = (depth - 3) // 2
@@ -305,6 +324,7 @@ class Hadamax(nn.Module):
 # The lines of an optional feature carry its name in a comment (see the map at the top).
 # ==================================================================================================
 
+
 def main():
     args = tyro.cli(Args)
     checkpoint = saved = None
@@ -317,8 +337,11 @@ def main():
     device = pick_device(args.cuda)
     precision_note = set_precision(args.precision, device, args.torch_deterministic)
     num_iterations = args.total_timesteps // args.num_envs
-    run_name = checkpoint["run_name"] if checkpoint else \
-        f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_name = (
+        checkpoint["run_name"]
+        if checkpoint
+        else f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    )
     checkpoint_path = f"runs/{run_name}/checkpoint.pt"
 
     random.seed(args.seed)
@@ -345,12 +368,16 @@ def main():
         optimizer.load_state_dict(checkpoint["optimizer"])
     # --compile: the networks' passes, compiled ones sharing the eager networks' parameters (and state_dict keys).
     acting_network, training_network, target_pass, compile_note = (
-        compile_networks(q_network, target_network, device) if args.compile
-        else (q_network, q_network, target_network, ""))
+        compile_networks(q_network, target_network, device)
+        if args.compile
+        else (q_network, q_network, target_network, "")
+    )
     num_params = sum(p.numel() for p in q_network.parameters())
-    print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
-          f"replay memory {rb.nbytes / 1e9:.2f} GB, {args.total_timesteps:,} agent steps on {device}, {precision_note}"
-          + (f", {compile_note}" if compile_note else ""))
+    print(
+        f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
+        f"replay memory {rb.nbytes / 1e9:.2f} GB, {args.total_timesteps:,} agent steps on {device}, {precision_note}"
+        + (f", {compile_note}" if compile_note else "")
+    )
 
     writer = open_run_logs(args, run_name, checkpoint["global_step"] if checkpoint else None)
 
@@ -367,8 +394,11 @@ def main():
     def stop_if_diverged():
         value = nonfinite_loss.item()
         if not math.isfinite(value):
-            kept = f"the last good checkpoint, {checkpoint_path}, is intact" if os.path.exists(checkpoint_path) else \
-                "no checkpoint was written (see --checkpoint-every)"
+            kept = (
+                f"the last good checkpoint, {checkpoint_path}, is intact"
+                if os.path.exists(checkpoint_path)
+                else "no checkpoint was written (see --checkpoint-every)"
+            )
             raise SystemExit(f"error: the TD loss became {value} at step {global_step:,}: training diverged; {kept}.")
 
     global_step, gradient_steps, target_updates, first_iteration, recent_returns = 0, 0, 0, 1, []
@@ -395,7 +425,9 @@ def main():
     start_step, start_time, last_print = global_step, time.time(), 0.0
     for iteration in range(first_iteration, num_iterations + 1):
         # ALGO LOGIC: one epsilon-greedy step of every env, stored in the replay memory
-        epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_fraction * args.total_timesteps, global_step)
+        epsilon = linear_schedule(
+            args.start_e, args.end_e, args.exploration_fraction * args.total_timesteps, global_step
+        )
         actions = rng.integers(0, envs.num_actions, envs.num_envs)
         greedy = rng.random(envs.num_envs) >= np.where(np.arange(envs.num_envs) < n, epsilon, args.eval_epsilon)
         if greedy.any():  # only the envs that exploit need the network
@@ -424,7 +456,8 @@ def main():
         # ALGO LOGIC: one gradient step per train_frequency agent steps over all envs, after learning_starts
         while gradient_steps < steps_due(global_step, args.learning_starts, args.train_frequency):
             b_obs, b_actions, b_rewards, b_terminated, b_next_obs = (
-                torch.as_tensor(a, device=device) for a in rb.sample(args.batch_size))
+                torch.as_tensor(a, device=device) for a in rb.sample(args.batch_size)
+            )
             with torch.no_grad(), torch.autocast(device.type, torch.bfloat16, enabled=use_bf16):
                 target_max = target_pass(b_next_obs).float().max(1).values
             td_target = b_rewards + args.gamma * target_max * (1.0 - b_terminated.float())
@@ -466,22 +499,36 @@ def main():
             # transition, so ~7 GB per checkpoint with the default 1M-transition buffer. As tensors sharing
             # the arrays' memory, torch.save writes them without the copy that pickling numpy arrays makes.
             writer.flush()  # every event up to this step goes to disk with the checkpoint
-            save_atomically({
-                "script": os.path.basename(__file__), "args": asdict(args), "run_name": run_name,
-                "global_step": global_step, "iteration": iteration, "model": q_network.state_dict(),
-                "target_network": target_network.state_dict(), "optimizer": optimizer.state_dict(),
-                "rng": rng_states(), "action_rng": rng.bit_generator.state,
-                "representation_rng": representation_rng.bit_generator.state,
-                "envs": envs.get_state(), "next_obs": obs,
-                "replay": rb.state(),
-                "gradient_steps": gradient_steps, "target_updates": target_updates, "recent_returns": recent_returns,
-            }, checkpoint_path)
+            save_atomically(
+                {
+                    "script": os.path.basename(__file__),
+                    "args": asdict(args),
+                    "run_name": run_name,
+                    "global_step": global_step,
+                    "iteration": iteration,
+                    "model": q_network.state_dict(),
+                    "target_network": target_network.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "rng": rng_states(),
+                    "action_rng": rng.bit_generator.state,
+                    "representation_rng": representation_rng.bit_generator.state,
+                    "envs": envs.get_state(),
+                    "next_obs": obs,
+                    "replay": rb.state(),
+                    "gradient_steps": gradient_steps,
+                    "target_updates": target_updates,
+                    "recent_returns": recent_returns,
+                },
+                checkpoint_path,
+            )
             print(f"checkpoint saved to {checkpoint_path} at step {global_step:,}", flush=True)
 
     stop_if_diverged()
     envs.close()
-    print(f"{global_step:,} agent steps, {gradient_steps:,} gradient steps, {target_updates:,} target updates "
-          f"in {time.time() - start_time:.0f} s")
+    print(
+        f"{global_step:,} agent steps, {gradient_steps:,} gradient steps, {target_updates:,} target updates "
+        f"in {time.time() - start_time:.0f} s"
+    )
     if args.save_model:
         save_model(q_network, args, run_name, envs.num_actions)
         final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
@@ -492,6 +539,7 @@ def main():
 # Machinery from here on: what the algorithm needs to run, not to be understood. First the replay memory.
 # ==================================================================================================
 
+
 def available_memory() -> int | None:
     """Bytes this process may still allocate: MemAvailable, lowered to a cgroup limit; None when unknown."""
     try:
@@ -499,8 +547,10 @@ def available_memory() -> int | None:
             available = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
     except (OSError, StopIteration, ValueError):
         return None
-    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+    for limit_file, usage_file in (
+        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+        ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes"),
+    ):
         try:
             with open(limit_file) as f, open(usage_file) as g:
                 limit, usage = f.read().strip(), int(g.read())
@@ -543,8 +593,9 @@ class ReplayBuffer:
         # One slot per env holds the current observation, which starts no transition yet.
         self.capacity = -(-buffer_size // num_envs) + 1
         action_dtype = np.uint8 if num_actions <= 256 else np.int64
-        per_slot = (int(np.prod(frame_shape)) * np.dtype(obs_dtype).itemsize + np.dtype(action_dtype).itemsize
-                    + 4 + 1 + 1 + 1)  # reward float32, terminated, valid, age
+        per_slot = (
+            int(np.prod(frame_shape)) * np.dtype(obs_dtype).itemsize + np.dtype(action_dtype).itemsize + 4 + 1 + 1 + 1
+        )  # reward float32, terminated, valid, age
         self.nbytes = num_envs * self.capacity * per_slot
         available = available_memory()
         reserve = 1 << 30  # for the network, the envs and the process itself
@@ -570,7 +621,9 @@ class ReplayBuffer:
     def state(self) -> dict:
         """What a checkpoint keeps, for an exact resume: the arrays (as tensors sharing their memory, which
         torch.save writes without the copy that pickling numpy arrays makes) and the sampler's state."""
-        return {name: torch.from_numpy(getattr(self, name)) for name in self.STATE} | {"rng": self.rng.bit_generator.state}
+        return {name: torch.from_numpy(getattr(self, name)) for name in self.STATE} | {
+            "rng": self.rng.bit_generator.state
+        }
 
     def load_state(self, state: dict):
         for name in self.STATE:
@@ -656,7 +709,13 @@ class ReplayBuffer:
             obs, next_obs = window[:, :-1], window[:, 1:]
         else:
             obs, next_obs = window[:, 0], window[:, 1]
-        return obs, self.actions[env, slot].astype(np.int64), self.rewards[env, slot], self.terminated[env, slot], next_obs
+        return (
+            obs,
+            self.actions[env, slot].astype(np.int64),
+            self.rewards[env, slot],
+            self.terminated[env, slot],
+            next_obs,
+        )
 
 
 # ==================================================================================================
@@ -718,15 +777,21 @@ class VecEnv:
     as the references' resets absorb it: no done, and for CleanRL one more NOOP after a lost FIRE or 2.
     """
 
-    def __init__(self, env_id: str, num_envs: int, seed: int, life_loss: bool = True,
-                 relaunch: Literal["envpool", "cleanrl"] = "envpool"):
+    def __init__(
+        self,
+        env_id: str,
+        num_envs: int,
+        seed: int,
+        life_loss: bool = True,
+        relaunch: Literal["envpool", "cleanrl"] = "envpool",
+    ):
         rom = check_env_id(env_id)
         self.is_atari = rom is not None
         self.seed = seed
         self.relaunch_actions = np.zeros(0, dtype=np.int64)
         self.relaunch = relaunch
         if self.is_atari:
-            from ale_py import ALEInterface, Action, LoggerMode
+            from ale_py import Action, ALEInterface, LoggerMode
             from ale_py.vector_env import AtariVectorEnv
 
             ALEInterface.setLoggerMode(LoggerMode.Error)
@@ -752,7 +817,9 @@ class VecEnv:
         if not isinstance(self.envs.single_action_space, gym.spaces.Discrete):
             space = self.envs.single_action_space
             self.envs.close()
-            raise SystemExit(f"error: {env_id} has a {type(space).__name__} action space; Q-learning needs Discrete actions.")
+            raise SystemExit(
+                f"error: {env_id} has a {type(space).__name__} action space; Q-learning needs Discrete actions."
+            )
         self.num_envs = num_envs
         self.single_observation_space = self.envs.single_observation_space
         self.num_actions = int(self.envs.single_action_space.n)
@@ -843,6 +910,7 @@ class VecEnv:
 # The baseline encoders (--encoder nature, impala; MLPs on vector observations) and the encoder switch.
 # ==================================================================================================
 
+
 class NatureEncoder(nn.Module):
     """The Nature CNN: 3 VALID convs (8/4, 4/2, 3/1) with ReLU, flatten, Linear 512, ReLU.
 
@@ -861,7 +929,9 @@ class NatureEncoder(nn.Module):
         self.convs = nn.Sequential(*layers, nn.Flatten())
         with torch.no_grad():
             flat = self.convs(torch.zeros(1, *obs_shape)).shape[1]
-        self.head = nn.Sequential(nn.Linear(flat, 512), *([nn.LayerNorm(512, eps=1e-6)] if layer_norm else []), nn.ReLU())
+        self.head = nn.Sequential(
+            nn.Linear(flat, 512), *([nn.LayerNorm(512, eps=1e-6)] if layer_norm else []), nn.ReLU()
+        )
         if layer_norm:
             for module in self.modules():
                 if isinstance(module, (nn.Conv2d, nn.Linear)):
@@ -882,10 +952,14 @@ class ImpalaEncoder(nn.Module):
         self.stages = nn.ModuleList()
         in_channels = obs_shape[0]
         for out_channels in channels:
-            self.stages.append(nn.ModuleDict(dict(
-                conv=nn.Conv2d(in_channels, out_channels, 3, padding=1),
-                res=nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in range(4)),
-            )))
+            self.stages.append(
+                nn.ModuleDict(
+                    dict(
+                        conv=nn.Conv2d(in_channels, out_channels, 3, padding=1),
+                        res=nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in range(4)),
+                    )
+                )
+            )
             in_channels = out_channels
         with torch.no_grad():
             flat = self._torso(torch.zeros(1, *obs_shape)).shape[1]
@@ -920,10 +994,12 @@ class MLPEncoder(nn.Module):
         branches = 2 if hadamard else 1
         self.layers = nn.ModuleList()
         for i in range(layers):
-            self.layers.append(nn.ModuleList(
-                nn.Sequential(nn.Linear(obs_dim if i == 0 else hidden, hidden), nn.LayerNorm(hidden, eps=1e-6))
-                for _ in range(branches)
-            ))
+            self.layers.append(
+                nn.ModuleList(
+                    nn.Sequential(nn.Linear(obs_dim if i == 0 else hidden, hidden), nn.LayerNorm(hidden, eps=1e-6))
+                    for _ in range(branches)
+                )
+            )
         for module in self.modules():
             if isinstance(module, nn.Linear):
                 variance_scaling_(module.weight, 2.0, "fan_in")
@@ -942,8 +1018,9 @@ class MLPEncoder(nn.Module):
         return x
 
 
-def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, activation="gelu", depth=3,
-                 nature_layer_norm=True) -> nn.Module:
+def make_encoder(
+    obs_shape, encoder="hadamax", hadamard=True, maxpool=True, activation="gelu", depth=3, nature_layer_norm=True
+) -> nn.Module:
     """The encoder named by the args: images (C, H, W) get a CNN, flat vectors the MLP counterpart.
     nature_layer_norm picks the Nature CNN of the script's reference: PQN's (True) or CleanRL's (False)."""
     if len(obs_shape) == 3:
@@ -963,6 +1040,7 @@ def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, acti
 # Run setup: refusals of bad flags, threads and memory, device and precision, the run's logs.
 # ==================================================================================================
 
+
 def check_args(args: Args):
     """Refuse sizes that cannot work before any env or network is built (and set --eval-epsilon's default)."""
     if not 0.0 <= args.end_e <= 1.0 or not 0.0 <= args.start_e <= 1.0 or not 0.0 <= args.exploration_fraction <= 1.0:
@@ -970,8 +1048,15 @@ def check_args(args: Args):
     if args.eval_epsilon is None:  # CleanRL evaluates at its final exploration epsilon
         args.eval_epsilon = args.end_e
     check_shared_args(args)
-    for name in ("total_timesteps", "num_envs", "buffer_size", "batch_size", "train_frequency",
-                 "target_network_frequency", "eval_episodes"):
+    for name in (
+        "total_timesteps",
+        "num_envs",
+        "buffer_size",
+        "batch_size",
+        "train_frequency",
+        "target_network_frequency",
+        "eval_episodes",
+    ):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}.")
     if args.num_eval_envs < 0 or args.checkpoint_every < 0:
@@ -979,13 +1064,19 @@ def check_args(args: Args):
     if args.representation_every <= 0:
         raise SystemExit(f"error: --representation-every must be positive, got {args.representation_every}.")
     if args.learning_starts < args.batch_size:
-        raise SystemExit(f"error: --learning-starts {args.learning_starts} is less than --batch-size {args.batch_size}.")
+        raise SystemExit(
+            f"error: --learning-starts {args.learning_starts} is less than --batch-size {args.batch_size}."
+        )
     if args.buffer_size < args.batch_size:
         raise SystemExit(f"error: --buffer-size {args.buffer_size} is less than --batch-size {args.batch_size}.")
     if args.buffer_size < 8 * args.num_envs:
-        raise SystemExit(f"error: --buffer-size {args.buffer_size} leaves under 8 transitions to each of the {args.num_envs} envs.")
+        raise SystemExit(
+            f"error: --buffer-size {args.buffer_size} leaves under 8 transitions to each of the {args.num_envs} envs."
+        )
     if args.total_timesteps < args.num_envs:
-        raise SystemExit(f"error: --total-timesteps {args.total_timesteps} is less than one step of the {args.num_envs} envs.")
+        raise SystemExit(
+            f"error: --total-timesteps {args.total_timesteps} is less than one step of the {args.num_envs} envs."
+        )
     if not 0.0 <= args.gamma <= 1.0 or not 0.0 < args.tau <= 1.0:
         raise SystemExit("error: --gamma must lie in [0, 1] and --tau in (0, 1].")
     if args.learning_rate <= 0:
@@ -995,16 +1086,27 @@ def check_args(args: Args):
 def check_shared_args(args) -> None:
     """Refuse, in one line, flags that every script shares and that cannot work together."""
     # The ablation switches shape Hadamax alone: refused with another encoder instead of being ignored.
-    changed = [flag for flag, is_default in (("--no-hadamard", args.hadamard), ("--no-maxpool", args.maxpool),
-                                             (f"--activation {args.activation}", args.activation == "gelu"),
-                                             (f"--depth {args.depth}", args.depth == 3)) if not is_default]
+    changed = [
+        flag
+        for flag, is_default in (
+            ("--no-hadamard", args.hadamard),
+            ("--no-maxpool", args.maxpool),
+            (f"--activation {args.activation}", args.activation == "gelu"),
+            (f"--depth {args.depth}", args.depth == 3),
+        )
+        if not is_default
+    ]
     if args.encoder != "hadamax" and changed:
-        raise SystemExit(f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax.")
+        raise SystemExit(
+            f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax."
+        )
     if not 0.0 <= args.eval_epsilon <= 1.0:
         raise SystemExit(f"error: --eval-epsilon must lie in [0, 1], got {args.eval_epsilon}.")
     if args.capture_video and not (args.save_model or args.eval_model):
-        raise SystemExit("error: --capture-video records the final evaluation, which --save-model runs; add --save-model "
-                         "(or evaluate a saved model with --eval-model).")
+        raise SystemExit(
+            "error: --capture-video records the final evaluation, which --save-model runs; add --save-model "
+            "(or evaluate a saved model with --eval-model)."
+        )
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
@@ -1027,7 +1129,10 @@ def tune_malloc():
 
 def pick_device(cuda: bool) -> torch.device:
     if cuda and not torch.cuda.is_available():
-        print("warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)", file=sys.stderr)
+        print(
+            "warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)",
+            file=sys.stderr,
+        )
     return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
 
 
@@ -1053,8 +1158,11 @@ def set_precision(precision: str, device: torch.device, deterministic: bool) -> 
         float32 = "fp32 (no TF32 on the CPU)"
         if precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
             # Measured on an AVX2-only AMD EPYC: Nature-PQN made 66 agent steps/s in bf16, 213 in fp32.
-            print("warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
-                  "emulates bf16, and a run is several times slower than in fp32 here", file=sys.stderr)
+            print(
+                "warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
+                "emulates bf16, and a run is several times slower than in fp32 here",
+                file=sys.stderr,
+            )
     return f"{float32}, network under bf16 autocast" if precision == "bf16" else float32
 
 
@@ -1066,8 +1174,14 @@ def open_run_logs(args, run_name: str, resumed_step: int | None = None) -> Summa
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=run_name, save_code=True)
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
     writer = SummaryWriter(f"runs/{run_name}", purge_step=None if resumed_step is None else resumed_step + 1)
     if resumed_step is None:
         table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
@@ -1091,13 +1205,17 @@ def print_progress(global_step: int, total_timesteps: int, sps: int, recent_retu
     """The progress line: steps, SPS, the mean return of the last 100 training games, `state`, the ETA."""
     recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
     eta = (total_timesteps - global_step) / max(sps, 1)
-    print(f"step {global_step:>10,}/{total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  {state}  "
-          f"ETA {format_duration(eta)}", flush=True)
+    print(
+        f"step {global_step:>10,}/{total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  {state}  "
+        f"ETA {format_duration(eta)}",
+        flush=True,
+    )
 
 
 # ==================================================================================================
 # Checkpoints and saved models (--checkpoint-every, --resume, --save-model, --eval-model).
 # ==================================================================================================
+
 
 def save_atomically(obj, path: str):
     """torch.save to a temporary file, fsync, then rename: a kill or a full disk mid-write leaves the
@@ -1146,8 +1264,20 @@ def set_rng_states(states: dict):
 
 
 # What --eval-model takes from the command line; the game, the network and every other flag come from the file.
-EVAL_FLAGS = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
-              "capture_video", "eval_episodes", "eval_epsilon", "eval_model", "precision")
+EVAL_FLAGS = (
+    "exp_name",
+    "seed",
+    "torch_deterministic",
+    "cuda",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "capture_video",
+    "eval_episodes",
+    "eval_epsilon",
+    "eval_model",
+    "precision",
+)
 
 
 def load_saved_model(cli, argv: list[str], script: str):
@@ -1168,16 +1298,25 @@ def load_saved_model(cli, argv: list[str], script: str):
         if name == "env_id" and given.removeprefix("ALE/") != trained.removeprefix("ALE/"):
             raise SystemExit(f"error: --eval-model {path} holds a model of {trained}, not of {given}.")
         if name != "env_id" and given != trained:
-            raise SystemExit(f"error: --eval-model {path} was trained with --{name.replace('_', '-')} {trained}; an "
-                             f"evaluation takes the game and the network from its file, drop --{name.replace('_', '-')}.")
+            raise SystemExit(
+                f"error: --eval-model {path} was trained with --{name.replace('_', '-')} {trained}; an "
+                f"evaluation takes the game and the network from its file, drop --{name.replace('_', '-')}."
+            )
     return args, saved
 
 
 def save_model(q_network: nn.Module, args, run_name: str, num_actions: int):
     """--save-model: the weights and the run's args to runs/{run_name}/{exp_name}.pt, written atomically."""
     model_path = f"runs/{run_name}/{args.exp_name}.pt"
-    save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": num_actions,
-                     "script": os.path.basename(__file__)}, model_path)
+    save_atomically(
+        {
+            "model": q_network.state_dict(),
+            "args": vars(args),
+            "num_actions": num_actions,
+            "script": os.path.basename(__file__),
+        },
+        model_path,
+    )
     print(f"model saved to {model_path}")
 
 
@@ -1192,12 +1331,16 @@ def evaluate_saved_model(args, saved: dict, device: torch.device, precision_note
     try:
         q_network.load_state_dict(saved["model"])
     except RuntimeError as e:
-        raise SystemExit(f"error: --eval-model {args.eval_model}: its weights do not fit the network of its args "
-                         f"({str(e).splitlines()[0]})")
+        raise SystemExit(
+            f"error: --eval-model {args.eval_model}: its weights do not fit the network of its args "
+            f"({str(e).splitlines()[0]})"
+        )
     q_network.to(device, memory_format=torch.channels_last)
     what = f"checkpoint at step {saved['global_step']:,}" if "global_step" in saved else "final model"
-    print(f"{run_name}: evaluating the {what} of a {args.total_timesteps:,}-step run ({args.eval_model}), "
-          f"{args.encoder} encoder, on {device}, {precision_note}")
+    print(
+        f"{run_name}: evaluating the {what} of a {args.total_timesteps:,}-step run ({args.eval_model}), "
+        f"{args.encoder} encoder, on {device}, {precision_note}"
+    )
     writer = open_run_logs(args, run_name)
     final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
     writer.close()
@@ -1206,6 +1349,7 @@ def evaluate_saved_model(args, saved: dict, device: torch.device, precision_note
 # ==================================================================================================
 # Evaluation and video: the final evaluation of --save-model and --eval-model, --capture-video.
 # ==================================================================================================
+
 
 class GameRecorder:
     """RGB frames of real play of env 0 of an Atari VecEnv, up to the end of its first game.
@@ -1218,7 +1362,7 @@ class GameRecorder:
     """
 
     def __init__(self, envs: VecEnv, rom: str):
-        from ale_py import ALEInterface, Action, LoggerMode, roms
+        from ale_py import Action, ALEInterface, LoggerMode, roms
 
         ALEInterface.setLoggerMode(LoggerMode.Error)
         self.ale = ALEInterface()
@@ -1252,8 +1396,17 @@ class GameRecorder:
         self.recording = not game_over
 
 
-def evaluate(q_values, env_id: str, episodes: int, seed: int, device: torch.device, epsilon: float,
-             relaunch: str, bf16: bool = False, record: bool = False) -> tuple[list[float], list[np.ndarray]]:
+def evaluate(
+    q_values,
+    env_id: str,
+    episodes: int,
+    seed: int,
+    device: torch.device,
+    epsilon: float,
+    relaunch: str,
+    bf16: bool = False,
+    record: bool = False,
+) -> tuple[list[float], list[np.ndarray]]:
     """Whole-game scores of epsilon-greedy play on `q_values` (a batch of observations -> Q-values), and
     with `record` the RGB frames of the first game of env 0 (Atari only).
 
@@ -1288,14 +1441,26 @@ def final_evaluation(q_values, args, run_name: str, writer, device: torch.device
     """The evaluation of --save-model and --eval-model: --eval-episodes games at --eval-epsilon from seed
     --seed + 10,000, logged as eval/final_episodic_return and to runs/{run_name}/eval.json, and with
     --capture-video the first game (Atari only) saved to videos/{run_name}. Returns the scores."""
-    scores, frames = evaluate(q_values, args.env_id, args.eval_episodes, args.seed + 10_000, device, args.eval_epsilon,
-                              relaunch, args.precision == "bf16", record=args.capture_video)
+    scores, frames = evaluate(
+        q_values,
+        args.env_id,
+        args.eval_episodes,
+        args.seed + 10_000,
+        device,
+        args.eval_epsilon,
+        relaunch,
+        args.precision == "bf16",
+        record=args.capture_video,
+    )
     for i, score in enumerate(scores):
         writer.add_scalar("eval/final_episodic_return", score, i)
     with open(f"runs/{run_name}/eval.json", "w") as f:
         json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
-    print(f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon}{note}: {', '.join(f'{s:g}' for s in scores)}; "
-          f"mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
+    print(
+        f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon}{note}: "
+        f"{', '.join(f'{s:g}' for s in scores)}; "
+        f"mean {np.mean(scores):.2f}, std {np.std(scores):.2f}"
+    )
     if args.capture_video and frames:
         from gymnasium.utils.save_video import save_video
 
@@ -1306,6 +1471,7 @@ def final_evaluation(q_values, args, run_name: str, writer, device: torch.device
 # ==================================================================================================
 # Representation metrics (--track-representation): srank and dead units of each hidden layer.
 # ==================================================================================================
+
 
 def srank(features: torch.Tensor, delta: float = 0.01) -> int:
     """Effective rank: the fewest singular values whose sum reaches a (1 - delta) share of the total."""
@@ -1342,6 +1508,7 @@ def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, f
 # tiles the map (4x4/4 and 2x2/2); tests/test_fused_hadamax.py holds it equal to the reference.
 # ==================================================================================================
 
+
 def compile_networks(q_network: nn.Module, target_network: nn.Module, device: torch.device):
     """The (acting, training, target) networks under --compile, sharing the eager networks' parameters, and
     what --compile did. On a GPU all three are compiled with CUDA graphs ("reduce-overhead"). On the CPU the
@@ -1349,21 +1516,32 @@ def compile_networks(q_network: nn.Module, target_network: nn.Module, device: to
     passes are compiled, since Inductor's backward of a whole network ran slower than eager there. Acting
     batches vary (only exploiting envs need the network), so their shapes are left dynamic."""
     if device.type == "cuda":
-        acting, target = torch.compile(q_network, mode="reduce-overhead"), torch.compile(target_network, mode="reduce-overhead")
+        acting, target = (
+            torch.compile(q_network, mode="reduce-overhead"),
+            torch.compile(target_network, mode="reduce-overhead"),
+        )
         return acting, acting, target, "--compile: compiled with CUDA graphs"
     fused, note = fuse_hadamax_blocks(q_network)
     if fused:
         fuse_hadamax_blocks(target_network)
         return q_network, q_network, target_network, f"--compile: {note} in both networks"
-    return torch.compile(q_network), q_network, torch.compile(target_network), f"--compile: {note}no-grad passes compiled"
+    return (
+        torch.compile(q_network),
+        q_network,
+        torch.compile(target_network),
+        f"--compile: {note}no-grad passes compiled",
+    )
 
 
 GELU_SIGMOID_SCALE = 2 * math.sqrt(2 / math.pi)  # 0.5 (1 + tanh u) = sigmoid(2u): the tanh GELU as z sigmoid(...)
 
 
 # Inductor writes a value with several readers to memory; recomputing it is cheaper than a trip through memory.
-FUSED_INDUCTOR_OPTIONS = {"realize_reads_threshold": 64, "realize_cpu_opcount_threshold": 1000,
-                          "realize_cpu_acc_reads_threshold": 64}
+FUSED_INDUCTOR_OPTIONS = {
+    "realize_reads_threshold": 64,
+    "realize_cpu_opcount_threshold": 1000,
+    "realize_cpu_acc_reads_threshold": 64,
+}
 
 
 def _pool_tiles(y: torch.Tensor, pool: int, pad: tuple[int, int, int, int]) -> torch.Tensor:
@@ -1371,7 +1549,7 @@ def _pool_tiles(y: torch.Tensor, pool: int, pad: tuple[int, int, int, int]) -> t
     of y but for the padding of a SAME pool (zeros here) and the rows and columns a VALID pool leaves out."""
     v = F.pad(y.permute(0, 2, 3, 1), (0, 0, pad[0], pad[1], pad[2], pad[3]))
     rows, cols = v.shape[1] // pool, v.shape[2] // pool
-    return v[:, :rows * pool, :cols * pool].reshape(v.shape[0], rows, pool, cols, pool, v.shape[3]).float()
+    return v[:, : rows * pool, : cols * pool].reshape(v.shape[0], rows, pool, cols, pool, v.shape[3]).float()
 
 
 def _layer_norm(x: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -1388,8 +1566,10 @@ def hadamax_pool_forward(y, weight, bias, eps: float, pool: int, pad: tuple[int,
     half = v.shape[-1] // 2
     product = 1.0
     for h in (0, 1):
-        z = _layer_norm(v[..., h * half:(h + 1) * half], eps)[0] * weight[h * half:(h + 1) * half].float() \
-            + bias[h * half:(h + 1) * half].float()
+        z = (
+            _layer_norm(v[..., h * half : (h + 1) * half], eps)[0] * weight[h * half : (h + 1) * half].float()
+            + bias[h * half : (h + 1) * half].float()
+        )
         product = product * z * torch.sigmoid(GELU_SIGMOID_SCALE * (z + 0.044715 * z * z * z))
     if any(pad):  # the padding of a SAME pool is -inf, as in HadamaxBlock
         _, rows, _, cols, _, _ = v.shape
@@ -1414,10 +1594,10 @@ def hadamax_pool_backward(grad_out, y, index, weight, bias, eps: float, pool: in
     at_argmax = index.permute(0, 2, 3, 1).float().view(batch, rows, 1, cols, 1, half) == offsets
     branches = []
     for h in (0, 1):
-        x_hat, rstd = _layer_norm(v[..., h * half:(h + 1) * half], eps)
+        x_hat, rstd = _layer_norm(v[..., h * half : (h + 1) * half], eps)
         # Only a window's argmax pixel has a gradient: the GELU and its derivative are needed there alone.
         x_hat_max = torch.where(at_argmax, x_hat, 0.0).sum((2, 4))  # (B, Ho, Wo, C)
-        z = x_hat_max * weight[h * half:(h + 1) * half].float() + bias[h * half:(h + 1) * half].float()
+        z = x_hat_max * weight[h * half : (h + 1) * half].float() + bias[h * half : (h + 1) * half].float()
         s = torch.sigmoid(GELU_SIGMOID_SCALE * (z + 0.044715 * z * z * z))
         branches.append((x_hat, rstd, x_hat_max, z, s))
     grad_v, grad_weight, grad_bias = [], [], []
@@ -1428,15 +1608,20 @@ def hadamax_pool_backward(grad_out, y, index, weight, bias, eps: float, pool: in
         grad_weight.append((grad_z * x_hat_max).sum((0, 1, 2)))
         grad_bias.append(grad_z.sum((0, 1, 2)))
         # LayerNorm's backward mixes the channels of a pixel, so it runs on the whole map.
-        grad_x_hat = torch.where(at_argmax, (grad_z * weight[h * half:(h + 1) * half].float()).view(
-            batch, rows, 1, cols, 1, half), 0.0)
-        grad_v.append((rstd * (grad_x_hat - grad_x_hat.mean(-1, keepdim=True)
-                               - x_hat * (grad_x_hat * x_hat).mean(-1, keepdim=True))).to(y.dtype))
+        grad_x_hat = torch.where(
+            at_argmax, (grad_z * weight[h * half : (h + 1) * half].float()).view(batch, rows, 1, cols, 1, half), 0.0
+        )
+        grad_v.append(
+            (
+                rstd
+                * (grad_x_hat - grad_x_hat.mean(-1, keepdim=True) - x_hat * (grad_x_hat * x_hat).mean(-1, keepdim=True))
+            ).to(y.dtype)
+        )
     # Back from windows to the map: zeros for the rows a VALID pool left out, the SAME padding cut off.
     grad_v = torch.cat(grad_v, -1).flatten(3, 4).flatten(1, 2)
     padded_h, padded_w = height + pad[2] + pad[3], width + pad[0] + pad[1]
     grad_v = F.pad(grad_v, (0, 0, 0, padded_w - grad_v.shape[2], 0, padded_h - grad_v.shape[1]))
-    grad_v = grad_v[:, pad[2]:pad[2] + height, pad[0]:pad[0] + width]
+    grad_v = grad_v[:, pad[2] : pad[2] + height, pad[0] : pad[0] + width]
     return grad_v.permute(0, 3, 1, 2), torch.cat(grad_weight).to(weight.dtype), torch.cat(grad_bias).to(bias.dtype)
 
 
@@ -1455,7 +1640,9 @@ class HadamaxPool(torch.autograd.Function):
     def backward(ctx, grad_out):
         y, weight, bias, index = ctx.saved_tensors
         eps, pool, pad, kernels = ctx.settings
-        grads = kernels[1](grad_out.contiguous(memory_format=torch.channels_last), y, index, weight, bias, eps, pool, pad)
+        grads = kernels[1](
+            grad_out.contiguous(memory_format=torch.channels_last), y, index, weight, bias, eps, pool, pad
+        )
         return *grads, None, None, None, None
 
 
@@ -1478,17 +1665,27 @@ class FusedHadamaxBlock(nn.Module):
         pad = (0, 0, 0, 0)
         if self.pool_same:
             pad = (*same_padding(y.shape[3], self.pool, self.pool), *same_padding(y.shape[2], self.pool, self.pool))
-        return HadamaxPool.apply(y, torch.cat([norm.weight for norm in self.norms]),
-                                 torch.cat([norm.bias for norm in self.norms]), self.norms[0].eps, self.pool, pad,
-                                 self.kernels)
+        return HadamaxPool.apply(
+            y,
+            torch.cat([norm.weight for norm in self.norms]),
+            torch.cat([norm.bias for norm in self.norms]),
+            self.norms[0].eps,
+            self.pool,
+            pad,
+            self.kernels,
+        )
 
 
 def fuse_hadamax_blocks(network: nn.Module) -> tuple[bool, str]:
     """Swaps, in place, the HadamaxBlocks of `network` that FusedHadamaxBlock serves (two GELU branches, a pool
     whose stride is its size) for FusedHadamaxBlocks on the same parameters, with compiled kernels; returns
     whether it swapped any and what it did, for the run's first line."""
-    blocks = [(parent, name, child) for parent in network.modules() for name, child in parent.named_children()
-              if isinstance(child, HadamaxBlock)]
+    blocks = [
+        (parent, name, child)
+        for parent in network.modules()
+        for name, child in parent.named_children()
+        if isinstance(child, HadamaxBlock)
+    ]
     if not blocks:
         return False, ""
     if any(len(block.convs) != 2 or not isinstance(block.act, nn.GELU) for _, _, block in blocks):
@@ -1498,8 +1695,10 @@ def fuse_hadamax_blocks(network: nn.Module) -> tuple[bool, str]:
         return False, "the fused Hadamax block needs a pool whose stride is its size, so the reference blocks run; "
     # One graph per block, batch size and grad mode is more than dynamo's default limit of 8 recompilations.
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-    kernels = tuple(torch.compile(kernel, dynamic=False, options=FUSED_INDUCTOR_OPTIONS)
-                    for kernel in (hadamax_pool_forward, hadamax_pool_backward))
+    kernels = tuple(
+        torch.compile(kernel, dynamic=False, options=FUSED_INDUCTOR_OPTIONS)
+        for kernel in (hadamax_pool_forward, hadamax_pool_backward)
+    )
     for parent, name, block in tiling:
         setattr(parent, name, FusedHadamaxBlock(block, kernels))
     return True, f"{len(tiling)} of {len(blocks)} Hadamax blocks fused (those with a 4x4/4 or 2x2/2 pool)"

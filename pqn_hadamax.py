@@ -28,8 +28,8 @@ with three blocks of Hadamard products of two GELU-activated conv branches, down
 #   --eval-model                EVAL_FLAGS, load_saved_model, evaluate_saved_model; the flag eval_model; lines
 #                               marked `--eval-model`
 #   video                       GameRecorder and evaluate's `record`; the flag capture_video
-#   checkpointing               load_checkpoint, rng_states, set_rng_states; the flags
-#                               checkpoint_every and resume; lines marked `checkpointing`
+#   checkpointing               load_checkpoint, rng_states, set_rng_states; the flags checkpoint_every and resume;
+#                               lines marked `checkpointing`
 #   other encoders              NatureEncoder, ImpalaEncoder and make_encoder's branches for them (MLPEncoder
 #                               serves vector observations such as CartPole)
 
@@ -62,7 +62,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (envs, exploration and weights)"""
     torch_deterministic: bool = True
-    """if toggled, cuDNN uses deterministic conv algorithms, not autotuned ones (cudnn.benchmark); a seed repeats a run exactly on the CPU, not on a GPU (CUDA adds with atomics in gather's and indexing's backward, index_add_, scatter_add_)"""
+    """if toggled, cuDNN's deterministic convs, not autotuned ones (a seed repeats a run exactly on the CPU only)"""
     cuda: bool = True
     """if toggled, use the GPU when one is visible (a warning, then the CPU, when none is)"""
     track: bool = False
@@ -72,11 +72,11 @@ class Args:
     wandb_entity: str | None = None
     """the Weights and Biases entity (team)"""
     capture_video: bool = False
-    """if toggled, save an RGB video of the first game of the final evaluation to `videos/{run_name}` (Atari; needs --save-model or --eval-model, and `pip install moviepy`)"""
+    """if toggled, save the first game of the final evaluation to `videos/{run_name}` (Atari; needs moviepy)"""
     save_model: bool = False
     """if toggled, save the weights and args to `runs/{run_name}` and evaluate them (at --eval-epsilon)"""
     eval_model: str | None = None
-    """only evaluate this --save-model file or checkpoint of this script (its game, network and seed unless --seed), no training"""
+    """only evaluate this --save-model file or checkpoint (its game, network and seed unless --seed); no training"""
     eval_episodes: int = 10
     """number of games played by the evaluation after `--save-model` and by `--eval-model`"""
     eval_epsilon: float = 0.0
@@ -90,7 +90,7 @@ class Args:
     num_envs: int = 128
     """the number of parallel training environments"""
     num_eval_envs: int = 8
-    """the number of extra environments played at --eval-epsilon alongside training, as purejaxql's TEST_ENVS (logged as eval/episodic_return)"""
+    """extra envs played at --eval-epsilon beside training, purejaxql's TEST_ENVS (eval/episodic_return)"""
 
     # Encoder
     encoder: Literal["hadamax", "nature", "impala"] = "hadamax"
@@ -104,7 +104,7 @@ class Args:
     depth: Literal[3, 5, 7] = 3
     """Hadamax conv layers: 5 or 7 duplicate blocks 2 and 3 (without pooling the duplicates)"""
     precision: Literal["tf32", "fp32", "bf16"] = "tf32"
-    """tf32: TensorFloat-32 matmuls and convs on a GPU (the paper's JAX default); fp32: strict IEEE; bf16: autocast (on the CPU tf32 is fp32)"""
+    """tf32: TF32 matmuls and convs on a GPU (JAX's default); fp32: strict IEEE; bf16: autocast (CPU: tf32 = fp32)"""
     checkpoint_every: int = 0
     """agent steps between checkpoints to runs/{run_name}/checkpoint.pt, written atomically (0: none)"""
     resume: str | None = None
@@ -140,7 +140,7 @@ class Args:
     reward_scale: float = 1.0
     """training rewards are multiplied by this (after sign-clipping on Atari); logged returns are raw"""
     compile: bool = False
-    """if toggled, the fast path: on the CPU the Hadamax blocks fused and compiled (else acting compiled); on a GPU acting and training compiled with CUDA graphs; slower to start"""
+    """if toggled, the fast path: fused Hadamax blocks on the CPU, CUDA graphs on a GPU (slower to start)"""
 
 
 # ==================================================================================================
@@ -190,8 +190,15 @@ def make_optimizer(q_network: nn.Module, learning_rate: float) -> torch.optim.Op
     return torch.optim.RAdam(q_network.parameters(), lr=learning_rate, foreach=True)
 
 
-def act(q_network: nn.Module, obs: torch.Tensor, epsilon: float, eval_epsilon: float, num_train: int,
-        num_actions: int, bf16: bool):
+def act(
+    q_network: nn.Module,
+    obs: torch.Tensor,
+    epsilon: float,
+    eval_epsilon: float,
+    num_train: int,
+    num_actions: int,
+    bf16: bool,
+):
     """One acting pass over all envs: epsilon-greedy actions for the first num_train (training) envs and
     eval_epsilon-greedy ones for the eval envs after them, and max_a Q(o, a) of the training envs. Stays on
     the device. no_grad, not inference_mode: a compiled network first run under inference_mode fails when it
@@ -214,8 +221,15 @@ def max_q(q_network: nn.Module, obs: torch.Tensor, bf16: bool) -> torch.Tensor:
         return q_network(obs).float().max(1).values
 
 
-def train_step(q_network: nn.Module, optimizer: torch.optim.Optimizer, obs: torch.Tensor, actions: torch.Tensor,
-               returns: torch.Tensor, max_grad_norm: float, bf16: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def train_step(
+    q_network: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    returns: torch.Tensor,
+    max_grad_norm: float,
+    bf16: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """One gradient step on 0.5 * mean (Q(o, a) - G)^2; returns the loss and the mean Q(o, a) (no host sync)."""
     with torch.autocast(obs.device.type, torch.bfloat16, enabled=bf16):
         q = q_network(obs).float().gather(1, actions[:, None]).squeeze(1)
@@ -227,9 +241,17 @@ def train_step(q_network: nn.Module, optimizer: torch.optim.Optimizer, obs: torc
     return loss.detach(), q.detach().mean()
 
 
-def train_on_rollout(q_network: nn.Module, optimizer: torch.optim.Optimizer, b_obs: torch.Tensor,
-                     b_actions: torch.Tensor, b_returns: torch.Tensor, update_epochs: int, num_minibatches: int,
-                     max_grad_norm: float, bf16: bool):
+def train_on_rollout(
+    q_network: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    b_obs: torch.Tensor,
+    b_actions: torch.Tensor,
+    b_returns: torch.Tensor,
+    update_epochs: int,
+    num_minibatches: int,
+    max_grad_norm: float,
+    bf16: bool,
+):
     """update_epochs passes over the rollout in num_minibatches shuffled minibatches; mean loss and mean Q."""
     batch_size = b_obs.shape[0]
     minibatch_size = batch_size // num_minibatches
@@ -237,9 +259,10 @@ def train_on_rollout(q_network: nn.Module, optimizer: torch.optim.Optimizer, b_o
     for epoch in range(update_epochs):
         permutation = torch.randperm(batch_size, device=b_obs.device)
         for start in range(0, batch_size, minibatch_size):
-            index = permutation[start:start + minibatch_size]
-            loss, q = train_step(q_network, optimizer, b_obs[index], b_actions[index], b_returns[index],
-                                 max_grad_norm, bf16)
+            index = permutation[start : start + minibatch_size]
+            loss, q = train_step(
+                q_network, optimizer, b_obs[index], b_actions[index], b_returns[index], max_grad_norm, bf16
+            )
             losses.append(loss)
             q_taken.append(q)
     return torch.stack(losses).mean(), torch.stack(q_taken).mean()
@@ -251,8 +274,9 @@ def train_on_rollout(q_network: nn.Module, optimizer: torch.optim.Optimizer, b_o
 # truncated-normal inits. make_encoder (machinery) picks it or a baseline.
 # ==================================================================================================
 
+
 def variance_scaling_(weight: torch.Tensor, scale: float, mode: str) -> torch.Tensor:
-    """JAX's variance_scaling(scale, mode, "truncated_normal"): glorot=(1, fan_avg), he=(2, fan_in), lecun=(1, fan_in)."""
+    """JAX variance_scaling(scale, mode, "truncated_normal"): glorot (1, fan_avg), he (2, fan_in), lecun (1, fan_in)"""
     receptive = weight[0][0].numel() if weight.dim() > 2 else 1
     fan_in, fan_out = weight.shape[1] * receptive, weight.shape[0] * receptive
     fan = {"fan_in": fan_in, "fan_out": fan_out, "fan_avg": (fan_in + fan_out) / 2}[mode]
@@ -285,18 +309,32 @@ class ChannelLayerNorm(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # In channels_last memory both permutes are free views.
-        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps).permute(0, 3, 1, 2)
+        return F.layer_norm(x.permute(0, 2, 3, 1), self.weight.shape, self.weight, self.bias, self.eps).permute(
+            0, 3, 1, 2
+        )
 
 
 class HadamaxBlock(nn.Module):
     """MaxPool(act(LN(conv1(x))) * act(LN(conv2(x)))): two SAME conv branches multiplied element-wise."""
 
-    def __init__(self, in_channels, out_channels, kernel, stride=1, pool=0, pool_stride=1, pool_same=True,
-                 hadamard=True, activation="gelu"):
+    def __init__(
+        self,
+        in_channels,
+        out_channels,
+        kernel,
+        stride=1,
+        pool=0,
+        pool_stride=1,
+        pool_same=True,
+        hadamard=True,
+        activation="gelu",
+    ):
         super().__init__()
         self.kernel, self.stride = kernel, stride
         self.pool, self.pool_stride, self.pool_same = pool, pool_stride, pool_same
-        self.convs = nn.ModuleList(nn.Conv2d(in_channels, out_channels, kernel, stride) for _ in range(2 if hadamard else 1))
+        self.convs = nn.ModuleList(
+            nn.Conv2d(in_channels, out_channels, kernel, stride) for _ in range(2 if hadamard else 1)
+        )
         self.norms = nn.ModuleList(ChannelLayerNorm(out_channels) for _ in self.convs)
         self.act = nn.GELU(approximate="tanh") if activation == "gelu" else nn.ReLU()
         for conv in self.convs:
@@ -323,8 +361,11 @@ class Hadamax(nn.Module):
         super().__init__()
         common = dict(hadamard=hadamard, activation=activation)
         if maxpool:
-            first, second, third = (dict(stride=1, pool=4, pool_stride=4, pool_same=False),
-                                    dict(stride=1, pool=2, pool_stride=2), dict(stride=1, pool=3, pool_stride=1))
+            first, second, third = (
+                dict(stride=1, pool=4, pool_stride=4, pool_same=False),
+                dict(stride=1, pool=2, pool_stride=2),
+                dict(stride=1, pool=3, pool_stride=1),
+            )
         else:  # the Nature strides do the down-sampling
             first, second, third = dict(stride=4), dict(stride=2), dict(stride=1)
         repeats = (depth - 3) // 2
@@ -352,6 +393,7 @@ class Hadamax(nn.Module):
 # The lines of an optional feature carry its name in a comment (see the map at the top).
 # ==================================================================================================
 
+
 def main():
     args = tyro.cli(Args)
     checkpoint = saved = None
@@ -366,8 +408,11 @@ def main():
     precision_note = set_precision(args.precision, device, args.torch_deterministic)
     num_updates = args.total_timesteps // (args.num_envs * args.num_steps)
     batch_size = args.num_envs * args.num_steps
-    run_name = checkpoint["run_name"] if checkpoint else \
-        f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_name = (
+        checkpoint["run_name"]
+        if checkpoint
+        else f"{args.env_id.replace('ALE/', '')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    )
     checkpoint_path = f"runs/{run_name}/checkpoint.pt"
 
     random.seed(args.seed)
@@ -387,11 +432,14 @@ def main():
         q_network.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
     # --compile: separate compiled networks for acting and training (sharing q_network's parameters).
-    acting_network, training_network, compile_note = (compile_networks(q_network, device) if args.compile
-                                                      else (q_network, q_network, ""))
+    acting_network, training_network, compile_note = (
+        compile_networks(q_network, device) if args.compile else (q_network, q_network, "")
+    )
     num_params = sum(p.numel() for p in q_network.parameters())
-    print(f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
-          f"{num_updates} updates on {device}, {precision_note}" + (f", {compile_note}" if compile_note else ""))
+    print(
+        f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
+        f"{num_updates} updates on {device}, {precision_note}" + (f", {compile_note}" if compile_note else "")
+    )
     writer = open_run_logs(args, run_name, checkpoint["global_step"] if checkpoint else None)
 
     n = args.num_envs
@@ -422,8 +470,11 @@ def main():
             optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (update - 1.0) / num_updates)
         # ALGO LOGIC: a rollout of num_steps steps in every env, acting epsilon-greedily
         for step in range(args.num_steps):
-            epsilon = max(args.end_e, args.start_e + (args.end_e - args.start_e) * global_step
-                          / (args.exploration_fraction * args.total_timesteps))
+            epsilon = max(
+                args.end_e,
+                args.start_e
+                + (args.end_e - args.start_e) * global_step / (args.exploration_fraction * args.total_timesteps),
+            )
             actions, q_max = act(acting_network, next_obs, epsilon, args.eval_epsilon, n, envs.num_actions, use_bf16)
             rollout_obs[step] = next_obs[:n]
             rollout_q_max[step] = q_max
@@ -447,16 +498,30 @@ def main():
         returns = lambda_returns(rollout_rewards, rollout_dones, rollout_q_max, last_q_max, args.gamma, args.q_lambda)
         b_obs = rollout_obs.reshape((-1,) + obs_shape)
         b_actions, b_returns = rollout_actions.reshape(-1), returns.reshape(-1)
-        td_loss, q_taken = train_on_rollout(training_network, optimizer, b_obs, b_actions, b_returns,
-                                            args.update_epochs, args.num_minibatches, args.max_grad_norm, use_bf16)
+        td_loss, q_taken = train_on_rollout(
+            training_network,
+            optimizer,
+            b_obs,
+            b_actions,
+            b_returns,
+            args.update_epochs,
+            args.num_minibatches,
+            args.max_grad_norm,
+            use_bf16,
+        )
 
         td_loss = td_loss.item()  # one host sync per update
         if not math.isfinite(td_loss):
-            kept = f"the last good checkpoint, {checkpoint_path}, is intact" if os.path.exists(checkpoint_path) else \
-                "no checkpoint was written (see --checkpoint-every)"
+            kept = (
+                f"the last good checkpoint, {checkpoint_path}, is intact"
+                if os.path.exists(checkpoint_path)
+                else "no checkpoint was written (see --checkpoint-every)"
+            )
             raise SystemExit(f"error: the TD loss became {td_loss} at step {global_step:,}: training diverged; {kept}.")
         if args.track_representation and crossed(global_step, batch_size, args.representation_every):  # representation
-            for tag, value in representation_metrics(q_network.encoder, b_obs[:: max(1, batch_size // 256)][:256]).items():
+            for tag, value in representation_metrics(
+                q_network.encoder, b_obs[:: max(1, batch_size // 256)][:256]
+            ).items():
                 writer.add_scalar(tag, value, global_step)
         sps = int((global_step - start_step) / (time.time() - start_time))
         writer.add_scalar("losses/td_loss", td_loss, global_step)
@@ -470,12 +535,22 @@ def main():
 
         if args.checkpoint_every and (crossed(global_step, batch_size, args.checkpoint_every) or update == num_updates):
             writer.flush()  # checkpointing: every event up to this step goes to disk with the checkpoint
-            save_atomically({
-                "script": os.path.basename(__file__), "args": asdict(args), "run_name": run_name,
-                "global_step": global_step, "update": update, "model": q_network.state_dict(),
-                "optimizer": optimizer.state_dict(), "rng": rng_states(), "envs": envs.get_state(),
-                "next_obs": next_obs.cpu(), "recent_returns": recent_returns,
-            }, checkpoint_path)
+            save_atomically(
+                {
+                    "script": os.path.basename(__file__),
+                    "args": asdict(args),
+                    "run_name": run_name,
+                    "global_step": global_step,
+                    "update": update,
+                    "model": q_network.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "rng": rng_states(),
+                    "envs": envs.get_state(),
+                    "next_obs": next_obs.cpu(),
+                    "recent_returns": recent_returns,
+                },
+                checkpoint_path,
+            )
             print(f"checkpoint saved to {checkpoint_path} at step {global_step:,}", flush=True)
 
     envs.close()
@@ -545,15 +620,21 @@ class VecEnv:
     as the references' resets absorb it: no done, and for CleanRL one more NOOP after a lost FIRE or 2.
     """
 
-    def __init__(self, env_id: str, num_envs: int, seed: int, life_loss: bool = True,
-                 relaunch: Literal["envpool", "cleanrl"] = "envpool"):
+    def __init__(
+        self,
+        env_id: str,
+        num_envs: int,
+        seed: int,
+        life_loss: bool = True,
+        relaunch: Literal["envpool", "cleanrl"] = "envpool",
+    ):
         rom = check_env_id(env_id)
         self.is_atari = rom is not None
         self.seed = seed
         self.relaunch_actions = np.zeros(0, dtype=np.int64)
         self.relaunch = relaunch
         if self.is_atari:
-            from ale_py import ALEInterface, Action, LoggerMode
+            from ale_py import Action, ALEInterface, LoggerMode
             from ale_py.vector_env import AtariVectorEnv
 
             ALEInterface.setLoggerMode(LoggerMode.Error)
@@ -579,7 +660,9 @@ class VecEnv:
         if not isinstance(self.envs.single_action_space, gym.spaces.Discrete):
             space = self.envs.single_action_space
             self.envs.close()
-            raise SystemExit(f"error: {env_id} has a {type(space).__name__} action space; Q-learning needs Discrete actions.")
+            raise SystemExit(
+                f"error: {env_id} has a {type(space).__name__} action space; Q-learning needs Discrete actions."
+            )
         self.num_envs = num_envs
         self.single_observation_space = self.envs.single_observation_space
         self.num_actions = int(self.envs.single_action_space.n)
@@ -670,6 +753,7 @@ class VecEnv:
 # The baseline encoders (--encoder nature, impala; MLPs on vector observations) and the encoder switch.
 # ==================================================================================================
 
+
 class NatureEncoder(nn.Module):
     """The Nature CNN: 3 VALID convs (8/4, 4/2, 3/1) with ReLU, flatten, Linear 512, ReLU.
 
@@ -688,7 +772,9 @@ class NatureEncoder(nn.Module):
         self.convs = nn.Sequential(*layers, nn.Flatten())
         with torch.no_grad():
             flat = self.convs(torch.zeros(1, *obs_shape)).shape[1]
-        self.head = nn.Sequential(nn.Linear(flat, 512), *([nn.LayerNorm(512, eps=1e-6)] if layer_norm else []), nn.ReLU())
+        self.head = nn.Sequential(
+            nn.Linear(flat, 512), *([nn.LayerNorm(512, eps=1e-6)] if layer_norm else []), nn.ReLU()
+        )
         if layer_norm:
             for module in self.modules():
                 if isinstance(module, (nn.Conv2d, nn.Linear)):
@@ -709,10 +795,14 @@ class ImpalaEncoder(nn.Module):
         self.stages = nn.ModuleList()
         in_channels = obs_shape[0]
         for out_channels in channels:
-            self.stages.append(nn.ModuleDict(dict(
-                conv=nn.Conv2d(in_channels, out_channels, 3, padding=1),
-                res=nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in range(4)),
-            )))
+            self.stages.append(
+                nn.ModuleDict(
+                    dict(
+                        conv=nn.Conv2d(in_channels, out_channels, 3, padding=1),
+                        res=nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in range(4)),
+                    )
+                )
+            )
             in_channels = out_channels
         with torch.no_grad():
             flat = self._torso(torch.zeros(1, *obs_shape)).shape[1]
@@ -747,10 +837,12 @@ class MLPEncoder(nn.Module):
         branches = 2 if hadamard else 1
         self.layers = nn.ModuleList()
         for i in range(layers):
-            self.layers.append(nn.ModuleList(
-                nn.Sequential(nn.Linear(obs_dim if i == 0 else hidden, hidden), nn.LayerNorm(hidden, eps=1e-6))
-                for _ in range(branches)
-            ))
+            self.layers.append(
+                nn.ModuleList(
+                    nn.Sequential(nn.Linear(obs_dim if i == 0 else hidden, hidden), nn.LayerNorm(hidden, eps=1e-6))
+                    for _ in range(branches)
+                )
+            )
         for module in self.modules():
             if isinstance(module, nn.Linear):
                 variance_scaling_(module.weight, 2.0, "fan_in")
@@ -769,8 +861,9 @@ class MLPEncoder(nn.Module):
         return x
 
 
-def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, activation="gelu", depth=3,
-                 nature_layer_norm=True) -> nn.Module:
+def make_encoder(
+    obs_shape, encoder="hadamax", hadamard=True, maxpool=True, activation="gelu", depth=3, nature_layer_norm=True
+) -> nn.Module:
     """The encoder named by the args: images (C, H, W) get a CNN, flat vectors the MLP counterpart.
     nature_layer_norm picks the Nature CNN of the script's reference: PQN's (True) or CleanRL's (False)."""
     if len(obs_shape) == 3:
@@ -789,6 +882,7 @@ def make_encoder(obs_shape, encoder="hadamax", hadamard=True, maxpool=True, acti
 # ==================================================================================================
 # Run setup: refusals of bad flags, threads and memory, device and precision, the run's logs.
 # ==================================================================================================
+
 
 def check_args(args: Args):
     """Refuse sizes that cannot work before any env or network is built."""
@@ -820,8 +914,14 @@ def open_run_logs(args, run_name: str, resumed_step: int | None = None) -> Summa
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=run_name, save_code=True)
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
     writer = SummaryWriter(f"runs/{run_name}", purge_step=None if resumed_step is None else resumed_step + 1)
     if resumed_step is None:
         table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
@@ -845,23 +945,37 @@ def print_progress(global_step: int, total_timesteps: int, sps: int, recent_retu
     """The progress line: steps, SPS, the mean return of the last 100 training games, `state`, the ETA."""
     recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
     eta = (total_timesteps - global_step) / max(sps, 1)
-    print(f"step {global_step:>10,}/{total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  {state}  "
-          f"ETA {format_duration(eta)}", flush=True)
+    print(
+        f"step {global_step:>10,}/{total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  {state}  "
+        f"ETA {format_duration(eta)}",
+        flush=True,
+    )
 
 
 def check_shared_args(args) -> None:
     """Refuse, in one line, flags that every script shares and that cannot work together."""
     # The ablation switches shape Hadamax alone: refused with another encoder instead of being ignored.
-    changed = [flag for flag, is_default in (("--no-hadamard", args.hadamard), ("--no-maxpool", args.maxpool),
-                                             (f"--activation {args.activation}", args.activation == "gelu"),
-                                             (f"--depth {args.depth}", args.depth == 3)) if not is_default]
+    changed = [
+        flag
+        for flag, is_default in (
+            ("--no-hadamard", args.hadamard),
+            ("--no-maxpool", args.maxpool),
+            (f"--activation {args.activation}", args.activation == "gelu"),
+            (f"--depth {args.depth}", args.depth == 3),
+        )
+        if not is_default
+    ]
     if args.encoder != "hadamax" and changed:
-        raise SystemExit(f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax.")
+        raise SystemExit(
+            f"error: {', '.join(changed)} changes the Hadamax encoder only; drop it or use --encoder hadamax."
+        )
     if not 0.0 <= args.eval_epsilon <= 1.0:
         raise SystemExit(f"error: --eval-epsilon must lie in [0, 1], got {args.eval_epsilon}.")
     if args.capture_video and not (args.save_model or args.eval_model):
-        raise SystemExit("error: --capture-video records the final evaluation, which --save-model runs; add --save-model "
-                         "(or evaluate a saved model with --eval-model).")
+        raise SystemExit(
+            "error: --capture-video records the final evaluation, which --save-model runs; add --save-model "
+            "(or evaluate a saved model with --eval-model)."
+        )
     if args.capture_video:
         try:
             import moviepy  # noqa: F401
@@ -884,7 +998,10 @@ def tune_malloc():
 
 def pick_device(cuda: bool) -> torch.device:
     if cuda and not torch.cuda.is_available():
-        print("warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)", file=sys.stderr)
+        print(
+            "warning: --cuda is set but no GPU is visible; running on the CPU (--no-cuda silences this)",
+            file=sys.stderr,
+        )
     return torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
 
 
@@ -910,14 +1027,18 @@ def set_precision(precision: str, device: torch.device, deterministic: bool) -> 
         float32 = "fp32 (no TF32 on the CPU)"
         if precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
             # Measured on an AVX2-only AMD EPYC: Nature-PQN made 66 agent steps/s in bf16, 213 in fp32.
-            print("warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
-                  "emulates bf16, and a run is several times slower than in fp32 here", file=sys.stderr)
+            print(
+                "warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
+                "emulates bf16, and a run is several times slower than in fp32 here",
+                file=sys.stderr,
+            )
     return f"{float32}, network under bf16 autocast" if precision == "bf16" else float32
 
 
 # ==================================================================================================
 # Checkpoints and saved models (--checkpoint-every, --resume, --save-model, --eval-model).
 # ==================================================================================================
+
 
 def save_atomically(obj, path: str):
     """torch.save to a temporary file, fsync, then rename: a kill or a full disk mid-write leaves the
@@ -952,8 +1073,15 @@ def load_checkpoint(path: str, script: str, flag: str = "--resume") -> dict:
 def save_model(q_network: nn.Module, args, run_name: str, num_actions: int):
     """--save-model: the weights and the run's args to runs/{run_name}/{exp_name}.pt, written atomically."""
     model_path = f"runs/{run_name}/{args.exp_name}.pt"
-    save_atomically({"model": q_network.state_dict(), "args": vars(args), "num_actions": num_actions,
-                     "script": os.path.basename(__file__)}, model_path)
+    save_atomically(
+        {
+            "model": q_network.state_dict(),
+            "args": vars(args),
+            "num_actions": num_actions,
+            "script": os.path.basename(__file__),
+        },
+        model_path,
+    )
     print(f"model saved to {model_path}")
 
 
@@ -968,12 +1096,16 @@ def evaluate_saved_model(args, saved: dict, device: torch.device, precision_note
     try:
         q_network.load_state_dict(saved["model"])
     except RuntimeError as e:
-        raise SystemExit(f"error: --eval-model {args.eval_model}: its weights do not fit the network of its args "
-                         f"({str(e).splitlines()[0]})")
+        raise SystemExit(
+            f"error: --eval-model {args.eval_model}: its weights do not fit the network of its args "
+            f"({str(e).splitlines()[0]})"
+        )
     q_network.to(device, memory_format=torch.channels_last)
     what = f"checkpoint at step {saved['global_step']:,}" if "global_step" in saved else "final model"
-    print(f"{run_name}: evaluating the {what} of a {args.total_timesteps:,}-step run ({args.eval_model}), "
-          f"{args.encoder} encoder, on {device}, {precision_note}")
+    print(
+        f"{run_name}: evaluating the {what} of a {args.total_timesteps:,}-step run ({args.eval_model}), "
+        f"{args.encoder} encoder, on {device}, {precision_note}"
+    )
     writer = open_run_logs(args, run_name)
     final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
     writer.close()
@@ -996,8 +1128,20 @@ def set_rng_states(states: dict):
 
 
 # What --eval-model takes from the command line; the game, the network and every other flag come from the file.
-EVAL_FLAGS = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
-              "capture_video", "eval_episodes", "eval_epsilon", "eval_model", "precision")
+EVAL_FLAGS = (
+    "exp_name",
+    "seed",
+    "torch_deterministic",
+    "cuda",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "capture_video",
+    "eval_episodes",
+    "eval_epsilon",
+    "eval_model",
+    "precision",
+)
 
 
 def load_saved_model(cli, argv: list[str], script: str):
@@ -1018,14 +1162,17 @@ def load_saved_model(cli, argv: list[str], script: str):
         if name == "env_id" and given.removeprefix("ALE/") != trained.removeprefix("ALE/"):
             raise SystemExit(f"error: --eval-model {path} holds a model of {trained}, not of {given}.")
         if name != "env_id" and given != trained:
-            raise SystemExit(f"error: --eval-model {path} was trained with --{name.replace('_', '-')} {trained}; an "
-                             f"evaluation takes the game and the network from its file, drop --{name.replace('_', '-')}.")
+            raise SystemExit(
+                f"error: --eval-model {path} was trained with --{name.replace('_', '-')} {trained}; an "
+                f"evaluation takes the game and the network from its file, drop --{name.replace('_', '-')}."
+            )
     return args, saved
 
 
 # ==================================================================================================
 # Evaluation and video: the final evaluation of --save-model and --eval-model, --capture-video.
 # ==================================================================================================
+
 
 class GameRecorder:
     """RGB frames of real play of env 0 of an Atari VecEnv, up to the end of its first game.
@@ -1038,7 +1185,7 @@ class GameRecorder:
     """
 
     def __init__(self, envs: VecEnv, rom: str):
-        from ale_py import ALEInterface, Action, LoggerMode, roms
+        from ale_py import Action, ALEInterface, LoggerMode, roms
 
         ALEInterface.setLoggerMode(LoggerMode.Error)
         self.ale = ALEInterface()
@@ -1072,8 +1219,17 @@ class GameRecorder:
         self.recording = not game_over
 
 
-def evaluate(q_values, env_id: str, episodes: int, seed: int, device: torch.device, epsilon: float,
-             relaunch: str, bf16: bool = False, record: bool = False) -> tuple[list[float], list[np.ndarray]]:
+def evaluate(
+    q_values,
+    env_id: str,
+    episodes: int,
+    seed: int,
+    device: torch.device,
+    epsilon: float,
+    relaunch: str,
+    bf16: bool = False,
+    record: bool = False,
+) -> tuple[list[float], list[np.ndarray]]:
     """Whole-game scores of epsilon-greedy play on `q_values` (a batch of observations -> Q-values), and
     with `record` the RGB frames of the first game of env 0 (Atari only).
 
@@ -1108,14 +1264,26 @@ def final_evaluation(q_values, args, run_name: str, writer, device: torch.device
     """The evaluation of --save-model and --eval-model: --eval-episodes games at --eval-epsilon from seed
     --seed + 10,000, logged as eval/final_episodic_return and to runs/{run_name}/eval.json, and with
     --capture-video the first game (Atari only) saved to videos/{run_name}. Returns the scores."""
-    scores, frames = evaluate(q_values, args.env_id, args.eval_episodes, args.seed + 10_000, device, args.eval_epsilon,
-                              relaunch, args.precision == "bf16", record=args.capture_video)
+    scores, frames = evaluate(
+        q_values,
+        args.env_id,
+        args.eval_episodes,
+        args.seed + 10_000,
+        device,
+        args.eval_epsilon,
+        relaunch,
+        args.precision == "bf16",
+        record=args.capture_video,
+    )
     for i, score in enumerate(scores):
         writer.add_scalar("eval/final_episodic_return", score, i)
     with open(f"runs/{run_name}/eval.json", "w") as f:
         json.dump({"episodic_returns": scores, "mean": float(np.mean(scores))}, f)
-    print(f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon}{note}: {', '.join(f'{s:g}' for s in scores)}; "
-          f"mean {np.mean(scores):.2f}, std {np.std(scores):.2f}")
+    print(
+        f"evaluation over {len(scores)} games at epsilon {args.eval_epsilon}{note}: "
+        f"{', '.join(f'{s:g}' for s in scores)}; "
+        f"mean {np.mean(scores):.2f}, std {np.std(scores):.2f}"
+    )
     if args.capture_video and frames:
         from gymnasium.utils.save_video import save_video
 
@@ -1126,6 +1294,7 @@ def final_evaluation(q_values, args, run_name: str, writer, device: torch.device
 # ==================================================================================================
 # Representation metrics (--track-representation): srank and dead units of each hidden layer.
 # ==================================================================================================
+
 
 def srank(features: torch.Tensor, delta: float = 0.01) -> int:
     """Effective rank: the fewest singular values whose sum reaches a (1 - delta) share of the total."""
@@ -1162,6 +1331,7 @@ def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, f
 # tiles the map (4x4/4 and 2x2/2); tests/test_fused_hadamax.py holds it equal to the reference.
 # ==================================================================================================
 
+
 def compile_networks(q_network: nn.Module, device: torch.device) -> tuple[nn.Module, nn.Module, str]:
     """The networks for acting and for training under --compile, and what --compile did. On a GPU one module
     compiled with CUDA graphs ("reduce-overhead") does both: acting runs under no_grad (not inference_mode,
@@ -1181,8 +1351,11 @@ GELU_SIGMOID_SCALE = 2 * math.sqrt(2 / math.pi)  # 0.5 (1 + tanh u) = sigmoid(2u
 
 
 # Inductor writes a value with several readers to memory; recomputing it is cheaper than a trip through memory.
-FUSED_INDUCTOR_OPTIONS = {"realize_reads_threshold": 64, "realize_cpu_opcount_threshold": 1000,
-                          "realize_cpu_acc_reads_threshold": 64}
+FUSED_INDUCTOR_OPTIONS = {
+    "realize_reads_threshold": 64,
+    "realize_cpu_opcount_threshold": 1000,
+    "realize_cpu_acc_reads_threshold": 64,
+}
 
 
 def _pool_tiles(y: torch.Tensor, pool: int, pad: tuple[int, int, int, int]) -> torch.Tensor:
@@ -1190,7 +1363,7 @@ def _pool_tiles(y: torch.Tensor, pool: int, pad: tuple[int, int, int, int]) -> t
     of y but for the padding of a SAME pool (zeros here) and the rows and columns a VALID pool leaves out."""
     v = F.pad(y.permute(0, 2, 3, 1), (0, 0, pad[0], pad[1], pad[2], pad[3]))
     rows, cols = v.shape[1] // pool, v.shape[2] // pool
-    return v[:, :rows * pool, :cols * pool].reshape(v.shape[0], rows, pool, cols, pool, v.shape[3]).float()
+    return v[:, : rows * pool, : cols * pool].reshape(v.shape[0], rows, pool, cols, pool, v.shape[3]).float()
 
 
 def _layer_norm(x: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -1207,8 +1380,10 @@ def hadamax_pool_forward(y, weight, bias, eps: float, pool: int, pad: tuple[int,
     half = v.shape[-1] // 2
     product = 1.0
     for h in (0, 1):
-        z = _layer_norm(v[..., h * half:(h + 1) * half], eps)[0] * weight[h * half:(h + 1) * half].float() \
-            + bias[h * half:(h + 1) * half].float()
+        z = (
+            _layer_norm(v[..., h * half : (h + 1) * half], eps)[0] * weight[h * half : (h + 1) * half].float()
+            + bias[h * half : (h + 1) * half].float()
+        )
         product = product * z * torch.sigmoid(GELU_SIGMOID_SCALE * (z + 0.044715 * z * z * z))
     if any(pad):  # the padding of a SAME pool is -inf, as in HadamaxBlock
         _, rows, _, cols, _, _ = v.shape
@@ -1233,10 +1408,10 @@ def hadamax_pool_backward(grad_out, y, index, weight, bias, eps: float, pool: in
     at_argmax = index.permute(0, 2, 3, 1).float().view(batch, rows, 1, cols, 1, half) == offsets
     branches = []
     for h in (0, 1):
-        x_hat, rstd = _layer_norm(v[..., h * half:(h + 1) * half], eps)
+        x_hat, rstd = _layer_norm(v[..., h * half : (h + 1) * half], eps)
         # Only a window's argmax pixel has a gradient: the GELU and its derivative are needed there alone.
         x_hat_max = torch.where(at_argmax, x_hat, 0.0).sum((2, 4))  # (B, Ho, Wo, C)
-        z = x_hat_max * weight[h * half:(h + 1) * half].float() + bias[h * half:(h + 1) * half].float()
+        z = x_hat_max * weight[h * half : (h + 1) * half].float() + bias[h * half : (h + 1) * half].float()
         s = torch.sigmoid(GELU_SIGMOID_SCALE * (z + 0.044715 * z * z * z))
         branches.append((x_hat, rstd, x_hat_max, z, s))
     grad_v, grad_weight, grad_bias = [], [], []
@@ -1247,15 +1422,20 @@ def hadamax_pool_backward(grad_out, y, index, weight, bias, eps: float, pool: in
         grad_weight.append((grad_z * x_hat_max).sum((0, 1, 2)))
         grad_bias.append(grad_z.sum((0, 1, 2)))
         # LayerNorm's backward mixes the channels of a pixel, so it runs on the whole map.
-        grad_x_hat = torch.where(at_argmax, (grad_z * weight[h * half:(h + 1) * half].float()).view(
-            batch, rows, 1, cols, 1, half), 0.0)
-        grad_v.append((rstd * (grad_x_hat - grad_x_hat.mean(-1, keepdim=True)
-                               - x_hat * (grad_x_hat * x_hat).mean(-1, keepdim=True))).to(y.dtype))
+        grad_x_hat = torch.where(
+            at_argmax, (grad_z * weight[h * half : (h + 1) * half].float()).view(batch, rows, 1, cols, 1, half), 0.0
+        )
+        grad_v.append(
+            (
+                rstd
+                * (grad_x_hat - grad_x_hat.mean(-1, keepdim=True) - x_hat * (grad_x_hat * x_hat).mean(-1, keepdim=True))
+            ).to(y.dtype)
+        )
     # Back from windows to the map: zeros for the rows a VALID pool left out, the SAME padding cut off.
     grad_v = torch.cat(grad_v, -1).flatten(3, 4).flatten(1, 2)
     padded_h, padded_w = height + pad[2] + pad[3], width + pad[0] + pad[1]
     grad_v = F.pad(grad_v, (0, 0, 0, padded_w - grad_v.shape[2], 0, padded_h - grad_v.shape[1]))
-    grad_v = grad_v[:, pad[2]:pad[2] + height, pad[0]:pad[0] + width]
+    grad_v = grad_v[:, pad[2] : pad[2] + height, pad[0] : pad[0] + width]
     return grad_v.permute(0, 3, 1, 2), torch.cat(grad_weight).to(weight.dtype), torch.cat(grad_bias).to(bias.dtype)
 
 
@@ -1274,7 +1454,9 @@ class HadamaxPool(torch.autograd.Function):
     def backward(ctx, grad_out):
         y, weight, bias, index = ctx.saved_tensors
         eps, pool, pad, kernels = ctx.settings
-        grads = kernels[1](grad_out.contiguous(memory_format=torch.channels_last), y, index, weight, bias, eps, pool, pad)
+        grads = kernels[1](
+            grad_out.contiguous(memory_format=torch.channels_last), y, index, weight, bias, eps, pool, pad
+        )
         return *grads, None, None, None, None
 
 
@@ -1297,17 +1479,27 @@ class FusedHadamaxBlock(nn.Module):
         pad = (0, 0, 0, 0)
         if self.pool_same:
             pad = (*same_padding(y.shape[3], self.pool, self.pool), *same_padding(y.shape[2], self.pool, self.pool))
-        return HadamaxPool.apply(y, torch.cat([norm.weight for norm in self.norms]),
-                                 torch.cat([norm.bias for norm in self.norms]), self.norms[0].eps, self.pool, pad,
-                                 self.kernels)
+        return HadamaxPool.apply(
+            y,
+            torch.cat([norm.weight for norm in self.norms]),
+            torch.cat([norm.bias for norm in self.norms]),
+            self.norms[0].eps,
+            self.pool,
+            pad,
+            self.kernels,
+        )
 
 
 def fuse_hadamax_blocks(network: nn.Module) -> tuple[bool, str]:
     """Swaps, in place, the HadamaxBlocks of `network` that FusedHadamaxBlock serves (two GELU branches, a pool
     whose stride is its size) for FusedHadamaxBlocks on the same parameters, with compiled kernels; returns
     whether it swapped any and what it did, for the run's first line."""
-    blocks = [(parent, name, child) for parent in network.modules() for name, child in parent.named_children()
-              if isinstance(child, HadamaxBlock)]
+    blocks = [
+        (parent, name, child)
+        for parent in network.modules()
+        for name, child in parent.named_children()
+        if isinstance(child, HadamaxBlock)
+    ]
     if not blocks:
         return False, ""
     if any(len(block.convs) != 2 or not isinstance(block.act, nn.GELU) for _, _, block in blocks):
@@ -1317,8 +1509,10 @@ def fuse_hadamax_blocks(network: nn.Module) -> tuple[bool, str]:
         return False, "the fused Hadamax block needs a pool whose stride is its size, so the reference blocks run; "
     # One graph per block, batch size and grad mode is more than dynamo's default limit of 8 recompilations.
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-    kernels = tuple(torch.compile(kernel, dynamic=False, options=FUSED_INDUCTOR_OPTIONS)
-                    for kernel in (hadamax_pool_forward, hadamax_pool_backward))
+    kernels = tuple(
+        torch.compile(kernel, dynamic=False, options=FUSED_INDUCTOR_OPTIONS)
+        for kernel in (hadamax_pool_forward, hadamax_pool_backward)
+    )
     for parent, name, block in tiling:
         setattr(parent, name, FusedHadamaxBlock(block, kernels))
     return True, f"{len(tiling)} of {len(blocks)} Hadamax blocks fused (those with a 4x4/4 or 2x2/2 pool)"

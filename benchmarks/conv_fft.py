@@ -15,6 +15,7 @@ Both are checked against the direct results first (max abs difference over the m
 medians, the ratio of the medians and the range of the per-turn ratios; only ratios of one run mean much
 on a shared machine, so the load average is printed beside them.
 """
+
 import argparse
 import os
 import statistics
@@ -28,6 +29,7 @@ import torch.nn.functional as F
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import speed  # noqa: E402  (its machine(): the CPU's name and instruction sets, cores, torch, threads)
+
 IN_CHANNELS, OUT_CHANNELS, KERNEL, FRAME = 4, 64, 8, 84
 PADDED = FRAME + KERNEL - 1  # SAME padding of an 84x84 frame for an 8x8 kernel at stride 1
 
@@ -40,7 +42,7 @@ def fft_conv2d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, size: 
     xs = torch.fft.rfft2(x, s=(size, size)).flatten(2).permute(2, 0, 1)  # (F, B, C)
     ws = torch.fft.rfft2(weight.flip(-1, -2), s=(size, size)).flatten(2).permute(2, 1, 0)  # (F, C, O)
     ys = torch.bmm(xs, ws).permute(1, 2, 0).reshape(batch, weight.shape[0], size, size // 2 + 1)
-    y = torch.fft.irfft2(ys, s=(size, size))[..., k - 1:k - 1 + out, k - 1:k - 1 + out]
+    y = torch.fft.irfft2(ys, s=(size, size))[..., k - 1 : k - 1 + out, k - 1 : k - 1 + out]
     return y + bias.view(1, -1, 1, 1)
 
 
@@ -50,13 +52,14 @@ def fft_conv2d_weight_grad(x: torch.Tensor, grad_out: torch.Tensor, k: int, size
     xs = torch.fft.rfft2(x, s=(size, size)).flatten(2).permute(2, 1, 0)  # (F, C, B)
     gs = torch.fft.rfft2(grad_out.flip(-1, -2), s=(size, size)).flatten(2).permute(2, 0, 1)  # (F, B, O)
     ws = torch.bmm(xs, gs).permute(2, 1, 0).reshape(grad_out.shape[1], x.shape[1], size, size // 2 + 1)
-    return torch.fft.irfft2(ws, s=(size, size))[..., out - 1:out - 1 + k, out - 1:out - 1 + k]
+    return torch.fft.irfft2(ws, s=(size, size))[..., out - 1 : out - 1 + k, out - 1 : out - 1 + k]
 
 
 def direct_weight_grad(x: torch.Tensor, grad_out: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     mask = (False, True, False)  # the weight's gradient only: block 1's input is the frames
-    return torch.ops.aten.convolution_backward(grad_out, x, weight, None, (1, 1), (0, 0), (1, 1), False, (0, 0), 1,
-                                               mask)[1]
+    return torch.ops.aten.convolution_backward(
+        grad_out, x, weight, None, (1, 1), (0, 0), (1, 1), False, (0, 0), 1, mask
+    )[1]
 
 
 def relative_error(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -85,8 +88,10 @@ def main():
 
     pairs = {
         "forward": (lambda: F.conv2d(x_cl, weight_cl, bias), lambda: fft_conv2d(x, weight, bias, opts.fft_size)),
-        "weight gradient": (lambda: direct_weight_grad(x_cl, grad_cl, weight_cl),
-                            lambda: fft_conv2d_weight_grad(x, grad_out, KERNEL, opts.fft_size)),
+        "weight gradient": (
+            lambda: direct_weight_grad(x_cl, grad_cl, weight_cl),
+            lambda: fft_conv2d_weight_grad(x, grad_out, KERNEL, opts.fft_size),
+        ),
     }
     errors = {name: relative_error(fft(), direct()) for name, (direct, fft) in pairs.items()}
     load_start = os.getloadavg()
@@ -107,12 +112,15 @@ def main():
         f"{opts.repeats} interleaved turns. Load average (1/5/15 min) at start "
         f"{' '.join(f'{v:.2f}' for v in load_start)}, at end {' '.join(f'{v:.2f}' for v in load_end)}.",
         "",
-        "| block 1's convolution | direct, ms | FFT, ms | FFT speed against direct | per-turn range | FFT error (max abs / max) |",
+        "| block 1's convolution | direct, ms | FFT, ms | FFT speed against direct | per-turn range "
+        "| FFT error (max abs / max) |",
         "|---|---:|---:|---:|---:|---:|",
     ]
     for name, direct_s, fft_s, low, high in rows:
-        lines.append(f"| {name} | {direct_s * 1e3:,.0f} | {fft_s * 1e3:,.0f} | {direct_s / fft_s:.2f}x | "
-                     f"{low:.2f}-{high:.2f}x | {errors[name]:.1e} |")
+        lines.append(
+            f"| {name} | {direct_s * 1e3:,.0f} | {fft_s * 1e3:,.0f} | {direct_s / fft_s:.2f}x | "
+            f"{low:.2f}-{high:.2f}x | {errors[name]:.1e} |"
+        )
     text = "\n".join(lines) + "\n"
     Path(opts.out).write_text(text)
     print(text, end="")

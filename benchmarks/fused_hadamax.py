@@ -17,6 +17,7 @@ without and with --compile in turns, N times each, and reads its steady rate fro
 that --compile's compilation in the first update is left out). The machine's load is printed beside the
 figures: on a shared machine only the ratios of one run mean much.
 """
+
 import argparse
 import copy
 import os
@@ -30,6 +31,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import speed  # noqa: E402  (its cpu(): the machine line of the output)
+
 sys.path.insert(0, str(ROOT))
 import pqn_hadamax as pqn  # noqa: E402
 
@@ -52,9 +54,21 @@ def grouped_profile(step, steps: int = 3) -> dict[str, float]:
             groups["convolutions"] += ms
         elif "CompiledFxGraph" in name:
             groups["fused kernels"] += ms
-        elif name.split("::")[-1] in {"native_layer_norm", "native_layer_norm_backward", "gelu", "gelu_backward",
-                                      "mul", "max_pool2d_with_indices", "max_pool2d_with_indices_backward",
-                                      "constant_pad_nd", "copy_", "fill_", "add", "sum", "clone"}:
+        elif name.split("::")[-1] in {
+            "native_layer_norm",
+            "native_layer_norm_backward",
+            "gelu",
+            "gelu_backward",
+            "mul",
+            "max_pool2d_with_indices",
+            "max_pool2d_with_indices_backward",
+            "constant_pad_nd",
+            "copy_",
+            "fill_",
+            "add",
+            "sum",
+            "clone",
+        }:
             groups["other element-wise ops"] += ms
         else:
             groups["rest"] += ms
@@ -94,11 +108,17 @@ def measure(precision: str, repeats: int, batch: int, acting_batch: int, profile
             times["act", name].append(timed(act(name)))
     median = {key: statistics.median(values) for key, values in times.items()}
     profiles = {name: grouped_profile(train(name)) for name in networks} if profile else None
-    return {"precision": precision, "profiles": profiles, "compile_s": compile_s, "median": median, "errors": errors,
-            "train_ratio": median["train", "reference"] / median["train", "fused"],
-            "act_ratio": median["act", "reference"] / median["act", "fused"],
-            "train_ratios": sorted(r / f for r, f in zip(times["train", "reference"], times["train", "fused"])),
-            "act_ratios": sorted(r / f for r, f in zip(times["act", "reference"], times["act", "fused"]))}
+    return {
+        "precision": precision,
+        "profiles": profiles,
+        "compile_s": compile_s,
+        "median": median,
+        "errors": errors,
+        "train_ratio": median["train", "reference"] / median["train", "fused"],
+        "act_ratio": median["act", "reference"] / median["act", "fused"],
+        "train_ratios": sorted(r / f for r, f in zip(times["train", "reference"], times["train", "fused"])),
+        "act_ratios": sorted(r / f for r, f in zip(times["act", "reference"], times["act", "fused"])),
+    }
 
 
 def end_to_end(precision: str, pairs: int, updates: int, timeout: float) -> dict:
@@ -107,14 +127,27 @@ def end_to_end(precision: str, pairs: int, updates: int, timeout: float) -> dict
     rates = {False: [], True: []}
     for _ in range(pairs):
         for compiled in (False, True):
-            spec = dict(row=f"pqn:hadamax:{precision}" + ("+compile" if compiled else ""), script="pqn",
-                        module="pqn_hadamax", encoder="hadamax", precision=precision, compile=compiled)
+            spec = dict(
+                row=f"pqn:hadamax:{precision}" + ("+compile" if compiled else ""),
+                script="pqn",
+                module="pqn_hadamax",
+                encoder="hadamax",
+                precision=precision,
+                compile=compiled,
+            )
             result = speed.run_pqn_as_run(spec, "Breakout-v5", sizes, timeout)
             rates[compiled].append(result["e2e_steady_sps"])
-            print(f"  {spec['row']}: steady {result['e2e_steady_sps']:.1f} agent steps/s "
-                  f"(cumulative {result['e2e_sps']:.0f}, {result['e2e_wall_s']:.0f} s)", flush=True)
-    return {"precision": precision, "eager": rates[False], "compiled": rates[True],
-            "ratio": statistics.median(rates[True]) / statistics.median(rates[False])}
+            print(
+                f"  {spec['row']}: steady {result['e2e_steady_sps']:.1f} agent steps/s "
+                f"(cumulative {result['e2e_sps']:.0f}, {result['e2e_wall_s']:.0f} s)",
+                flush=True,
+            )
+    return {
+        "precision": precision,
+        "eager": rates[False],
+        "compiled": rates[True],
+        "ratio": statistics.median(rates[True]) / statistics.median(rates[False]),
+    }
 
 
 def main():
@@ -125,8 +158,13 @@ def main():
     p.add_argument("--acting-batch", type=int, default=136, help="the acting batch (128 training + 8 eval envs)")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "fused_hadamax.md")
     p.add_argument("--profile", action="store_true", help="add each network's train step profile, grouped")
-    p.add_argument("--end-to-end", type=int, default=0, metavar="N",
-                   help="also run pqn_hadamax.py on Breakout without and with --compile, N times each (about 10 min each pair)")
+    p.add_argument(
+        "--end-to-end",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also run pqn_hadamax.py on Breakout without and with --compile, N times each (about 10 min each pair)",
+    )
     p.add_argument("--e2e-updates", type=int, default=4, help="updates of 4,096 agent steps per end-to-end run")
     args = p.parse_args()
     pqn.tune_malloc()  # as the script does: without it page faults on the big maps weigh on the reference
@@ -136,9 +174,12 @@ def main():
         r = measure(precision, args.repeats, args.batch, args.acting_batch, args.profile)
         rows.append(r)
         m = r["median"]
-        print(f"{precision}: train step {m['train', 'reference'] * 1e3:.0f} -> {m['train', 'fused'] * 1e3:.0f} ms "
-              f"({r['train_ratio']:.2f}x), acting {m['act', 'reference'] * 1e3:.0f} -> {m['act', 'fused'] * 1e3:.0f} ms "
-              f"({r['act_ratio']:.2f}x), compile {r['compile_s']:.0f} s", flush=True)
+        print(
+            f"{precision}: train step {m['train', 'reference'] * 1e3:.0f} -> {m['train', 'fused'] * 1e3:.0f} ms "
+            f"({r['train_ratio']:.2f}x), acting {m['act', 'reference'] * 1e3:.0f} -> {m['act', 'fused'] * 1e3:.0f} ms "
+            f"({r['act_ratio']:.2f}x), compile {r['compile_s']:.0f} s",
+            flush=True,
+        )
     e2e = []
     for precision in args.precisions if args.end_to_end else []:
         e2e.append(end_to_end(precision, args.end_to_end, args.e2e_updates, timeout=1800))
@@ -154,7 +195,8 @@ def main():
         "timed in alternation with the same weights. Ratio: reference time / fused time (the per-turn ratios' "
         "range in brackets). Error: max |Q - Q_fp32 reference| on the acting batch.",
         "",
-        "| precision | train step, reference | fused | ratio | acting pass, reference | fused | ratio | error, reference | fused | compile |",
+        "| precision | train step, reference | fused | ratio | acting pass, reference | fused | ratio "
+        "| error, reference | fused | compile |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
@@ -164,23 +206,39 @@ def main():
             f"**{r['train_ratio']:.2f}x** ({r['train_ratios'][0]:.2f}-{r['train_ratios'][-1]:.2f}) | "
             f"{m['act', 'reference'] * 1e3:.0f} ms | {m['act', 'fused'] * 1e3:.0f} ms | "
             f"**{r['act_ratio']:.2f}x** ({r['act_ratios'][0]:.2f}-{r['act_ratios'][-1]:.2f}) | "
-            f"{r['errors']['reference']:.1e} | {r['errors']['fused']:.1e} | {r['compile_s']:.0f} s |")
+            f"{r['errors']['reference']:.1e} | {r['errors']['fused']:.1e} | {r['compile_s']:.0f} s |"
+        )
     if e2e:
-        lines += ["", f"pqn_hadamax.py itself on Breakout-v5 with its defaults (128 + 8 envs), the steady rate from the "
-                  f"first update's progress line to the one after {args.e2e_updates} updates (agent steps/s), the runs "
-                  "without and with --compile in turns:", "",
-                  "| precision | without --compile | with --compile | ratio of the medians |", "|---|---|---|---:|"]
+        lines += [
+            "",
+            f"pqn_hadamax.py itself on Breakout-v5 with its defaults (128 + 8 envs), the steady rate from the "
+            f"first update's progress line to the one after {args.e2e_updates} updates (agent steps/s), the runs "
+            "without and with --compile in turns:",
+            "",
+            "| precision | without --compile | with --compile | ratio of the medians |",
+            "|---|---|---|---:|",
+        ]
         for r in e2e:
-            lines.append(f"| {r['precision']} | {', '.join(f'{x:.1f}' for x in r['eager'])} | "
-                         f"{', '.join(f'{x:.1f}' for x in r['compiled'])} | **{r['ratio']:.2f}x** |")
+            lines.append(
+                f"| {r['precision']} | {', '.join(f'{x:.1f}' for x in r['eager'])} | "
+                f"{', '.join(f'{x:.1f}' for x in r['compiled'])} | **{r['ratio']:.2f}x** |"
+            )
     for r in rows:
         if r["profiles"]:
             groups = list(r["profiles"]["reference"])
-            lines += ["", f"A {r['precision']} train step, torch.profiler's self time (ms, mean of 3 steps):", "",
-                      "| network | " + " | ".join(groups) + " | total |", "|---|" + "---:|" * (len(groups) + 1)]
+            lines += [
+                "",
+                f"A {r['precision']} train step, torch.profiler's self time (ms, mean of 3 steps):",
+                "",
+                "| network | " + " | ".join(groups) + " | total |",
+                "|---|" + "---:|" * (len(groups) + 1),
+            ]
             for name, profile in r["profiles"].items():
-                lines.append(f"| {name} | " + " | ".join(f"{profile[g]:.0f}" for g in groups)
-                             + f" | {sum(profile.values()):.0f} |")
+                lines.append(
+                    f"| {name} | "
+                    + " | ".join(f"{profile[g]:.0f}" for g in groups)
+                    + f" | {sum(profile.values()):.0f} |"
+                )
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
 

@@ -7,8 +7,9 @@ It runs pqn_hadamax.py's own `train_step` (channels_last, its allocator setting)
 reports samples/s, then groups torch.profiler's self time of two steps by where it goes:
 block 1's convolutions, block 1's element-wise work (LayerNorm, GELU, the product, padding, pooling,
 and the fills and copies of its 84x84 maps, the input's conversion included), the other blocks'
-convolutions and element-wise work, and the rest (linear layers, the loss, the optimizer). Last, the ATen kernels of block 1's element-wise work alone on
-one 128x32x84x84 map, with a plain product as the memory-bound yardstick. Compare numbers of one run.
+convolutions and element-wise work, and the rest (linear layers, the loss, the optimizer). Last, the ATen
+kernels of block 1's element-wise work alone on one 128x32x84x84 map, with a plain product as the
+memory-bound yardstick. Compare numbers of one run.
 """
 
 import argparse
@@ -21,6 +22,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 import pqn_hadamax as pqn  # noqa: E402
+
 
 def train_rate(net, optimizer, obs, actions, returns, bf16, steps):
     for _ in range(2):
@@ -40,8 +42,16 @@ def grouped_profile(net, optimizer, obs, actions, returns, bf16, unprofiled_ms, 
         with torch.profiler.profile(record_shapes=True) as prof:
             for _ in range(2):
                 pqn.train_step(net, optimizer, obs, actions, returns, 10.0, bf16)
-        groups = dict.fromkeys(["block 1 convolutions", "block 1 element-wise", "other convolutions",
-                                "other element-wise", "rest (linear layers, loss, optimizer)"], 0.0)
+        groups = dict.fromkeys(
+            [
+                "block 1 convolutions",
+                "block 1 element-wise",
+                "other convolutions",
+                "other element-wise",
+                "rest (linear layers, loss, optimizer)",
+            ],
+            0.0,
+        )
         for event in prof.key_averages(group_by_input_shape=True):
             maps = [s for s in event.input_shapes if len(s) == 4]
             block1 = any(max(s[1:]) >= 84 for s in maps)
@@ -96,8 +106,10 @@ def main():
         unprofiled_ms = opts.batch / rate * 1e3
         groups = grouped_profile(net, optimizer, obs, actions, returns, bf16, unprofiled_ms)
         total = sum(groups.values())
-        print(f"## {precision}: {rate:,.0f} train samples/s, {unprofiled_ms:,.0f} ms per step "
-              f"({total:,.0f} ms profiled)\n")
+        print(
+            f"## {precision}: {rate:,.0f} train samples/s, {unprofiled_ms:,.0f} ms per step "
+            f"({total:,.0f} ms profiled)\n"
+        )
         print("| where | ms per step (profiled) | share |\n|---|---:|---:|")
         for name, ms in groups.items():
             print(f"| {name} | {ms:,.0f} | {ms / total:.0%} |")

@@ -21,6 +21,7 @@ script's (10,000), one after the other; the before/after ratio compares the one-
 default with the two-thread draw under the script's setting. Only ratios of one run mean much on a shared
 machine; the load average is printed beside them.
 """
+
 import argparse
 import copy
 import json
@@ -35,6 +36,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import speed  # noqa: E402  (its cpu(): the machine line of the output)
+
 SPIN_COUNTS = {"libgomp's default": "300000", "the script's": None}  # None: rainbow_hadamax.py sets it
 
 
@@ -46,8 +48,10 @@ def timed(fn) -> float:
 
 def measure(encoder: str, repeats: int) -> dict:
     """In a child process: {"noisy": weights, "rows": [(what, one-thread times, two-thread times)]}."""
-    import rainbow_hadamax as rb  # before torch, so that its GOMP_SPINCOUNT applies
     import torch
+
+    import rainbow_hadamax as rb  # before torch, so that its GOMP_SPINCOUNT applies
+
     torch.manual_seed(0)
     args = rb.Args(encoder=encoder)
     online = rb.make_network((4, 84, 84), 4, args)
@@ -58,8 +62,9 @@ def measure(encoder: str, repeats: int) -> dict:
     acting_obs = torch.randint(0, 256, (1, 4, 84, 84), dtype=torch.uint8)
     actions = torch.randint(0, 4, (args.batch_size,))
     rows = torch.arange(args.batch_size)
-    noisy = sum(m.weight_epsilon.numel() + m.bias_epsilon.numel() for m in online.modules()
-                if isinstance(m, rb.NoisyLinear))
+    noisy = sum(
+        m.weight_epsilon.numel() + m.bias_epsilon.numel() for m in online.modules() if isinstance(m, rb.NoisyLinear)
+    )
 
     def serial_draw(online, target, target_rng, worker):
         online.reset_noise()
@@ -82,8 +87,11 @@ def measure(encoder: str, repeats: int) -> dict:
                 online.act(acting_obs, 1).argmax(1).item()
 
     rows_out = []
-    for name, work in [("the draw", lambda draw: draw(online, target, target_rng, worker)),
-                       ("a gradient step", gradient_step), ("a cycle (gradient step + acting)", cycle)]:
+    for name, work in [
+        ("the draw", lambda draw: draw(online, target, target_rng, worker)),
+        ("a gradient step", gradient_step),
+        ("a cycle (gradient step + acting)", cycle),
+    ]:
         for draw in (serial_draw, rb.reset_noise):  # warm-up
             work(draw)
         one, two = [], []
@@ -91,14 +99,24 @@ def measure(encoder: str, repeats: int) -> dict:
             one.append(timed(lambda: work(serial_draw)))
             two.append(timed(lambda: work(rb.reset_noise)))
         rows_out.append((name, one, two))
-    return {"noisy": noisy, "rows": rows_out, "threads": torch.get_num_threads(), "torch": torch.__version__,
-            "spin": os.environ["GOMP_SPINCOUNT"]}
+    return {
+        "noisy": noisy,
+        "rows": rows_out,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "spin": os.environ["GOMP_SPINCOUNT"],
+    }
 
 
 def child(encoder: str, repeats: int, spin: str | None) -> dict:
     env = {k: v for k, v in os.environ.items() if k != "GOMP_SPINCOUNT"} | ({"GOMP_SPINCOUNT": spin} if spin else {})
-    out = subprocess.run([sys.executable, __file__, "--child", encoder, "--repeats", str(repeats)], env=env,
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, __file__, "--child", encoder, "--repeats", str(repeats)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     return json.loads(out.splitlines()[-1])
 
 
@@ -114,8 +132,11 @@ def main():
         print(json.dumps(measure(args.child, args.repeats)))
         return
     load_start = os.getloadavg()[0]
-    lines = ["| encoder | noisy weights a network | what | spin count | one thread | two threads | ratio | "
-             "per-turn ratios | before → after |", "|---|---:|---|---|---:|---:|---:|---|---:|"]
+    lines = [
+        "| encoder | noisy weights a network | what | spin count | one thread | two threads | ratio | "
+        "per-turn ratios | before → after |",
+        "|---|---:|---|---|---:|---:|---:|---|---:|",
+    ]
     for encoder in args.encoders:
         results = {name: child(encoder, args.repeats, spin) for name, spin in SPIN_COUNTS.items()}
         before, after = results["libgomp's default"], results["the script's"]
@@ -124,19 +145,23 @@ def main():
                 what, one, two = result["rows"][row]
                 ratios = sorted(a / b for a, b in zip(one, two))
                 gain = statistics.median(before["rows"][row][1]) / statistics.median(after["rows"][row][2])
-                lines.append(f"| {encoder} | {result['noisy'] / 1e6:.1f}M | {what} | {name} ({result['spin']}) | "
-                             f"{statistics.median(one) * 1e3:.1f} ms | {statistics.median(two) * 1e3:.1f} ms | "
-                             f"**{statistics.median(one) / statistics.median(two):.2f}x** | "
-                             f"{ratios[0]:.2f}-{ratios[-1]:.2f} | {'**%.2fx**' % gain if result is after else ''} |")
+                lines.append(
+                    f"| {encoder} | {result['noisy'] / 1e6:.1f}M | {what} | {name} ({result['spin']}) | "
+                    f"{statistics.median(one) * 1e3:.1f} ms | {statistics.median(two) * 1e3:.1f} ms | "
+                    f"**{statistics.median(one) / statistics.median(two):.2f}x** | "
+                    f"{ratios[0]:.2f}-{ratios[-1]:.2f} | {f'**{gain:.2f}x**' if result is after else ''} |"
+                )
                 print(lines[-1], flush=True)
-    header = (f"Output of `python benchmarks/rainbow_noise.py --repeats {args.repeats}` ({speed.cpu()}, "
-              f"torch {before['torch']}, {before['threads']} threads; load average "
-              f"{load_start:.2f} at start, {os.getloadavg()[0]:.2f} at end; "
-              f"{time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC).\n\n"
-              "Medians over the turns; in each process the two variants alternate. One thread: both networks' "
-              "noise from torch's global generator, one after the other (the loop before 2026-12-21). Two threads: "
-              "rainbow_hadamax.reset_noise, as the loop draws it now. Before → after: the one-thread time under "
-              "libgomp's default spin count over the two-thread time under the script's.\n")
+    header = (
+        f"Output of `python benchmarks/rainbow_noise.py --repeats {args.repeats}` ({speed.cpu()}, "
+        f"torch {before['torch']}, {before['threads']} threads; load average "
+        f"{load_start:.2f} at start, {os.getloadavg()[0]:.2f} at end; "
+        f"{time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC).\n\n"
+        "Medians over the turns; in each process the two variants alternate. One thread: both networks' "
+        "noise from torch's global generator, one after the other (the loop before 2026-12-21). Two threads: "
+        "rainbow_hadamax.reset_noise, as the loop draws it now. Before → after: the one-thread time under "
+        "libgomp's default spin count over the two-thread time under the script's.\n"
+    )
     text = header + "\n" + "\n".join(lines) + "\n"
     print("\n" + text)
     if args.out:

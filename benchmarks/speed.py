@@ -88,12 +88,26 @@ import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SCRIPTS = {"pqn": "pqn_hadamax", "dqn": "dqn_hadamax", "c51": "c51_hadamax", "rainbow": "rainbow_hadamax"}
-FULL_ROWS = ["pqn:hadamax:fp32", "pqn:hadamax:bf16", "pqn:hadamax:fp32+compile", "pqn:hadamax:bf16+compile",
-             "pqn:nature:fp32", "pqn:nature:bf16",
-             "dqn:hadamax:fp32", "dqn:nature:fp32", "c51:hadamax:fp32", "c51:nature:fp32",
-             "rainbow:hadamax:fp32", "rainbow:nature:fp32",
-             "dqn:hadamax:fp32+compile", "c51:hadamax:fp32+compile", "rainbow:hadamax:fp32+compile",
-             "dqn:nature:fp32+compile", "c51:nature:fp32+compile", "rainbow:nature:fp32+compile"]
+FULL_ROWS = [
+    "pqn:hadamax:fp32",
+    "pqn:hadamax:bf16",
+    "pqn:hadamax:fp32+compile",
+    "pqn:hadamax:bf16+compile",
+    "pqn:nature:fp32",
+    "pqn:nature:bf16",
+    "dqn:hadamax:fp32",
+    "dqn:nature:fp32",
+    "c51:hadamax:fp32",
+    "c51:nature:fp32",
+    "rainbow:hadamax:fp32",
+    "rainbow:nature:fp32",
+    "dqn:hadamax:fp32+compile",
+    "c51:hadamax:fp32+compile",
+    "rainbow:hadamax:fp32+compile",
+    "dqn:nature:fp32+compile",
+    "c51:nature:fp32+compile",
+    "rainbow:nature:fp32+compile",
+]
 # One row per script under 3 minutes: ale-py builds its 132 PQN envs serially (about 20 s per process),
 # and the Hadamax rows of the DQN family act at batch 1 + 4 eval envs (slow per step), so full runs only.
 QUICK_ROWS = ["pqn:hadamax:fp32", "pqn:nature:fp32", "dqn:nature:fp32", "c51:nature:fp32", "rainbow:nature:fp32"]
@@ -103,6 +117,7 @@ QUICK_ROWS = ["pqn:hadamax:fp32", "pqn:nature:fp32", "dqn:nature:fp32", "c51:nat
 class Sizes:
     """Run lengths. PQN keeps 128 envs and minibatches of 128 (the per-step work of the real config);
     --quick only shortens the rollout, so the bootstrap pass weighs a little more."""
+
     pqn_num_steps: int = 32
     pqn_updates_timed: int = 2  # learner-only, after one warm-up update
     pqn_updates_e2e: int = 10  # end-to-end: the script's progress line read once this many updates are done
@@ -113,8 +128,16 @@ class Sizes:
     env_steps_timed: int = 40
 
 
-QUICK = Sizes(pqn_num_steps=4, pqn_updates_timed=1, pqn_updates_e2e=2, dqn_learning_starts=100,
-              dqn_steps_after_start=200, rainbow_steps_after_start=900, dqn_train_steps_timed=4, env_steps_timed=20)
+QUICK = Sizes(
+    pqn_num_steps=4,
+    pqn_updates_timed=1,
+    pqn_updates_e2e=2,
+    dqn_learning_starts=100,
+    dqn_steps_after_start=200,
+    rainbow_steps_after_start=900,
+    dqn_train_steps_timed=4,
+    env_steps_timed=20,
+)
 
 
 def parse_row(row: str) -> dict:
@@ -123,8 +146,15 @@ def parse_row(row: str) -> dict:
     unknown = set(parts[1:]) - {"compile", "autotune"}
     if unknown:
         raise SystemExit(f"error: row {row}: unknown switch {', '.join(sorted(unknown))} (+compile, +autotune)")
-    return dict(row=row, script=script, module=SCRIPTS[script], encoder=encoder, precision=parts[0],
-                compile="compile" in parts[1:], autotune="autotune" in parts[1:])
+    return dict(
+        row=row,
+        script=script,
+        module=SCRIPTS[script],
+        encoder=encoder,
+        precision=parts[0],
+        compile="compile" in parts[1:],
+        autotune="autotune" in parts[1:],
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -138,8 +168,9 @@ def import_script(module: str):
 def script_args(mod, spec: dict, env_id: str, sizes: Sizes):
     """The script's Args with the row's switches and the benchmark's PQN sizes."""
     fields = {f.name for f in dataclasses.fields(mod.Args)}
-    kwargs = dict(env_id=env_id, encoder=spec["encoder"], precision=spec["precision"],
-                  cuda=spec.get("device", "cpu") == "cuda")
+    kwargs = dict(
+        env_id=env_id, encoder=spec["encoder"], precision=spec["precision"], cuda=spec.get("device", "cpu") == "cuda"
+    )
     if spec["compile"]:
         if "compile" not in fields:
             raise SystemExit(f"{spec['module']} has no --compile")
@@ -321,9 +352,17 @@ def worker_learner_pqn(spec, env_id, sizes) -> dict:
         returns = mod.lambda_returns(rewards, dones, rollout_q_max, last_q_max, args.gamma, args.q_lambda)
         sync(device)
         middle = time.perf_counter()
-        loss, q = mod.train_on_rollout(training, optimizer, rollout_obs.reshape((-1,) + obs_shape),
-                                       rollout_actions.reshape(-1), returns.reshape(-1), args.update_epochs,
-                                       args.num_minibatches, args.max_grad_norm, bf16)
+        loss, q = mod.train_on_rollout(
+            training,
+            optimizer,
+            rollout_obs.reshape((-1,) + obs_shape),
+            rollout_actions.reshape(-1),
+            returns.reshape(-1),
+            args.update_epochs,
+            args.num_minibatches,
+            args.max_grad_norm,
+            bf16,
+        )
         loss.item()
         sync(device)
         end = time.perf_counter()
@@ -345,15 +384,29 @@ def worker_learner_pqn(spec, env_id, sizes) -> dict:
     act_flops = count_flops(lambda: mod.max_q(q_network, obs, bf16))
     scratch = copy.deepcopy(q_network)
     scratch_optimizer = mod.make_optimizer(scratch, args.learning_rate)
-    train_flops = count_flops(lambda: mod.train_step(scratch, scratch_optimizer, rollout_obs[0][:minibatch],
-                                                     rollout_actions[0][:minibatch], rewards[0][:minibatch],
-                                                     args.max_grad_norm, bf16))
+    train_flops = count_flops(
+        lambda: mod.train_step(
+            scratch,
+            scratch_optimizer,
+            rollout_obs[0][:minibatch],
+            rollout_actions[0][:minibatch],
+            rewards[0][:minibatch],
+            args.max_grad_norm,
+            bf16,
+        )
+    )
     flops_per_update = (T + 1) * act_flops + args.update_epochs * args.num_minibatches * train_flops
     steps = sizes.pqn_updates_timed * n * T
-    return dict(learner_sps=steps / elapsed, act_share=times["act"] / elapsed, warm_up_s=warm_up,
-                act_samples_per_s=sizes.pqn_updates_timed * (T + 1) * total / times["act"],
-                train_samples_per_s=sizes.pqn_updates_timed * args.update_epochs * n * T / times["train"],
-                flops_per_step=flops_per_update / (n * T), act_flops=act_flops, train_flops=train_flops)
+    return dict(
+        learner_sps=steps / elapsed,
+        act_share=times["act"] / elapsed,
+        warm_up_s=warm_up,
+        act_samples_per_s=sizes.pqn_updates_timed * (T + 1) * total / times["act"],
+        train_samples_per_s=sizes.pqn_updates_timed * args.update_epochs * n * T / times["train"],
+        flops_per_step=flops_per_update / (n * T),
+        act_flops=act_flops,
+        train_flops=train_flops,
+    )
 
 
 def build_dqn_family_network(mod, args, obs_shape, num_actions):
@@ -380,15 +433,20 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
     def network_passes(online, tgt):
         """(acting, training, no-grad passes on next obs) as the script calls them, compiled under --compile."""
         if spec["script"] == "rainbow":  # acting: noisy rows then greedy ones; next obs: target and online nets
-            acting, training, target_pass, online_q, _ = (mod.compile_networks(online, tgt, device) if args.compile
-                                                          else (online.act, online, tgt, online.q_values, ""))
+            acting, training, target_pass, online_q, _ = (
+                mod.compile_networks(online, tgt, device)
+                if args.compile
+                else (online.act, online, tgt, online.q_values, "")
+            )
             return (lambda x: acting(x, args.num_envs)), training, [target_pass, online_q]
         if spec["script"] == "c51":
-            acting, training, target_pass, _ = (mod.compile_networks(online, tgt, device) if args.compile
-                                                else (online, online.logits, tgt.logits, ""))
+            acting, training, target_pass, _ = (
+                mod.compile_networks(online, tgt, device) if args.compile else (online, online.logits, tgt.logits, "")
+            )
             return acting, training, [target_pass]
-        acting, training, target_pass, _ = (mod.compile_networks(online, tgt, device) if args.compile
-                                            else (online, online, tgt, ""))
+        acting, training, target_pass, _ = (
+            mod.compile_networks(online, tgt, device) if args.compile else (online, online, tgt, "")
+        )
         return acting, training, [target_pass]
 
     acting, training, next_obs_passes = network_passes(net, target)
@@ -440,19 +498,38 @@ def worker_learner_dqn(spec, env_id, sizes) -> dict:
     args.compile = False  # FLOPs of the eager passes (FlopCounterMode does not see into compiled graphs)
     scratch_acting, scratch_forward, scratch_passes = network_passes(scratch, scratch_target)
     act_flops = count_flops(lambda: act(scratch_acting))
-    train_flops = count_flops(lambda: train(scratch, scratch_forward, scratch_passes, mod.make_optimizer(scratch, args.learning_rate), scratch_target))
-    return dict(learner_sps=1.0 / per_step, act_share=t_act / args.num_envs / per_step,
-                act_samples_per_s=total / t_act, train_samples_per_s=args.batch_size / t_train,
-                flops_per_step=act_flops / args.num_envs + train_flops / args.train_frequency,
-                act_flops=act_flops, train_flops=train_flops)
+    train_flops = count_flops(
+        lambda: train(
+            scratch, scratch_forward, scratch_passes, mod.make_optimizer(scratch, args.learning_rate), scratch_target
+        )
+    )
+    return dict(
+        learner_sps=1.0 / per_step,
+        act_share=t_act / args.num_envs / per_step,
+        act_samples_per_s=total / t_act,
+        train_samples_per_s=args.batch_size / t_train,
+        flops_per_step=act_flops / args.num_envs + train_flops / args.train_frequency,
+        act_flops=act_flops,
+        train_flops=train_flops,
+    )
 
 
 WORKERS = {"peak": worker_peak, "env": worker_env, "learner_pqn": worker_learner_pqn, "learner_dqn": worker_learner_dqn}
 
 
 def run_worker(kind: str, spec: dict, env_id: str, quick: bool, timeout: float, device: str = "cpu") -> dict:
-    cmd = [sys.executable, __file__, "--worker", kind, "--spec", json.dumps(spec), "--env-id", env_id,
-           "--device", device]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--worker",
+        kind,
+        "--spec",
+        json.dumps(spec),
+        "--env-id",
+        env_id,
+        "--device",
+        device,
+    ]
     if quick:
         cmd.append("--quick")
     try:
@@ -461,7 +538,7 @@ def run_worker(kind: str, spec: dict, env_id: str, quick: bool, timeout: float, 
         raise RuntimeError(f"{kind} worker for {spec.get('row', 'the peak')} timed out after {timeout:.0f} s") from None
     for line in reversed(proc.stdout.splitlines()):
         if line.startswith("RESULT "):
-            return json.loads(line[len("RESULT "):])
+            return json.loads(line[len("RESULT ") :])
     tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
     raise RuntimeError(f"{kind} worker for {spec.get('row', '')} failed: {tail}")
 
@@ -472,9 +549,19 @@ def run_worker(kind: str, spec: dict, env_id: str, quick: bool, timeout: float, 
 def row_flags(spec: dict, env_id: str, device: str = "cpu") -> list[str]:
     """The flags a row sets on its script: env, device, encoder, precision, --compile and
     --no-torch-deterministic; nothing else."""
-    return (["--env-id", env_id, "--cuda" if device == "cuda" else "--no-cuda", "--encoder", spec["encoder"],
-             "--precision", spec["precision"]] + (["--compile"] if spec["compile"] else [])
-            + (["--no-torch-deterministic"] if spec.get("autotune") else []))
+    return (
+        [
+            "--env-id",
+            env_id,
+            "--cuda" if device == "cuda" else "--no-cuda",
+            "--encoder",
+            spec["encoder"],
+            "--precision",
+            spec["precision"],
+        ]
+        + (["--compile"] if spec["compile"] else [])
+        + (["--no-torch-deterministic"] if spec.get("autotune") else [])
+    )
 
 
 def e2e_flags(spec: dict, env_id: str, sizes: Sizes, mod_args, device: str = "cpu") -> tuple[list[str], int]:
@@ -483,8 +570,13 @@ def e2e_flags(spec: dict, env_id: str, sizes: Sizes, mod_args, device: str = "cp
     after = sizes.rainbow_steps_after_start if spec["script"] == "rainbow" else sizes.dqn_steps_after_start
     starts = max(sizes.dqn_learning_starts, mod_args.batch_size)
     flags = row_flags(spec, env_id, device) + [
-        "--learning-starts", str(starts), "--buffer-size", str(max(1000, 2 * (starts + after))),
-        "--total-timesteps", str(starts + after)]
+        "--learning-starts",
+        str(starts),
+        "--buffer-size",
+        str(max(1000, 2 * (starts + after))),
+        "--total-timesteps",
+        str(starts + after),
+    ]
     return flags, starts + 1  # the first SPS point after learning starts
 
 
@@ -501,8 +593,13 @@ def run_pqn_as_run(spec: dict, env_id: str, sizes: Sizes, timeout: float, device
     target = sizes.pqn_updates_e2e * per_update
     with tempfile.TemporaryDirectory(prefix="speed_") as tmp:
         start = time.time()
-        proc = subprocess.Popen([sys.executable, "-u", str(ROOT / f"{spec['module']}.py"), *flags], cwd=tmp,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-u", str(ROOT / f"{spec['module']}.py"), *flags],
+            cwd=tmp,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         lines, seen, usage = [], [], None
         # A run that stops printing is killed all the same. os.kill, not proc.kill(): that reaps a dead child
         # first, and os.wait4 below must be the one to reap it (its peak RSS).
@@ -529,8 +626,14 @@ def run_pqn_as_run(spec: dict, env_id: str, sizes: Sizes, timeout: float, device
         raise RuntimeError(f"the run ended before {target:,} steps: {''.join(lines[-3:]).strip()}")
     first, last = seen[0], seen[-1]  # the first line comes after update 1
     steady = (last[0] - first[0]) / (last[2] - first[2]) if len(seen) >= 2 and first[0] <= per_update else None
-    return dict(e2e_sps=float(seen[-1][1]), e2e_steps=seen[-1][0], e2e_steady_sps=steady,
-                e2e_wall_s=time.time() - start, flags=" ".join(flags), peak_rss_mb=usage.ru_maxrss / 1024)
+    return dict(
+        e2e_sps=float(seen[-1][1]),
+        e2e_steps=seen[-1][0],
+        e2e_steady_sps=steady,
+        e2e_wall_s=time.time() - start,
+        flags=" ".join(flags),
+        peak_rss_mb=usage.ru_maxrss / 1024,
+    )
 
 
 def sps_points(run_dir: pathlib.Path) -> list[tuple[int, float]]:
@@ -550,8 +653,9 @@ def run_e2e(spec: dict, env_id: str, sizes: Sizes, timeout: float, device: str =
     with tempfile.TemporaryDirectory(prefix="speed_") as tmp:
         start = time.time()
         with open(f"{tmp}/stdout", "w") as out, open(f"{tmp}/stderr", "w") as err:
-            proc = subprocess.Popen([sys.executable, str(ROOT / f"{spec['module']}.py"), *flags], cwd=tmp,
-                                    stdout=out, stderr=err)
+            proc = subprocess.Popen(
+                [sys.executable, str(ROOT / f"{spec['module']}.py"), *flags], cwd=tmp, stdout=out, stderr=err
+            )
         # wait4 on this very child gives its own peak RSS (RUSAGE_CHILDREN would fold in earlier children).
         try:
             while True:
@@ -576,8 +680,13 @@ def run_e2e(spec: dict, env_id: str, sizes: Sizes, timeout: float, device: str =
     if len(points) < 2:
         raise RuntimeError(f"fewer than 2 charts/SPS points after step {first_step}")
     (s0, t0), (s1, t1) = points[0], points[-1]
-    return dict(e2e_sps=(s1 - s0) / (t1 - t0), e2e_steps=s1 - s0, e2e_wall_s=wall, flags=" ".join(flags),
-                peak_rss_mb=usage.ru_maxrss / 1024)
+    return dict(
+        e2e_sps=(s1 - s0) / (t1 - t0),
+        e2e_steps=s1 - s0,
+        e2e_wall_s=wall,
+        flags=" ".join(flags),
+        peak_rss_mb=usage.ru_maxrss / 1024,
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -607,7 +716,9 @@ def cpu_sample() -> dict:
     """Wall time; busy CPU seconds of the whole machine since boot (/proc/stat, steal included: time the
     VM did not get); and the CPU seconds of this process and its waited-for children (the workers and
     end-to-end runs). machine and cpus are None off Linux."""
-    own = sum(u.ru_utime + u.ru_stime for u in map(resource.getrusage, (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)))
+    own = sum(
+        u.ru_utime + u.ru_stime for u in map(resource.getrusage, (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    )
     sample = dict(wall=time.time(), machine=None, cpus=None, own=own)
     try:
         lines = pathlib.Path("/proc/stat").read_text().splitlines()
@@ -615,8 +726,10 @@ def cpu_sample() -> dict:
         return sample
     values = [int(x) for x in lines[0].split()[1:]]  # user nice system idle iowait irq softirq steal ...
     busy = sum(values[:3]) + sum(values[5:8])  # guest time is already counted in user and nice
-    sample.update(machine=busy / os.sysconf("SC_CLK_TCK"),
-                  cpus=sum(line.startswith("cpu") and line[3:4].isdigit() for line in lines))
+    sample.update(
+        machine=busy / os.sysconf("SC_CLK_TCK"),
+        cpus=sum(line.startswith("cpu") and line[3:4].isdigit() for line in lines),
+    )
     return sample
 
 
@@ -632,8 +745,14 @@ def others_cpu_share(start: dict, end: dict) -> float | None:
     return max(0.0, others / (wall * end["cpus"]))
 
 
-def judge_conditions(peak_start: dict, peak_end: dict | None, load_start: list[float] | None,
-                     load_end: list[float] | None, cores: int, others_share: float | None) -> list[str]:
+def judge_conditions(
+    peak_start: dict,
+    peak_end: dict | None,
+    load_start: list[float] | None,
+    load_end: list[float] | None,
+    cores: int,
+    others_share: float | None,
+) -> list[str]:
     """Why the run's conditions cannot be trusted, one plain sentence per reason (none: trusted).
 
     peak_start/peak_end: GFLOP/s per precision before and after the rows (peak_end None: not measured);
@@ -644,20 +763,28 @@ def judge_conditions(peak_start: dict, peak_end: dict | None, load_start: list[f
         before, after = peak_start[name], peak_end[name]
         drift = abs(after - before) / max(before, after)
         if drift > PEAK_TOLERANCE:
-            warnings.append(f"the {name} matmul peak was {before:,.0f} GFLOP/s before the rows and {after:,.0f} "
-                            f"after (they differ by {drift:.1%} of the larger; tolerance {PEAK_TOLERANCE:.0%})")
+            warnings.append(
+                f"the {name} matmul peak was {before:,.0f} GFLOP/s before the rows and {after:,.0f} "
+                f"after (they differ by {drift:.1%} of the larger; tolerance {PEAK_TOLERANCE:.0%})"
+            )
     limit = BUSY_LOAD_PER_CORE * cores
     if load_start and load_start[0] > limit:
-        warnings.append(f"busy machine: the 1-minute load average was {load_start[0]:.2f} at the start on {cores} "
-                        f"cores (limit {limit:.2f})")
+        warnings.append(
+            f"busy machine: the 1-minute load average was {load_start[0]:.2f} at the start on {cores} "
+            f"cores (limit {limit:.2f})"
+        )
     if others_share is not None and others_share > BUSY_CPU_SHARE:
         end = f"; 1-minute load at the end {load_end[0]:.2f}" if load_end else ""
-        warnings.append(f"busy machine: other processes took {others_share:.0%} of the CPU time while the rows ran "
-                        f"(limit {BUSY_CPU_SHARE:.0%}){end}")
+        warnings.append(
+            f"busy machine: other processes took {others_share:.0%} of the CPU time while the rows ran "
+            f"(limit {BUSY_CPU_SHARE:.0%}){end}"
+        )
     elif others_share is None and load_end and load_end[0] > limit + cores:
         # No /proc/stat: the end load holds this run's own workers (up to `cores` runnable threads) on top.
-        warnings.append(f"busy machine: the 1-minute load average was {load_end[0]:.2f} at the end on {cores} cores "
-                        f"(limit {limit + cores:.2f} with this run's own workers)")
+        warnings.append(
+            f"busy machine: the 1-minute load average was {load_end[0]:.2f} at the end on {cores} cores "
+            f"(limit {limit + cores:.2f} with this run's own workers)"
+        )
     return warnings
 
 
@@ -677,8 +804,10 @@ def judge_rows(rows: list[dict]) -> list[str]:
     flagged = [r for r in rows if is_artefact(r.get("efficiency"))]
     if not flagged:
         return []
-    return [f"efficiency above {ARTEFACT_EFFICIENCY:.0%} (a measurement artefact, not a result) in "
-            + ", ".join(f"{r['row']} ({r['efficiency']:.0%})" for r in flagged)]
+    return [
+        f"efficiency above {ARTEFACT_EFFICIENCY:.0%} (a measurement artefact, not a result) in "
+        + ", ".join(f"{r['row']} ({r['efficiency']:.0%})" for r in flagged)
+    ]
 
 
 def exit_code(warnings: list[str], strict: bool) -> int:
@@ -729,43 +858,62 @@ def markdown(meta: dict, rows: list[dict]) -> str:
     warnings = meta.get("warnings") or []
     lines = [f"WARNING: this run cannot be trusted: {'; '.join(warnings)}.", ""] if warnings else []
     if "peak_start" in meta:
-        peaks = f"Matmul peak (GFLOP/s) before the rows: {fmt_peak(meta['peak_start'])}; after: {fmt_peak(meta.get('peak_end'))}."
+        peaks = (
+            f"Matmul peak (GFLOP/s) before the rows: {fmt_peak(meta['peak_start'])}; "
+            f"after: {fmt_peak(meta.get('peak_end'))}."
+        )
     else:
         peaks = f"Matmul peak in this run: {fmt_peak(meta['peak'])} GFLOP/s."
     share = meta.get("others_cpu_share")
     others = f" Other processes' share of the CPU during the rows: {share:.0%}." if isinstance(share, float) else ""
-    lines += [f"Machine: {meta['machine']}. {peaks} Load average (1/5/15 min) at start {fmt_load(meta['load_start'])}, "
-              f"at end {fmt_load(meta['load_end'])}.{others} Mode: {meta['mode']}, {meta['env_id']}, {meta['date']}.", "",
-              "| script | encoder | switches | env-only | learner-only | bound | end-to-end | steady | efficiency "
-              "| GFLOP/step | GFLOP/s | % peak | peak RSS MB |",
-              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines += [
+        f"Machine: {meta['machine']}. {peaks} Load average (1/5/15 min) at start {fmt_load(meta['load_start'])}, "
+        f"at end {fmt_load(meta['load_end'])}.{others} Mode: {meta['mode']}, {meta['env_id']}, {meta['date']}.",
+        "",
+        "| script | encoder | switches | env-only | learner-only | bound | end-to-end | steady | efficiency "
+        "| GFLOP/step | GFLOP/s | % peak | peak RSS MB |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for r in rows:
         head = f"| {r['module']}.py | {r['encoder']} | {r['switches']} "
         if r.get("status"):
             lines.append(head + f"| {r['status']} |" + " |" * 9)  # 13 columns
             continue
-        lines.append(head + f"| {fmt(r.get('env_sps'))} | {fmt(r.get('learner_sps'))} | {fmt(r.get('bound_sps'))} "
-                     f"| {fmt(r.get('e2e_sps'))} | {fmt(r.get('e2e_steady_sps'))} | {efficiency_text(r.get('efficiency'))} "
-                     f"| {fmt(r.get('flops_per_step', 0) / 1e9, '{:.3f}')} "
-                     f"| {fmt(r.get('gflops'), '{:,.1f}')} | {fmt(r.get('peak_share'), '{:.0%}')} "
-                     f"| {fmt(r.get('peak_rss_mb'))} |")
-    lines += ["", "Agent steps/s (Atari frames/s = 4x). bound = 1 / (1/env-only + 1/learner-only); efficiency = "
-              "end-to-end / bound; GFLOP/s and % peak from end-to-end. PQN's end-to-end is cumulative from the "
-              "loop's start (with --compile, compilation included); steady leaves the first update out. Errors, "
-              "where any, follow the table."]
+        lines.append(
+            head + f"| {fmt(r.get('env_sps'))} | {fmt(r.get('learner_sps'))} | {fmt(r.get('bound_sps'))} "
+            f"| {fmt(r.get('e2e_sps'))} | {fmt(r.get('e2e_steady_sps'))} | {efficiency_text(r.get('efficiency'))} "
+            f"| {fmt(r.get('flops_per_step', 0) / 1e9, '{:.3f}')} "
+            f"| {fmt(r.get('gflops'), '{:,.1f}')} | {fmt(r.get('peak_share'), '{:.0%}')} "
+            f"| {fmt(r.get('peak_rss_mb'))} |"
+        )
+    lines += [
+        "",
+        "Agent steps/s (Atari frames/s = 4x). bound = 1 / (1/env-only + 1/learner-only); efficiency = "
+        "end-to-end / bound; GFLOP/s and % peak from end-to-end. PQN's end-to-end is cumulative from the "
+        "loop's start (with --compile, compilation included); steady leaves the first update out. Errors, "
+        "where any, follow the table.",
+    ]
     if any(is_artefact(r.get("efficiency")) for r in rows):
-        lines.append(f"\n\\* Above {ARTEFACT_EFFICIENCY:.0%}: end-to-end beat the bound of its own parts, which a "
-                     "loop doing both cannot; a measurement artefact (the parts and the run were timed under "
-                     "different conditions), not a result.")
+        lines.append(
+            f"\n\\* Above {ARTEFACT_EFFICIENCY:.0%}: end-to-end beat the bound of its own parts, which a "
+            "loop doing both cannot; a measurement artefact (the parts and the run were timed under "
+            "different conditions), not a result."
+        )
     lines += [f"- {r['row']}: {r['error']}" for r in rows if r.get("error")]
     return "\n".join(lines)
 
 
 def progress(row: dict) -> str:
-    return (f"{row['row']}: " + ", ".join(f"{k} {row[k]:,.1f}" for k in ("env_sps", "learner_sps", "bound_sps", "e2e_sps",
-                                                                        "e2e_steady_sps") if row.get(k) is not None)
-            + (f", efficiency {efficiency_text(row['efficiency'])}" if "efficiency" in row else "")
-            + (f"  [{row['error']}]" if "error" in row else ""))
+    return (
+        f"{row['row']}: "
+        + ", ".join(
+            f"{k} {row[k]:,.1f}"
+            for k in ("env_sps", "learner_sps", "bound_sps", "e2e_sps", "e2e_steady_sps")
+            if row.get(k) is not None
+        )
+        + (f", efficiency {efficiency_text(row['efficiency'])}" if "efficiency" in row else "")
+        + (f"  [{row['error']}]" if "error" in row else "")
+    )
 
 
 def row_limits(rows: list[str], row_timeout: list[float] | None) -> list[float | None]:
@@ -785,7 +933,9 @@ def plan(rows: list[str], limits: list[float | None], budget: float | None) -> l
     case (its end is when it would have ended) and runs when the ones before it end early."""
     peak = PEAK_S if budget is not None else None
     steps, end = [], 0.0
-    for name, limit in [("matmul peak before the rows", peak)] + list(zip(rows, limits)) + [("matmul peak after the rows", peak)]:
+    for name, limit in (
+        [("matmul peak before the rows", peak)] + list(zip(rows, limits)) + [("matmul peak after the rows", peak)]
+    ):
         step = dict(name=name, limit=limit, end=end + limit if limit is not None and end is not None else None)
         if name in rows and budget is not None:
             step["fits"] = step["end"] + PEAK_S <= budget
@@ -796,13 +946,17 @@ def plan(rows: list[str], limits: list[float | None], budget: float | None) -> l
 
 
 def plan_text(steps: list[dict], budget: float | None) -> str:
-    lines = [f"speed.py plan: {len(steps) - 2} rows, budget {budget:.0f} s" if budget is not None
-             else f"speed.py plan: {len(steps) - 2} rows, no budget"]
+    lines = [
+        f"speed.py plan: {len(steps) - 2} rows, budget {budget:.0f} s"
+        if budget is not None
+        else f"speed.py plan: {len(steps) - 2} rows, no budget"
+    ]
     for step in steps:
         limit = f"limit {step['limit']:>4.0f} s" if step["limit"] is not None else "no limit"
         end = f"ends by {step['end']:>4.0f} s" if step["end"] is not None else "ends when done"
-        fits = {True: ", fits", False: ": does not fit, so skipped unless the rows before it end early",
-                None: ""}[step.get("fits")]
+        fits = {True: ", fits", False: ": does not fit, so skipped unless the rows before it end early", None: ""}[
+            step.get("fits")
+        ]
         lines.append(f"  {step['name']:<34} {limit}, {end}{fits}")
     return "\n".join(lines)
 
@@ -822,22 +976,38 @@ def stop(_signum, _frame):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true", help="under 3 minutes: fewer rows, shorter rollouts and runs")
     parser.add_argument("--rows", nargs="+", help=f"rows as script:encoder:switches (default: {' '.join(FULL_ROWS)})")
     parser.add_argument("--env-id", default="Breakout-v5")
-    parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
-                        help="where the learner and end-to-end runs compute (auto: the GPU when torch sees one)")
-    parser.add_argument("--strict", action="store_true",
-                        help=f"exit {STRICT_EXIT} when the run cannot be trusted (the table's WARNING line)")
+    parser.add_argument(
+        "--device",
+        choices=["auto", "cpu", "cuda"],
+        default="auto",
+        help="where the learner and end-to-end runs compute (auto: the GPU when torch sees one)",
+    )
+    parser.add_argument(
+        "--strict",
+        action="store_true",
+        help=f"exit {STRICT_EXIT} when the run cannot be trusted (the table's WARNING line)",
+    )
     parser.add_argument("--json", default=str(ROOT / "benchmarks" / "speed.json"), help="where the results go")
     parser.add_argument("--markdown", default=str(ROOT / "benchmarks" / "speed.md"), help="where the table goes")
     parser.add_argument("--timeout", type=float, default=1200, help="seconds for any one measurement")
-    parser.add_argument("--row-timeout", type=float, nargs="+",
-                        help="seconds for each row's measurements together: one value, or one per row")
-    parser.add_argument("--budget", type=float, help="seconds for the whole run: rows that cannot end within it are not run")
-    parser.add_argument("--plan", action="store_true", help="print the order, the limits and what fits the budget; measure nothing")
+    parser.add_argument(
+        "--row-timeout",
+        type=float,
+        nargs="+",
+        help="seconds for each row's measurements together: one value, or one per row",
+    )
+    parser.add_argument(
+        "--budget", type=float, help="seconds for the whole run: rows that cannot end within it are not run"
+    )
+    parser.add_argument(
+        "--plan", action="store_true", help="print the order, the limits and what fits the budget; measure nothing"
+    )
     parser.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     parser.add_argument("--spec", default="{}", help=argparse.SUPPRESS)
     opts = parser.parse_args()
@@ -875,10 +1045,18 @@ def main():
             peak_errors.append(f"the matmul peak {when} the rows was not measured ({e})")
             print(f"warning: {peak_errors[-1]}", flush=True)
             return {}
+
     cores = os.cpu_count() or 1
-    meta = dict(machine=machine(device), device=device, load_start=fmt_load(load_start), load_avg_start=load_start,
-                mode="quick" if opts.quick else "full", env_id=opts.env_id, date=time.strftime("%Y-%m-%d %H:%M"),
-                sizes=dataclasses.asdict(sizes))
+    meta = dict(
+        machine=machine(device),
+        device=device,
+        load_start=fmt_load(load_start),
+        load_avg_start=load_start,
+        mode="quick" if opts.quick else "full",
+        env_id=opts.env_id,
+        date=time.strftime("%Y-%m-%d %H:%M"),
+        sizes=dataclasses.asdict(sizes),
+    )
     early = judge_conditions({}, None, load_start, None, cores, None)
     if early:
         print(f"warning: {early[0]}", flush=True)
@@ -895,7 +1073,9 @@ def main():
                 print(f"{spec['row']}: not present", flush=True)
                 continue
             if limit is not None and left() < limit + PEAK_S:
-                row["status"] = f"not run (time: {max(left(), 0):.0f} s of the budget left, the row's limit is {limit:.0f} s)"
+                row["status"] = (
+                    f"not run (time: {max(left(), 0):.0f} s of the budget left, the row's limit is {limit:.0f} s)"
+                )
                 print(f"{spec['row']}: {row['status']}", flush=True)
                 continue
             row_end = time.time() + limit if limit is not None else float("inf")
@@ -929,8 +1109,11 @@ def main():
         measured = {r["row"] for r in rows}
         if rows and not any(k in rows[-1] for k in ("status", "error", "efficiency")):
             rows[-1]["error"] = "stopped (SIGTERM) while measuring"
-        rows += [dict(s, switches=s["row"].split(":", 2)[2], status="not run (stopped)") for s in specs
-                 if s["row"] not in measured]
+        rows += [
+            dict(s, switches=s["row"].split(":", 2)[2], status="not run (stopped)")
+            for s in specs
+            if s["row"] not in measured
+        ]
         stopped = f"the run was stopped (SIGTERM) after {sum('efficiency' in r for r in rows)} of {len(specs)} rows"
         stopped += "; the peak after the rows was not measured" if "peak_start" in meta else "; no peak was measured"
         print(f"warning: {stopped}", flush=True)
@@ -940,11 +1123,17 @@ def main():
         if "gflops" in row and meta["peak"]:
             row["peak_share"] = row["gflops"] / peak_for(meta["peak"], row["precision"])
     load_end = load_average()
-    meta.update(load_end=fmt_load(load_end), load_avg_end=load_end,
-                others_cpu_share=others_cpu_share(cpu_start, cpu_sample()))
-    meta["warnings"] = (judge_conditions(meta["peak_start"], meta.get("peak_end"), load_start, load_end, cores,
-                                         meta["others_cpu_share"]) + judge_rows(rows) + ([stopped] if stopped else [])
-                        + peak_errors)
+    meta.update(
+        load_end=fmt_load(load_end), load_avg_end=load_end, others_cpu_share=others_cpu_share(cpu_start, cpu_sample())
+    )
+    meta["warnings"] = (
+        judge_conditions(
+            meta["peak_start"], meta.get("peak_end"), load_start, load_end, cores, meta["others_cpu_share"]
+        )
+        + judge_rows(rows)
+        + ([stopped] if stopped else [])
+        + peak_errors
+    )
     meta["trusted"] = not meta["warnings"]
     meta["duration_s"] = time.time() - started
     table = markdown(meta, rows)
@@ -953,8 +1142,10 @@ def main():
     pathlib.Path(opts.markdown).write_text(table + "\n")
     code = exit_code(meta["warnings"], opts.strict)
     if code:
-        print(f"error: --strict: this run cannot be trusted ({len(meta['warnings'])} warning(s), the table's first line)",
-              file=sys.stderr)
+        print(
+            f"error: --strict: this run cannot be trusted ({len(meta['warnings'])} warning(s), the table's first line)",
+            file=sys.stderr,
+        )
     sys.exit(code)
 
 

@@ -16,6 +16,7 @@ them with its seed before it acts. This measures, in one process (the last row i
   (printed once the envs and the network are built) and to its end (one update; it saves nothing).
 Only ratios within one run mean much on a shared machine; the load average is printed beside them.
 """
+
 import argparse
 import os
 import statistics
@@ -55,7 +56,16 @@ def import_seconds() -> float:
 
 def script_seconds(env_id: str) -> tuple[float, float]:
     """Seconds to the script's first line and to its exit, for a one-update run."""
-    cmd = [sys.executable, str(ROOT / "pqn_hadamax.py"), "--env-id", env_id, "--total-timesteps", "4096", "--exp-name", "startup"]
+    cmd = [
+        sys.executable,
+        str(ROOT / "pqn_hadamax.py"),
+        "--env-id",
+        env_id,
+        "--total-timesteps",
+        "4096",
+        "--exp-name",
+        "startup",
+    ]
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=tempfile.gettempdir(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     first = None
@@ -79,14 +89,17 @@ def main():
     rows = [("import pqn_hadamax", import_seconds(), "")]
 
     sys.path.insert(0, str(ROOT))
-    import pqn_hadamax as pqn
     from ale_py import ALEInterface, LoggerMode, roms
     from ale_py.vector_env import AtariVectorEnv
+
+    import pqn_hadamax as pqn
 
     rom, n = pqn.atari_rom(args.env_id), args.num_envs
     ALEInterface.setLoggerMode(LoggerMode.Error)
     loads = [timed(lambda: ALEInterface().loadROM(roms.get_rom_path(rom))) for _ in range(5)]
-    rows.append(("one ALEInterface loadROM (median of 5)", statistics.median(loads), "per env, twice: built, then seeded"))
+    rows.append(
+        ("one ALEInterface loadROM (median of 5)", statistics.median(loads), "per env, twice: built, then seeded")
+    )
 
     holder = {}
     build = timed(lambda: holder.setdefault("envs", pqn.VecEnv(args.env_id, n, 1, relaunch=pqn.RELAUNCH)))
@@ -124,11 +137,21 @@ def main():
             t.join()
 
     both = timed(overlapped)
-    rows.append((f"{args.chunks} vector envs, each reset while the next is built", both,
-                 f"against {build + seeded:.2f} s for one vector's build + reset"))
+    rows.append(
+        (
+            f"{args.chunks} vector envs, each reset while the next is built",
+            both,
+            f"against {build + seeded:.2f} s for one vector's build + reset",
+        )
+    )
     first_line, total = script_seconds(args.env_id)
-    rows.append((f"pqn_hadamax.py --env-id {args.env_id} --total-timesteps 4096: to its first line", first_line,
-                 f"{total:.1f} s to its end"))
+    rows.append(
+        (
+            f"pqn_hadamax.py --env-id {args.env_id} --total-timesteps 4096: to its first line",
+            first_line,
+            f"{total:.1f} s to its end",
+        )
+    )
     load_end = os.getloadavg()
 
     lines = [

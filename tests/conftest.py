@@ -46,7 +46,9 @@ for folder, flags in cases:
         try:
             runpy.run_path(script, run_name="__main__")
         except SystemExit as e:
-            code = e.code if isinstance(e.code, int) else (0 if e.code is None else (print(e.code, file=sys.stderr) or 1))
+            code = e.code if isinstance(e.code, int) else 0 if e.code is None else 1
+            if not isinstance(e.code, int) and e.code is not None:
+                print(e.code, file=sys.stderr)
         except BaseException:
             traceback.print_exc()
             code = 1
@@ -70,12 +72,22 @@ def run_script_many(script: str, flag_sets: list[list[str]], cwd: pathlib.Path, 
     for i, flags in enumerate(flag_sets):
         (cwd / str(i)).mkdir(parents=True)
         folders.append([str(cwd / str(i)), list(flags)])
-    subprocess.run([sys.executable, "-c", _FORKED_RUNS], input=json.dumps([str(ROOT / script), folders, timeout]),
-                   text=True, check=True, timeout=30 + timeout * len(folders))
-    return [subprocess.CompletedProcess([script, *flags], int((pathlib.Path(f) / "code.txt").read_text()),
-                                        (pathlib.Path(f) / "stdout.txt").read_text(),
-                                        (pathlib.Path(f) / "stderr.txt").read_text())
-            for f, flags in folders]
+    subprocess.run(
+        [sys.executable, "-c", _FORKED_RUNS],
+        input=json.dumps([str(ROOT / script), folders, timeout]),
+        text=True,
+        check=True,
+        timeout=30 + timeout * len(folders),
+    )
+    return [
+        subprocess.CompletedProcess(
+            [script, *flags],
+            int((pathlib.Path(f) / "code.txt").read_text()),
+            (pathlib.Path(f) / "stdout.txt").read_text(),
+            (pathlib.Path(f) / "stderr.txt").read_text(),
+        )
+        for f, flags in folders
+    ]
 
 
 def read_run(cwd: pathlib.Path) -> tuple[pathlib.Path, dict[str, list[tuple[int, float]]]]:
@@ -100,17 +112,23 @@ def load_args(run_dir: pathlib.Path) -> dict:
 # the full suite has.
 QUICK_LEARNING_RUN = "tests/test_pqn.py::test_pqn_learns_cartpole"
 NOT_QUICK_FILES = {"test_reliability.py", "test_speed_switches.py"}
-NOT_QUICK_TESTS = {"test_script_runs_alone_in_an_empty_folder", "test_sweep_with_pqn_hadamax_on_cartpole",
-                   "test_atari_games_end_and_are_logged_as_whole_games", "test_several_envs_give_the_same_number_of_updates",
-                   "test_a_killed_run_resumes_to_the_same_weights_and_replay_memory",
-                   "test_a_reloaded_model_and_checkpoint_replay_the_runs_final_evaluation"}
+NOT_QUICK_TESTS = {
+    "test_script_runs_alone_in_an_empty_folder",
+    "test_sweep_with_pqn_hadamax_on_cartpole",
+    "test_atari_games_end_and_are_logged_as_whole_games",
+    "test_several_envs_give_the_same_number_of_updates",
+    "test_a_killed_run_resumes_to_the_same_weights_and_replay_memory",
+    "test_a_reloaded_model_and_checkpoint_replay_the_runs_final_evaluation",
+}
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
         name = item.originalname if hasattr(item, "originalname") else item.name
         slow = item.get_closest_marker("slow") or item.get_closest_marker("long")
-        if item.nodeid == QUICK_LEARNING_RUN or not (slow or item.path.name in NOT_QUICK_FILES or name in NOT_QUICK_TESTS):
+        if item.nodeid == QUICK_LEARNING_RUN or not (
+            slow or item.path.name in NOT_QUICK_FILES or name in NOT_QUICK_TESTS
+        ):
             item.add_marker(pytest.mark.quick)
 
 
@@ -122,7 +140,9 @@ def root() -> pathlib.Path:
 def refusal(proc: subprocess.CompletedProcess, skip_warnings: bool = False) -> str:
     """The one line a refused run prints: asserts a non-zero exit, no traceback and a single `error:` line."""
     assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip() and not (skip_warnings and line.startswith("warning"))]
+    lines = [
+        line for line in proc.stderr.splitlines() if line.strip() and not (skip_warnings and line.startswith("warning"))
+    ]
     assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
     return lines[0]
 
@@ -145,8 +165,13 @@ def cartpole_returns(script: str, flags: list[str], cwd: pathlib.Path, timeout: 
 
 def kill_after_first_checkpoint(script: str, flags: list[str], cwd: pathlib.Path) -> pathlib.Path:
     """Starts a run and SIGKILLs it as soon as it reports its first checkpoint; returns that checkpoint."""
-    proc = subprocess.Popen([sys.executable, str(ROOT / script), *flags], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / script), *flags],
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
     path = None
     for line in proc.stdout:
         if line.startswith("checkpoint saved to"):

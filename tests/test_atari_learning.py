@@ -17,6 +17,7 @@ from conftest import read_run, run_script
 
 pytestmark = pytest.mark.long
 
+
 def atari_run(request, tmp_path, script: str, flags: list[str], hours: float) -> dict[str, list[float]]:
     """Trains script with flags (in ATARI_RUNS_DIR/<test name> when it is set); its whole-game returns by tag."""
     cwd = pathlib.Path(os.environ["ATARI_RUNS_DIR"]) / request.node.name if "ATARI_RUNS_DIR" in os.environ else tmp_path
@@ -26,8 +27,12 @@ def atari_run(request, tmp_path, script: str, flags: list[str], hours: float) ->
     run_script(script, *flags, "--seed", "1", "--save-model", cwd=cwd, timeout=hours * 3600)
     _, scalars = read_run(cwd)
     returns = {tag: [v for _, v in points] for tag, points in scalars.items() if tag.endswith("episodic_return")}
-    print(f"{script} {' '.join(flags)}: " + ", ".join(
-        f"{tag} {np.mean(v[-100:]):.1f} over the last {min(len(v), 100)}" for tag, v in sorted(returns.items())))
+    print(
+        f"{script} {' '.join(flags)}: "
+        + ", ".join(
+            f"{tag} {np.mean(v[-100:]):.1f} over the last {min(len(v), 100)}" for tag, v in sorted(returns.items())
+        )
+    )
     return returns
 
 
@@ -36,9 +41,24 @@ def test_nature_pqn_learns_breakout_in_500k_steps(request, tmp_path):
     itself (its greedy games score the same 9.9 with the relaunch switched off), so the relaunch is
     guarded by tests/test_envs.py. A λ-return without its done mask fails it (3.2 and 4.5); one that
     bootstraps from q_max[t] instead of q_max[t + 1] passes (9.9 and 11.1) and is left to test_pqn.py."""
-    returns = atari_run(request, tmp_path, "pqn_hadamax.py",
-                        ["--env-id", "Breakout-v5", "--encoder", "nature", "--precision", "bf16",
-                         "--total-timesteps", "500000", "--exp-name", "pqn_500k"], hours=1)
+    returns = atari_run(
+        request,
+        tmp_path,
+        "pqn_hadamax.py",
+        [
+            "--env-id",
+            "Breakout-v5",
+            "--encoder",
+            "nature",
+            "--precision",
+            "bf16",
+            "--total-timesteps",
+            "500000",
+            "--exp-name",
+            "pqn_500k",
+        ],
+        hours=1,
+    )
     # measured (seed 1): 6.4 over the last 100 training games, 9.9 over the 10 greedy games of the final
     # evaluation; random play scores 1.7
     assert np.mean(returns["charts/episodic_return"][-100:]) >= 4
@@ -49,9 +69,24 @@ def test_nature_pqn_learns_pong_in_2m_steps(request, tmp_path):
     """About 31 minutes. Pong's scores run from -21 to 21, so the thresholds sit half-way between random
     play and the measured scores rather than at half the scores. The q_max[t] λ-return bug passes it too
     (12.8 and 9.3, taking off about 450k steps later)."""
-    returns = atari_run(request, tmp_path, "pqn_hadamax.py",
-                        ["--env-id", "Pong-v5", "--encoder", "nature", "--precision", "bf16",
-                         "--total-timesteps", "2000000", "--exp-name", "pqn_2M"], hours=2)
+    returns = atari_run(
+        request,
+        tmp_path,
+        "pqn_hadamax.py",
+        [
+            "--env-id",
+            "Pong-v5",
+            "--encoder",
+            "nature",
+            "--precision",
+            "bf16",
+            "--total-timesteps",
+            "2000000",
+            "--exp-name",
+            "pqn_2M",
+        ],
+        hours=2,
+    )
     # measured (seed 1): 14.8 over the last 100 training games, 18.8 over the 10 greedy games of the final
     # evaluation; random play scores -20.7, and the run stayed below -19 until about 950k steps
     assert np.mean(returns["charts/episodic_return"][-100:]) >= -3
@@ -60,9 +95,13 @@ def test_nature_pqn_learns_pong_in_2m_steps(request, tmp_path):
 
 def test_hadamax_pqn_learns_breakout_in_500k_steps(request, tmp_path):
     """About 80 minutes: the Nature test's run with the Hadamax encoder."""
-    returns = atari_run(request, tmp_path, "pqn_hadamax.py",
-                        ["--env-id", "Breakout-v5", "--precision", "bf16", "--total-timesteps", "500000",
-                         "--exp-name", "pqn_500k"], hours=3)
+    returns = atari_run(
+        request,
+        tmp_path,
+        "pqn_hadamax.py",
+        ["--env-id", "Breakout-v5", "--precision", "bf16", "--total-timesteps", "500000", "--exp-name", "pqn_500k"],
+        hours=3,
+    )
     # measured (seed 1): 51.1 and 71.2, where the Nature CNN made 6.4 and 9.9; the thresholds sit far above
     # the latter, so an encoder that learns no better than the Nature CNN here fails
     assert np.mean(returns["charts/episodic_return"][-100:]) >= 25
@@ -73,10 +112,26 @@ def test_nature_dqn_learns_breakout_in_300k_steps(request, tmp_path):
     """About 36 minutes (the run in docs/results.md took 43 with its replay checkpoints). CleanRL's DQN and network;
     learning starts at 20,000 steps instead of 80,000, and epsilon reaches 0.01 at 60,000 steps (20% of
     the run) instead of 10% of 10M."""
-    returns = atari_run(request, tmp_path, "dqn_hadamax.py",
-                        ["--env-id", "Breakout-v5", "--encoder", "nature", "--total-timesteps", "300000",
-                         "--learning-starts", "20000", "--exploration-fraction", "0.2", "--exp-name", "dqn_300k"],
-                        hours=2)
+    returns = atari_run(
+        request,
+        tmp_path,
+        "dqn_hadamax.py",
+        [
+            "--env-id",
+            "Breakout-v5",
+            "--encoder",
+            "nature",
+            "--total-timesteps",
+            "300000",
+            "--learning-starts",
+            "20000",
+            "--exploration-fraction",
+            "0.2",
+            "--exp-name",
+            "dqn_300k",
+        ],
+        hours=2,
+    )
     # measured (seed 1): 20.0 over the last 100 training games, 26.2 over the 10 games of the final
     # evaluation (epsilon 0.01); random play scores 1.7
     assert np.mean(returns["charts/episodic_return"][-100:]) >= 10

@@ -81,10 +81,17 @@ def test_each_script_builds_its_reference_s_nature_cnn():
     import pathlib
 
     root = pathlib.Path(__file__).resolve().parent.parent
-    for script, layer_norm in (("pqn_hadamax.py", True), ("dqn_hadamax.py", False), ("c51_hadamax.py", False),
-                               ("rainbow_hadamax.py", False)):
-        calls = [node for node in ast.walk(ast.parse((root / script).read_text()))
-                 if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "make_encoder"]
+    for script, layer_norm in (
+        ("pqn_hadamax.py", True),
+        ("dqn_hadamax.py", False),
+        ("c51_hadamax.py", False),
+        ("rainbow_hadamax.py", False),
+    ):
+        calls = [
+            node
+            for node in ast.walk(ast.parse((root / script).read_text()))
+            if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "make_encoder"
+        ]
         assert calls, script
         for call in calls:
             given = {k.arg: k.value.value for k in call.keywords if k.arg == "nature_layer_norm"}

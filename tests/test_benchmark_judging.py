@@ -31,6 +31,7 @@ def test_the_machine_line_names_the_instruction_sets_sweep_py_records(monkeypatc
     "AMD EPYC" (one with AVX-512 and native bf16, one with AVX2 only) are told apart by their flags."""
     sys.path.insert(0, str(ROOT / "tools"))
     import sweep
+
     monkeypatch.setattr(sweep, "machine", lambda: {"cpu": "AMD EPYC", "cores": 2, "flags": ["avx2", "avx512_bf16"]})
     assert speed.cpu() == "AMD EPYC (avx2, avx512_bf16), 2 cores"
     assert speed.machine().startswith("AMD EPYC (avx2, avx512_bf16), 2 cores, torch " + torch.__version__)
@@ -87,7 +88,9 @@ def test_others_cpu_share_from_samples():
     # 10 s on 2 CPUs = 20 CPU s; the machine was busy 16 s of which 6 were this run's: others took 10 of 20.
     assert speed.others_cpu_share(start, dict(wall=110.0, machine=1016.0, cpus=2, own=56.0)) == pytest.approx(0.5)
     assert speed.others_cpu_share(start, dict(wall=110.0, machine=1006.0, cpus=2, own=56.5)) == 0.0  # tick rounding
-    assert speed.others_cpu_share(dict(start, machine=None), dict(wall=110.0, machine=None, cpus=None, own=56.0)) is None
+    assert (
+        speed.others_cpu_share(dict(start, machine=None), dict(wall=110.0, machine=None, cpus=None, own=56.0)) is None
+    )
     sample = speed.cpu_sample()  # the real reading has the fields the judge needs
     assert set(sample) == {"wall", "machine", "cpus", "own"} and sample["own"] > 0
 
@@ -97,10 +100,18 @@ def test_efficiency_above_110_percent_is_an_artefact():
     assert speed.efficiency_text(1.10) == "110%"  # the limit itself is a result
     assert speed.efficiency_text(1.18) == "118%*"
     assert speed.efficiency_text(None) == "–"
-    rows = [dict(row="pqn:hadamax:fp32", efficiency=10.76), dict(row="pqn:nature:fp32", efficiency=0.9),
-            dict(row="dqn:nature:fp32", efficiency=20.69), dict(row="c51:nature:fp32", status="not present")]
+    rows = [
+        dict(row="pqn:hadamax:fp32", efficiency=10.76),
+        dict(row="pqn:nature:fp32", efficiency=0.9),
+        dict(row="dqn:nature:fp32", efficiency=20.69),
+        dict(row="c51:nature:fp32", status="not present"),
+    ]
     (warning,) = speed.judge_rows(rows)
-    assert "measurement artefact" in warning and "pqn:hadamax:fp32 (1076%)" in warning and "dqn:nature:fp32 (2069%)" in warning
+    assert (
+        "measurement artefact" in warning
+        and "pqn:hadamax:fp32 (1076%)" in warning
+        and "dqn:nature:fp32 (2069%)" in warning
+    )
     assert "pqn:nature:fp32" not in warning
     assert speed.judge_rows(rows[1:2]) == []
 
@@ -112,19 +123,40 @@ def test_strict_exit_code():
 
 
 def table_row(**extra):
-    row = dict(speed.parse_row("pqn:hadamax:fp32"), switches="fp32", env_sps=3000.0, learner_sps=1000.0,
-               bound_sps=750.0, e2e_sps=700.0, e2e_steady_sps=720.0, efficiency=0.93, flops_per_step=2.2e9, gflops=198.0, peak_share=0.4,
-               peak_rss_mb=1500.0)
+    row = dict(
+        speed.parse_row("pqn:hadamax:fp32"),
+        switches="fp32",
+        env_sps=3000.0,
+        learner_sps=1000.0,
+        bound_sps=750.0,
+        e2e_sps=700.0,
+        e2e_steady_sps=720.0,
+        efficiency=0.93,
+        flops_per_step=2.2e9,
+        gflops=198.0,
+        peak_share=0.4,
+        peak_rss_mb=1500.0,
+    )
     return row | extra
 
 
 def test_the_table_says_so_in_its_first_line():
-    meta = dict(machine="test machine", peak_start=PEAK, peak_end={"fp32": 40.0, "bf16": 390.0}, peak=PEAK,
-                load_start="1.95 1.20 0.60", load_end="2.00 1.50 1.00", others_cpu_share=0.3, mode="quick",
-                env_id="Breakout-v5", date="today")
+    meta = dict(
+        machine="test machine",
+        peak_start=PEAK,
+        peak_end={"fp32": 40.0, "bf16": 390.0},
+        peak=PEAK,
+        load_start="1.95 1.20 0.60",
+        load_end="2.00 1.50 1.00",
+        others_cpu_share=0.3,
+        mode="quick",
+        env_id="Breakout-v5",
+        date="today",
+    )
     rows = [table_row(efficiency=1.18), table_row(row="pqn:nature:fp32", module="pqn_hadamax", encoder="nature")]
-    meta["warnings"] = speed.judge_conditions(PEAK, meta["peak_end"], [1.95, 1.2, 0.6], [2.0, 1.5, 1.0], 2, 0.3) \
-        + speed.judge_rows(rows)
+    meta["warnings"] = speed.judge_conditions(
+        PEAK, meta["peak_end"], [1.95, 1.2, 0.6], [2.0, 1.5, 1.0], 2, 0.3
+    ) + speed.judge_rows(rows)
     lines = speed.markdown(meta, rows).splitlines()
     assert lines[0].startswith("WARNING: this run cannot be trusted: the fp32 matmul peak was 100 GFLOP/s before")
     assert "1.95 at the start" in lines[0] and "30% of the CPU time" in lines[0] and "(118%)" in lines[0]
@@ -135,13 +167,32 @@ def test_the_table_says_so_in_its_first_line():
 
 
 def test_a_trusted_table_keeps_its_format():
-    meta = dict(machine="test machine", peak_start=PEAK, peak_end=PEAK, peak=PEAK, load_start="0.10 0.20 0.20",
-                load_end="1.90 1.00 0.50", others_cpu_share=0.01, mode="quick", env_id="Breakout-v5", date="today",
-                warnings=[])
-    table = speed.markdown(meta, [table_row(), table_row(row="dqn:nature:fp32", module="dqn_hadamax", encoder="nature",
-                                                         e2e_steady_sps=None), table_row(status="not run (time)")])
+    meta = dict(
+        machine="test machine",
+        peak_start=PEAK,
+        peak_end=PEAK,
+        peak=PEAK,
+        load_start="0.10 0.20 0.20",
+        load_end="1.90 1.00 0.50",
+        others_cpu_share=0.01,
+        mode="quick",
+        env_id="Breakout-v5",
+        date="today",
+        warnings=[],
+    )
+    table = speed.markdown(
+        meta,
+        [
+            table_row(),
+            table_row(row="dqn:nature:fp32", module="dqn_hadamax", encoder="nature", e2e_steady_sps=None),
+            table_row(status="not run (time)"),
+        ],
+    )
     assert table.startswith("Machine: test machine.") and "WARNING" not in table and "Above 110%" not in table
-    assert "| pqn_hadamax.py | hadamax | fp32 | 3,000 | 1,000 | 750 | 700 | 720 | 93% | 2.200 | 198.0 | 40% | 1,500 |" in table
+    assert (
+        "| pqn_hadamax.py | hadamax | fp32 | 3,000 | 1,000 | 750 | 700 | 720 | 93% | 2.200 | 198.0 | 40% | 1,500 |"
+        in table
+    )
     assert "| dqn_hadamax.py | nature | fp32 | 3,000 | 1,000 | 750 | 700 | – | 93% |" in table  # already steady
     header, rule, *_ = [line for line in table.splitlines() if line.startswith("|")]
     assert "| end-to-end | steady | efficiency |" in header
@@ -152,8 +203,19 @@ def test_a_trusted_table_keeps_its_format():
 # --------------------------------------------------------------------------------------------------
 # main() with fake workers: the warnings reach the JSON and --strict's exit status.
 # --------------------------------------------------------------------------------------------------
-def fake_run(monkeypatch, tmp_path, peaks, loads, busy_cpu_s, e2e_sps, strict, rows=("pqn:hadamax:fp32",),
-             stop_at=None, more_argv=(), timeouts=None):
+def fake_run(
+    monkeypatch,
+    tmp_path,
+    peaks,
+    loads,
+    busy_cpu_s,
+    e2e_sps,
+    strict,
+    rows=("pqn:hadamax:fp32",),
+    stop_at=None,
+    more_argv=(),
+    timeouts=None,
+):
     """speed.main() over fake measurements. peaks/loads: before and after; busy_cpu_s: CPU seconds the
     machine spent beyond this run's own over the 10 fake seconds of the run (2 CPUs); stop_at: the kind of
     worker call that gets SIGTERM; timeouts: a list that gets (kind, timeout) of every measurement.
@@ -177,6 +239,7 @@ def fake_run(monkeypatch, tmp_path, peaks, loads, busy_cpu_s, e2e_sps, strict, r
         return dict(learner_sps=1000.0, flops_per_step=1e9, act_share=0.5)
 
     monkeypatch.setattr(speed, "run_worker", worker)
+
     def e2e(spec, env_id, sizes, timeout, device="cpu"):
         timeouts.append(("e2e", timeout))
         return dict(e2e_sps=e2e_sps, e2e_steps=512, e2e_wall_s=1.0)
@@ -186,8 +249,22 @@ def fake_run(monkeypatch, tmp_path, peaks, loads, busy_cpu_s, e2e_sps, strict, r
     monkeypatch.setattr(speed, "cpu_sample", lambda: next(samples))
     monkeypatch.setattr(speed, "machine", lambda device="cpu": "fake machine")
     monkeypatch.setattr(speed.os, "cpu_count", lambda: 2)
-    argv = ["speed.py", "--quick", "--device", "cpu", "--rows", *rows, "--json", str(tmp_path / "s.json"),
-            "--markdown", str(tmp_path / "s.md")] + (["--strict"] if strict else []) + list(more_argv)
+    argv = (
+        [
+            "speed.py",
+            "--quick",
+            "--device",
+            "cpu",
+            "--rows",
+            *rows,
+            "--json",
+            str(tmp_path / "s.json"),
+            "--markdown",
+            str(tmp_path / "s.md"),
+        ]
+        + (["--strict"] if strict else [])
+        + list(more_argv)
+    )
     monkeypatch.setattr(sys, "argv", argv)
     handler = signal.getsignal(signal.SIGTERM)  # main() installs its own (and ignores SIGTERM once stopped)
     try:
@@ -199,8 +276,15 @@ def fake_run(monkeypatch, tmp_path, peaks, loads, busy_cpu_s, e2e_sps, strict, r
 
 
 def test_main_untrusted_strict_exits_non_zero(monkeypatch, tmp_path, capsys):
-    code, result, table = fake_run(monkeypatch, tmp_path, [PEAK, {"fp32": 40.0, "bf16": 400.0}],
-                                   [[1.9, 1.0, 0.5], [3.5, 2.0, 1.0]], busy_cpu_s=8.0, e2e_sps=590.0, strict=True)
+    code, result, table = fake_run(
+        monkeypatch,
+        tmp_path,
+        [PEAK, {"fp32": 40.0, "bf16": 400.0}],
+        [[1.9, 1.0, 0.5], [3.5, 2.0, 1.0]],
+        busy_cpu_s=8.0,
+        e2e_sps=590.0,
+        strict=True,
+    )
     assert code == speed.STRICT_EXIT
     meta, (row,) = result["meta"], result["rows"]
     assert meta["trusted"] is False and len(meta["warnings"]) == 4, meta["warnings"]
@@ -213,16 +297,24 @@ def test_main_untrusted_strict_exits_non_zero(monkeypatch, tmp_path, capsys):
 
 
 def test_main_untrusted_without_strict_still_records(monkeypatch, tmp_path):
-    code, result, table = fake_run(monkeypatch, tmp_path, [PEAK, PEAK], [[1.9, 1.0, 0.5], IDLE], busy_cpu_s=0.0,
-                                   e2e_sps=450.0, strict=False)
+    code, result, table = fake_run(
+        monkeypatch, tmp_path, [PEAK, PEAK], [[1.9, 1.0, 0.5], IDLE], busy_cpu_s=0.0, e2e_sps=450.0, strict=False
+    )
     assert code == 0 and result["meta"]["trusted"] is False
     (warning,) = result["meta"]["warnings"]
     assert "1.90 at the start" in warning and table.startswith("WARNING:")
 
 
 def test_main_trusted_strict_exits_zero(monkeypatch, tmp_path):
-    code, result, table = fake_run(monkeypatch, tmp_path, [PEAK, {"fp32": 95.0, "bf16": 410.0}],
-                                   [IDLE, [1.9, 1.0, 0.5]], busy_cpu_s=0.5, e2e_sps=450.0, strict=True)
+    code, result, table = fake_run(
+        monkeypatch,
+        tmp_path,
+        [PEAK, {"fp32": 95.0, "bf16": 410.0}],
+        [IDLE, [1.9, 1.0, 0.5]],
+        busy_cpu_s=0.5,
+        e2e_sps=450.0,
+        strict=True,
+    )
     assert code == 0 and result["meta"]["trusted"] is True and result["meta"]["warnings"] == []
     assert result["meta"]["peak"] == {"fp32": 100.0, "bf16": 410.0}  # % peak against the better of the two
     assert result["rows"][0]["peak_share"] == pytest.approx(1e9 * 450 / 1e9 / 100.0)
@@ -231,13 +323,25 @@ def test_main_trusted_strict_exits_zero(monkeypatch, tmp_path):
 
 def test_main_stopped_writes_what_it_measured(monkeypatch, tmp_path):
     rows = ("pqn:hadamax:fp32", "pqn:nature:fp32", "pqn:hadamax:bf16")
-    code, result, table = fake_run(monkeypatch, tmp_path, [PEAK], [IDLE, IDLE], busy_cpu_s=0.0, e2e_sps=450.0,
-                                   strict=True, rows=rows, stop_at="learner_pqn")
+    code, result, table = fake_run(
+        monkeypatch,
+        tmp_path,
+        [PEAK],
+        [IDLE, IDLE],
+        busy_cpu_s=0.0,
+        e2e_sps=450.0,
+        strict=True,
+        rows=rows,
+        stop_at="learner_pqn",
+    )
     assert code == speed.STRICT_EXIT
     first, second, third = result["rows"]
     assert first["efficiency"] == pytest.approx(0.9) and "stopped" in second["error"]
     assert third["status"] == "not run (stopped)"
-    assert "stopped (SIGTERM) after 1 of 3 rows; the peak after the rows was not measured" in result["meta"]["warnings"][-1]
+    assert (
+        "stopped (SIGTERM) after 1 of 3 rows; the peak after the rows was not measured"
+        in result["meta"]["warnings"][-1]
+    )
     assert "| pqn_hadamax.py | hadamax | bf16 | not run (stopped) |" in table
 
 
@@ -246,9 +350,18 @@ def test_main_under_a_budget_gives_each_row_its_limit_and_skips_what_cannot_end(
     the fake measurements take no time, so 65 s leave room for the first two rows (limit + closing peak)."""
     rows = ("pqn:hadamax:fp32", "pqn:nature:fp32", "pqn:hadamax:bf16")
     timeouts = []
-    code, result, table = fake_run(monkeypatch, tmp_path, [PEAK, PEAK], [IDLE, IDLE], busy_cpu_s=0.0, e2e_sps=450.0,
-                                   strict=False, rows=rows, timeouts=timeouts,
-                                   more_argv=["--row-timeout", "30", "40", "50", "--budget", "65", "--timeout", "35"])
+    code, result, table = fake_run(
+        monkeypatch,
+        tmp_path,
+        [PEAK, PEAK],
+        [IDLE, IDLE],
+        busy_cpu_s=0.0,
+        e2e_sps=450.0,
+        strict=False,
+        rows=rows,
+        timeouts=timeouts,
+        more_argv=["--row-timeout", "30", "40", "50", "--budget", "65", "--timeout", "35"],
+    )
     assert code == 0
     first, second, third = result["rows"]
     assert first["efficiency"] == pytest.approx(0.9) and second["efficiency"] == pytest.approx(0.9)
@@ -263,22 +376,41 @@ def test_main_under_a_budget_gives_each_row_its_limit_and_skips_what_cannot_end(
 
 
 def test_a_peak_that_fails_leaves_the_rows_measured(monkeypatch, tmp_path):
-    code, result, table = fake_run(monkeypatch, tmp_path, [RuntimeError("peak worker for the peak timed out after 20 s"),
-                                                          PEAK], [IDLE, IDLE], busy_cpu_s=0.0, e2e_sps=450.0, strict=True)
+    code, result, table = fake_run(
+        monkeypatch,
+        tmp_path,
+        [RuntimeError("peak worker for the peak timed out after 20 s"), PEAK],
+        [IDLE, IDLE],
+        busy_cpu_s=0.0,
+        e2e_sps=450.0,
+        strict=True,
+    )
     assert code == speed.STRICT_EXIT and result["rows"][0]["efficiency"] == pytest.approx(0.9)
-    assert result["meta"]["warnings"] == ["the matmul peak before the rows was not measured (peak worker for the peak "
-                                          "timed out after 20 s)"]
+    assert result["meta"]["warnings"] == [
+        "the matmul peak before the rows was not measured (peak worker for the peak timed out after 20 s)"
+    ]
     assert "before the rows: not measured; after: fp32 100, bf16 400" in table
 
 
 def test_plan_and_row_limits():
     steps = speed.plan(["a", "b", "c", "d"], [100.0, 50.0, 50.0, 10.0], budget=200.0)
-    assert [s["name"] for s in steps] == ["matmul peak before the rows", "a", "b", "c", "d", "matmul peak after the rows"]
+    assert [s["name"] for s in steps] == [
+        "matmul peak before the rows",
+        "a",
+        "b",
+        "c",
+        "d",
+        "matmul peak after the rows",
+    ]
     # c would end at 220: skipped in the worst case, so d starts at 170 and the closing peak ends at 200, the budget
     assert [s["end"] for s in steps] == [20.0, 120.0, 170.0, 220.0, 180.0, 200.0]
     assert [s.get("fits") for s in steps] == [None, True, True, False, True, None]
     text = speed.plan_text(steps, 200.0)
-    assert "budget 200 s" in text and "a" in text and "does not fit, so skipped unless the rows before it end early" in text
+    assert (
+        "budget 200 s" in text
+        and "a" in text
+        and "does not fit, so skipped unless the rows before it end early" in text
+    )
     assert [s["end"] for s in speed.plan(["a"], [None], budget=None)] == [None, None, None]
     assert speed.row_limits(["a", "b"], [30.0]) == [30.0, 30.0]
     assert speed.row_limits(["a", "b"], [30.0, 40.0]) == [30.0, 40.0] and speed.row_limits(["a"], None) == [None]
@@ -328,9 +460,16 @@ def test_cuda_flags_and_peak_lookup():
     autotuned = speed.parse_row("pqn:hadamax:tf32+autotune")
     assert autotuned["autotune"] and not autotuned["compile"]
     assert speed.row_flags(autotuned, "Pong-v5", "cuda")[-1] == "--no-torch-deterministic"
-    assert speed.script_args(speed.import_script("pqn_hadamax"), autotuned, "Pong-v5", speed.QUICK).torch_deterministic is False
-    assert speed.script_args(speed.import_script("pqn_hadamax"), speed.parse_row("pqn:nature:bf16"), "Pong-v5",
-                             speed.QUICK).torch_deterministic is True
+    assert (
+        speed.script_args(speed.import_script("pqn_hadamax"), autotuned, "Pong-v5", speed.QUICK).torch_deterministic
+        is False
+    )
+    assert (
+        speed.script_args(
+            speed.import_script("pqn_hadamax"), speed.parse_row("pqn:nature:bf16"), "Pong-v5", speed.QUICK
+        ).torch_deterministic
+        is True
+    )
     with pytest.raises(SystemExit, match="unknown switch fast"):
         speed.parse_row("pqn:hadamax:tf32+fast")
     mod_args = speed.import_script("dqn_hadamax").Args()
@@ -351,8 +490,13 @@ GPU_CHECK = ROOT / "benchmarks" / "gpu_check.sh"
 def test_gpu_check_refuses_without_a_gpu(tmp_path):
     out = tmp_path / "out"
     # The tests' own interpreter: `python` on PATH may be another one (an unactivated venv's tests).
-    proc = subprocess.run(["bash", str(GPU_CHECK), str(out)], capture_output=True, text=True, timeout=120,
-                          env=dict(os.environ, PYTHON=sys.executable))
+    proc = subprocess.run(
+        ["bash", str(GPU_CHECK), str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, PYTHON=sys.executable),
+    )
     assert proc.returncode != 0 and proc.stdout == ""
     (line,) = proc.stderr.strip().splitlines()
     assert line.startswith("error: no CUDA GPU is visible to torch ") and "is_available() is False" in line
@@ -363,10 +507,19 @@ def test_gpu_check_names_a_missing_wheels_folder(tmp_path):
     shadow = tmp_path / "shadow" / "gymnasium"  # this Python then lacks gymnasium, as the GPU image does
     shadow.mkdir(parents=True)
     (shadow / "__init__.py").write_text("raise ImportError('hidden by the test')\n")
-    env = dict(os.environ, PYTHONPATH=str(tmp_path / "shadow"), GPU_CHECK_WHEELS=str(tmp_path / "no_wheels"),
-               PYTHON=sys.executable)
-    proc = subprocess.run(["bash", str(GPU_CHECK), "--install-only", str(tmp_path / "out")], capture_output=True,
-                          text=True, timeout=120, env=env)
+    env = dict(
+        os.environ,
+        PYTHONPATH=str(tmp_path / "shadow"),
+        GPU_CHECK_WHEELS=str(tmp_path / "no_wheels"),
+        PYTHON=sys.executable,
+    )
+    proc = subprocess.run(
+        ["bash", str(GPU_CHECK), "--install-only", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
     assert proc.returncode != 0 and proc.stdout == ""
     (line,) = proc.stderr.strip().splitlines()
     assert line.startswith("error:") and f"no wheels folder at {tmp_path / 'no_wheels'}" in line
@@ -407,8 +560,13 @@ def test_gpu_check_header_lists_every_dependency():
 
 def dry_run(tmp_path, **env):
     base = {k: v for k, v in os.environ.items() if not k.startswith("GPU_CHECK_")}  # the check's defaults
-    proc = subprocess.run(["bash", str(GPU_CHECK), str(tmp_path / "out")], capture_output=True, text=True, timeout=60,
-                          env=dict(base, PYTHON=sys.executable, GPU_CHECK_DRY_RUN="1", **env))
+    proc = subprocess.run(
+        ["bash", str(GPU_CHECK), str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(base, PYTHON=sys.executable, GPU_CHECK_DRY_RUN="1", **env),
+    )
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
     assert not (tmp_path / "out").exists()  # nothing written
     rows = re.findall(r"^ +(pqn:\S+) +limit +(\d+) s, ends by +(\d+) s(.*)$", proc.stdout, re.M)
@@ -421,13 +579,21 @@ def dry_run(tmp_path, **env):
 def test_gpu_check_dry_run_plans_the_compile_rows_first_within_the_budget(tmp_path):
     out, rows, budget, speed_budget, end = dry_run(tmp_path)
     assert budget == 470 and end <= budget
-    assert [r[0] for r in rows] == ["pqn:hadamax:tf32+compile", "pqn:hadamax:bf16+compile", "pqn:hadamax:tf32",
-                                    "pqn:hadamax:tf32+autotune", "pqn:hadamax:bf16", "pqn:nature:tf32"]
+    assert [r[0] for r in rows] == [
+        "pqn:hadamax:tf32+compile",
+        "pqn:hadamax:bf16+compile",
+        "pqn:hadamax:tf32",
+        "pqn:hadamax:tf32+autotune",
+        "pqn:hadamax:bf16",
+        "pqn:nature:tf32",
+    ]
     fits = [r[3] == ", fits" for r in rows]
     assert fits == [True, True, True, False, False, False]  # the last three run only if the others end early
     assert all(int(r[2]) + speed.PEAK_S <= speed_budget for r, f in zip(rows, fits) if f)
     # steps 0-2 counted, then the speed step (its budget 5 s inside its limit), then Pong and its grace
-    (speed_limit, speed_end), (pong_limit, pong_end) = re.findall(r"^[34] .*: limit (\d+) s, ends by (\d+) s$", out, re.M)
+    (speed_limit, speed_end), (pong_limit, pong_end) = re.findall(
+        r"^[34] .*: limit (\d+) s, ends by (\d+) s$", out, re.M
+    )
     assert int(speed_limit) == speed_budget + 5 and int(pong_end) + 10 == end
     _, rows, budget, _, end = dry_run(tmp_path, GPU_CHECK_BUDGET_S="600")
     assert all(r[3] == ", fits" for r in rows) and end <= budget == 600
@@ -445,8 +611,11 @@ def test_gpu_wheels_are_what_the_gpu_image_lacks():
     def key(name):
         return re.sub(r"[-_.]+", "-", name).lower()
 
-    pinned = [Requirement(line) for line in (ROOT / "benchmarks" / "gpu_wheels.txt").read_text().splitlines()
-              if line.strip() and not line.startswith("#")]
+    pinned = [
+        Requirement(line)
+        for line in (ROOT / "benchmarks" / "gpu_wheels.txt").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
     versions = {key(r.name): Version(next(iter(r.specifier)).version) for r in pinned}
     assert all(str(next(iter(r.specifier)).operator) == "==" for r in pinned)
     seen, todo = set(), ["gymnasium", "ale-py", "tyro"]

@@ -38,8 +38,9 @@ def brute_force_projection(next_pmfs, rewards, terminated, gamma, v_min, v_max):
 
 def project(next_pmfs, rewards, terminated, gamma, v_min, v_max):
     atoms = torch.linspace(v_min, v_max, next_pmfs.shape[1], dtype=torch.float64)
-    return c51.project_distribution(torch.tensor(next_pmfs), torch.tensor(rewards, dtype=torch.float64),
-                                    torch.tensor(terminated), gamma, atoms).numpy()
+    return c51.project_distribution(
+        torch.tensor(next_pmfs), torch.tensor(rewards, dtype=torch.float64), torch.tensor(terminated), gamma, atoms
+    ).numpy()
 
 
 def random_pmfs(rng, batch, n_atoms):
@@ -74,7 +75,9 @@ def test_projection_of_atoms_that_land_exactly_on_support_points():
         np.testing.assert_allclose(got, brute_force_projection(pmfs, rewards, terminated, gamma, -4.0, 4.0), atol=1e-12)
     got = project(pmfs, rewards, terminated, 1.0, -4.0, 4.0)
     np.testing.assert_allclose(got[0], pmfs[0], atol=1e-12)  # r = 0, gamma = 1: the identity
-    np.testing.assert_allclose(got[1], np.r_[0.0, pmfs[1, :-2], pmfs[1, -2:].sum()], atol=1e-12)  # one atom up, the top clipped
+    np.testing.assert_allclose(
+        got[1], np.r_[0.0, pmfs[1, :-2], pmfs[1, -2:].sum()], atol=1e-12
+    )  # one atom up, the top clipped
     np.testing.assert_allclose(got[4, -1], 1.0)  # everything above v_max
     np.testing.assert_allclose(got[5], np.eye(9)[6], atol=1e-12)  # terminal: all mass on the reward, 2
 
@@ -83,7 +86,9 @@ def test_projection_in_float32_keeps_the_mass():
     rng = np.random.default_rng(4)
     pmfs = torch.tensor(random_pmfs(rng, 32, 51), dtype=torch.float32)
     rewards = torch.tensor(rng.choice([-1.0, 0.0, 1.0], 32), dtype=torch.float32)
-    target = c51.project_distribution(pmfs, rewards, torch.zeros(32, dtype=torch.bool), 0.99, torch.linspace(-10, 10, 51))
+    target = c51.project_distribution(
+        pmfs, rewards, torch.zeros(32, dtype=torch.bool), 0.99, torch.linspace(-10, 10, 51)
+    )
     assert target.dtype == torch.float32 and (target >= 0).all()
     torch.testing.assert_close(target.sum(1), torch.ones(32))
 
@@ -100,10 +105,27 @@ def test_the_head_gives_expected_values_as_q_values():
 
 def test_defaults_are_cleanrl_atari_values():
     args = c51.Args()
-    assert (args.learning_rate, args.adam_eps, args.n_atoms, args.v_min, args.v_max) == (2.5e-4, 0.01 / 32, 51, -10.0, 10.0)
-    assert (args.target_network_frequency, args.buffer_size, args.batch_size, args.learning_starts, args.train_frequency) == (
-        10_000, 1_000_000, 32, 80_000, 4)
-    assert (args.gamma, args.start_e, args.end_e, args.exploration_fraction, args.total_timesteps) == (0.99, 1.0, 0.01, 0.1, 10_000_000)
+    assert (args.learning_rate, args.adam_eps, args.n_atoms, args.v_min, args.v_max) == (
+        2.5e-4,
+        0.01 / 32,
+        51,
+        -10.0,
+        10.0,
+    )
+    assert (
+        args.target_network_frequency,
+        args.buffer_size,
+        args.batch_size,
+        args.learning_starts,
+        args.train_frequency,
+    ) == (10_000, 1_000_000, 32, 80_000, 4)
+    assert (args.gamma, args.start_e, args.end_e, args.exploration_fraction, args.total_timesteps) == (
+        0.99,
+        1.0,
+        0.01,
+        0.1,
+        10_000_000,
+    )
 
 
 BAD_INPUT = [
@@ -129,8 +151,23 @@ def test_help_documents_cleanrls_flags(tmp_path):
 
 
 TRAIN_TAGS = {"charts/SPS", "charts/epsilon", "losses/loss", "losses/q_values"}
-TINY_ATARI = ["--no-cuda", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "64", "--learning-starts", "32",
-              "--buffer-size", "1000", "--batch-size", "4", "--target-network-frequency", "16"]
+TINY_ATARI = [
+    "--no-cuda",
+    "--num-envs",
+    "2",
+    "--num-eval-envs",
+    "1",
+    "--total-timesteps",
+    "64",
+    "--learning-starts",
+    "32",
+    "--buffer-size",
+    "1000",
+    "--batch-size",
+    "4",
+    "--target-network-frequency",
+    "16",
+]
 
 
 def test_atari_smoke_run_logs_the_tags(tmp_path):
@@ -147,7 +184,9 @@ def test_atari_smoke_run_logs_the_tags(tmp_path):
 @pytest.mark.slow
 def test_script_runs_alone_in_an_empty_folder(tmp_path):
     shutil.copy(c51.__file__, tmp_path / "c51_hadamax.py")
-    proc = run_script("c51_hadamax.py", "--env-id", "Pong-v5", *TINY_ATARI, "--save-model", "--eval-episodes", "1", cwd=tmp_path)
+    proc = run_script(
+        "c51_hadamax.py", "--env-id", "Pong-v5", *TINY_ATARI, "--save-model", "--eval-episodes", "1", cwd=tmp_path
+    )
     run_dir, scalars = read_run(tmp_path)
     assert TRAIN_TAGS <= set(scalars) and "eval/final_episodic_return" in scalars
     assert (run_dir / "c51_hadamax.pt").exists() and (run_dir / "eval.json").exists()
@@ -159,17 +198,50 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
 # The DQN test's setting (tests/test_dqn.py) with the support on [0, 100], the discounted returns of
 # CartPole's +1 rewards, instead of a reward scale. Seeds 1 and 2: 500 and 250 (last 20 training games; at 60k
 # 499 and 473, at 30k 218 and 175).
-CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--num-envs", "4", "--total-timesteps", "40000", "--buffer-size", "60000",
-                  "--learning-starts", "1000", "--train-frequency", "2", "--target-network-frequency", "256",
-                  "--batch-size", "64", "--learning-rate", "1e-3", "--anneal-lr", "--exploration-fraction", "0.16",
-                  "--end-e", "0.01", "--v-min", "0", "--v-max", "100", "--seed", "1", "--no-cuda",
-                  "--num-eval-envs", "4", "--eval-epsilon", "0"]  # greedy eval envs beside training
+CARTPOLE_FLAGS = [
+    "--env-id",
+    "CartPole-v1",
+    "--num-envs",
+    "4",
+    "--total-timesteps",
+    "40000",
+    "--buffer-size",
+    "60000",
+    "--learning-starts",
+    "1000",
+    "--train-frequency",
+    "2",
+    "--target-network-frequency",
+    "256",
+    "--batch-size",
+    "64",
+    "--learning-rate",
+    "1e-3",
+    "--anneal-lr",
+    "--exploration-fraction",
+    "0.16",
+    "--end-e",
+    "0.01",
+    "--v-min",
+    "0",
+    "--v-max",
+    "100",
+    "--seed",
+    "1",
+    "--no-cuda",
+    "--num-eval-envs",
+    "4",
+    "--eval-epsilon",
+    "0",
+]  # greedy eval envs beside training
 
 
 @pytest.mark.slow
 def test_c51_learns_cartpole(tmp_path):
     train, greedy = cartpole_returns("c51_hadamax.py", CARTPOLE_FLAGS, tmp_path)
-    print(f"C51 CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
-          f"last 20 greedy games {np.mean(greedy[-20:]):.1f}")
+    print(
+        f"C51 CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
+        f"last 20 greedy games {np.mean(greedy[-20:]):.1f}"
+    )
     # Seeds 2-5 on the Zen 2 of 12-22 (a seed learns differently on different CPUs): 250-500.
     assert np.mean(train[-20:]) >= 200  # random play: 22

@@ -81,7 +81,13 @@ def broken_links(path: pathlib.Path) -> list[str]:
 SCRIPTS = sorted(p.name for p in ROOT.glob("*_hadamax.py"))
 COMMAND = re.compile(r"^(?:\w+=\S+\s+)*python\s+((?:[\w-]+/)*[\w-]+\.py)(?=\s|$)(.*)$")
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
-OTHER_PROGRAMS_FLAGS = {"--help", "--logdir", "--target", "--no-deps", "--native"}  # argparse/tyro's own, `tensorboard --logdir runs`, `pip install --target DIR --no-deps`, `py-spy record --native`
+OTHER_PROGRAMS_FLAGS = {
+    "--help",
+    "--logdir",
+    "--target",
+    "--no-deps",
+    "--native",
+}  # argparse/tyro's own, `tensorboard --logdir runs`, `pip install --target DIR --no-deps`, `py-spy record --native`
 
 
 @functools.cache
@@ -138,7 +144,10 @@ def test_every_command_passes_flags_its_script_takes(path):
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
 def test_every_flag_named_exists_in_some_script_or_tool(path):
     """A flag named in prose or a table (`--checkpoint-every STEPS`) is one that some script or tool takes."""
-    programs = [*SCRIPTS, *(str(p.relative_to(ROOT)) for p in [*ROOT.glob("tools/*.py"), *ROOT.glob("benchmarks/*.py")])]
+    programs = [
+        *SCRIPTS,
+        *(str(p.relative_to(ROOT)) for p in [*ROOT.glob("tools/*.py"), *ROOT.glob("benchmarks/*.py")]),
+    ]
     known = set(OTHER_PROGRAMS_FLAGS).union(*(flags_of(p) for p in programs))
     named = {f for f in FLAG.findall(path.read_text()) if not (f.endswith("-") and any(k.startswith(f) for k in known))}
     assert sorted(named - known) == []
@@ -159,10 +168,15 @@ def missing_paths(text: str) -> list[str]:
     what lies in them, wherever the text names them (`--carry results/carry/atari3`, then
     `results/carry/atari3/{run_id}.tar.xz`: the folder holds archives only while a run is in flight)."""
     named = [(m.group(1).rstrip("."), m.start()) for m in REPO_PATH.finditer(text)]
-    outputs = {path.rstrip("/") for path, start in named if OUTPUT_FLAG.search(text[max(0, start - 20):start])}
-    return sorted({path for path, _ in named
-                   if not any(path.rstrip("/") == out or path.startswith(out + "/") for out in outputs)
-                   and not (ROOT / path).exists()})
+    outputs = {path.rstrip("/") for path, start in named if OUTPUT_FLAG.search(text[max(0, start - 20) : start])}
+    return sorted(
+        {
+            path
+            for path, _ in named
+            if not any(path.rstrip("/") == out or path.startswith(out + "/") for out in outputs)
+            and not (ROOT / path).exists()
+        }
+    )
 
 
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
@@ -174,11 +188,15 @@ def test_every_repository_path_named_exists(path):
 
 
 def test_the_path_checker_allows_only_a_commands_output_folder_to_be_missing():
-    text = ("`tools/sweep.py --results results/runs/not_yet` then `python tools/atari_report.py "
-            "results/runs/not_yet --out results/report_not_yet` and `tools/no_such_tool.py`")
+    text = (
+        "`tools/sweep.py --results results/runs/not_yet` then `python tools/atari_report.py "
+        "results/runs/not_yet --out results/report_not_yet` and `tools/no_such_tool.py`"
+    )
     assert missing_paths(text) == ["tools/no_such_tool.py"]  # the report reads what the sweep writes
-    text = ("`git add results/no_such/x` after `tools/sweep.py ... --carry results/no_such/x`: "
-            "`results/no_such/x/run.tar.xz`, not `results/no_such/y` nor `results/no_such`")
+    text = (
+        "`git add results/no_such/x` after `tools/sweep.py ... --carry results/no_such/x`: "
+        "`results/no_such/x/run.tar.xz`, not `results/no_such/y` nor `results/no_such`"
+    )
     assert missing_paths(text) == ["results/no_such", "results/no_such/y"]
 
 
@@ -199,10 +217,15 @@ def test_the_checker_finds_broken_links(tmp_path, monkeypatch):
     (tmp_path / "docs").mkdir()
     (tmp_path / "img.png").write_bytes(b"")
     page = tmp_path / "docs" / "page.md"
-    page.write_text("# A page\n\n## The `--save-model` flag (and more)\n\n"
-                    "[ok](#a-page) [ok](#the---save-model-flag-and-more) ![ok](../img.png) [ok](https://x.org/y)\n"
-                    "`[not a link](nowhere.md)`\n\n```\n[not a link](nowhere.md)\n```\n"
-                    "[gone](missing.md) ![gone](img.png) [gone](#no-such-heading) [out](../../outside.md)\n")
-    assert broken_links(page) == ["missing.md: no such file docs/missing.md", "img.png: no such file docs/img.png",
-                                  "#no-such-heading: no heading #no-such-heading in docs/page.md",
-                                  "../../outside.md: leaves the repository"]
+    page.write_text(
+        "# A page\n\n## The `--save-model` flag (and more)\n\n"
+        "[ok](#a-page) [ok](#the---save-model-flag-and-more) ![ok](../img.png) [ok](https://x.org/y)\n"
+        "`[not a link](nowhere.md)`\n\n```\n[not a link](nowhere.md)\n```\n"
+        "[gone](missing.md) ![gone](img.png) [gone](#no-such-heading) [out](../../outside.md)\n"
+    )
+    assert broken_links(page) == [
+        "missing.md: no such file docs/missing.md",
+        "img.png: no such file docs/img.png",
+        "#no-such-heading: no heading #no-such-heading in docs/page.md",
+        "../../outside.md: leaves the repository",
+    ]

@@ -35,12 +35,12 @@ def brute_force_conv(x, weight, bias, pad_before, pad_after):
     """Stride-1 cross-correlation by explicit loops, padding pad_before rows/cols at the start, pad_after at the end."""
     c, h, w = x.shape
     xp = np.zeros((c, h + pad_before + pad_after, w + pad_before + pad_after))
-    xp[:, pad_before:pad_before + h, pad_before:pad_before + w] = x
+    xp[:, pad_before : pad_before + h, pad_before : pad_before + w] = x
     o, _, k, _ = weight.shape
     out = np.zeros((o, h + pad_before + pad_after - k + 1, w + pad_before + pad_after - k + 1))
     for i in range(out.shape[1]):
         for j in range(out.shape[2]):
-            out[:, i, j] = np.tensordot(weight, xp[:, i:i + k, j:j + k], axes=3) + bias
+            out[:, i, j] = np.tensordot(weight, xp[:, i : i + k, j : j + k], axes=3) + bias
     return out
 
 
@@ -81,7 +81,7 @@ def test_maxpool_pads_with_minus_infinity_at_the_end():
     xn = x.numpy()[0, 0]
     for i in range(11):
         for j in range(11):  # windows start at 2i, 2j and the padding only adds -inf at the end
-            expected[i, j] = xn[2 * i:2 * i + 2, 2 * j:2 * j + 2].max()
+            expected[i, j] = xn[2 * i : 2 * i + 2, 2 * j : 2 * j + 2].max()
     np.testing.assert_allclose(pooled.numpy()[0, 0], expected)
     assert (pooled < 0).all()
 
@@ -110,7 +110,9 @@ def test_layernorm_normalizes_channels_at_each_pixel():
         for i in range(5):
             for j in range(6):
                 v = xn[b, :, i, j]
-                expected[b, :, i, j] = (v - v.mean()) / np.sqrt(v.var() + 1e-6) * np.linspace(0.5, 2.0, 8) + np.linspace(-1, 1, 8)
+                expected[b, :, i, j] = (v - v.mean()) / np.sqrt(v.var() + 1e-6) * np.linspace(
+                    0.5, 2.0, 8
+                ) + np.linspace(-1, 1, 8)
     np.testing.assert_allclose(got, expected, atol=1e-6)
     per_sample = F.layer_norm(x, x.shape[1:], eps=1e-6).numpy()  # the authors' PyTorch port's deviation
     assert not np.allclose(got, per_sample, atol=1e-3)
@@ -147,8 +149,10 @@ def test_hadamard_product_of_two_branches():
     block = pqn.HadamaxBlock(2, 4, 3, pool=0)
     x = torch.randn(1, 2, 7, 7)
     xp = F.pad(x, (1, 1, 1, 1))
-    branches = [F.gelu(F.layer_norm(conv(xp).permute(0, 2, 3, 1), (4,), norm.weight, norm.bias, 1e-6), approximate="tanh")
-                for conv, norm in zip(block.convs, block.norms)]
+    branches = [
+        F.gelu(F.layer_norm(conv(xp).permute(0, 2, 3, 1), (4,), norm.weight, norm.bias, 1e-6), approximate="tanh")
+        for conv, norm in zip(block.convs, block.norms)
+    ]
     torch.testing.assert_close(block(x), (branches[0] * branches[1]).permute(0, 3, 1, 2))
 
 
@@ -234,10 +238,10 @@ def test_ks_test_against_known_values():
     empirical = torch.searchsorted(sample, grid, right=True) / sample.numel()
     brute = (empirical - grid).abs().max().item()
     n = sample.numel()
-    corrected = (math.sqrt(n) + 0.12 + 0.11 / math.sqrt(n))
+    corrected = math.sqrt(n) + 0.12 + 0.11 / math.sqrt(n)
     assert abs(ks_pvalue(sample, sample) - kolmogorov_sf(corrected * brute)) < 1e-3
     uniform = torch.rand(5000, dtype=torch.float64).sort().values
-    assert ks_pvalue(uniform, uniform) > 0.01 and ks_pvalue(uniform, uniform ** 1.1) < 1e-6
+    assert ks_pvalue(uniform, uniform) > 0.01 and ks_pvalue(uniform, uniform**1.1) < 1e-6
 
 
 def test_uint8_input_is_scaled_by_255():
@@ -248,12 +252,22 @@ def test_uint8_input_is_scaled_by_255():
     torch.testing.assert_close(encoder(x), encoder.act(encoder.norm(encoder.fc(encoder.blocks(scaled)))))
 
 
-@pytest.mark.parametrize("kwargs, params", [
-    (dict(encoder="nature"), None), (dict(encoder="impala"), None), (dict(maxpool=False), 4_126_150),
-    # one branch fewer per block: its conv weights and bias, and its LayerNorm's scale and bias
-    (dict(hadamard=False), 4_126_150 - (4 * 64 * 32 + 32 + 64) - (32 * 16 * 64 + 64 + 128) - (64 * 9 * 64 + 64 + 128)),
-    (dict(activation="relu"), 4_126_150), (dict(depth=5), None), (dict(depth=7), None),
-])
+@pytest.mark.parametrize(
+    "kwargs, params",
+    [
+        (dict(encoder="nature"), None),
+        (dict(encoder="impala"), None),
+        (dict(maxpool=False), 4_126_150),
+        # one branch fewer per block: its conv weights and bias, and its LayerNorm's scale and bias
+        (
+            dict(hadamard=False),
+            4_126_150 - (4 * 64 * 32 + 32 + 64) - (32 * 16 * 64 + 64 + 128) - (64 * 9 * 64 + 64 + 128),
+        ),
+        (dict(activation="relu"), 4_126_150),
+        (dict(depth=5), None),
+        (dict(depth=7), None),
+    ],
+)
 def test_baselines_and_ablations_build(kwargs, params):
     model = pqn.QNetwork(pqn.make_encoder((4, 84, 84), **kwargs), 6)
     assert model(torch.zeros(3, 4, 84, 84, dtype=torch.uint8)).shape == (3, 6)

@@ -9,7 +9,10 @@ import pytest
 
 import pqn_hadamax as pqn
 
-GAMES = [row["game"] for row in csv.DictReader(open(pathlib.Path(__file__).parent.parent / "tools" / "atari57_random_human.csv"))]
+GAMES = [
+    row["game"]
+    for row in csv.DictReader(open(pathlib.Path(__file__).parent.parent / "tools" / "atari57_random_human.csv"))
+]
 
 
 def test_the_table_has_57_games():
@@ -28,8 +31,17 @@ def test_every_atari57_game_constructs_resets_and_steps():
         envs.close()
 
 
-@pytest.mark.parametrize("env_id, rom", [("Pong-v5", "pong"), ("ALE/Pong-v5", "pong"), ("MontezumaRevenge-v5", "montezuma_revenge"),
-                                         ("UpNDown-v5", "up_n_down"), ("CartPole-v1", None), ("Pong-v4", None)])
+@pytest.mark.parametrize(
+    "env_id, rom",
+    [
+        ("Pong-v5", "pong"),
+        ("ALE/Pong-v5", "pong"),
+        ("MontezumaRevenge-v5", "montezuma_revenge"),
+        ("UpNDown-v5", "up_n_down"),
+        ("CartPole-v1", None),
+        ("Pong-v4", None),
+    ],
+)
 def test_env_id_forms(env_id, rom):
     assert pqn.atari_rom(env_id) == rom
 
@@ -50,7 +62,10 @@ def test_settings_follow_the_paper():
 def test_life_loss_ends_training_episodes_but_scores_count_whole_games():
     """The same seed and actions with and without life-loss termination give the same frames; the whole
     games (terminations of the env without life loss) are exactly the games VecEnv reports as ended."""
-    with_lives, whole_games = pqn.VecEnv("Breakout-v5", 3, seed=5), pqn.VecEnv("Breakout-v5", 3, seed=5, life_loss=False)
+    with_lives, whole_games = (
+        pqn.VecEnv("Breakout-v5", 3, seed=5),
+        pqn.VecEnv("Breakout-v5", 3, seed=5, life_loss=False),
+    )
     obs_a, obs_b = with_lives.reset(), whole_games.reset()
     rng = np.random.default_rng(0)
     life_losses, games, score, previous = 0, 0, np.zeros(3), obs_a
@@ -87,7 +102,9 @@ def test_gymnasium_envs_return_the_real_final_observation():
     obs = envs.reset()
     seen_end = False
     for _ in range(200):
-        obs, reward, terminated, truncated, final_obs, (ended, scores, lengths), executed = envs.step(np.random.randint(0, 2, 4))
+        obs, reward, terminated, truncated, final_obs, (ended, scores, lengths), executed = envs.step(
+            np.random.randint(0, 2, 4)
+        )
         done = terminated | truncated
         if done.any():
             seen_end = True
@@ -103,7 +120,7 @@ def test_continuous_actions_are_refused():
 
 
 def noop_play(env_id: str, relaunch: str, steps: int, relaunch_off: bool = False):
-    """Plays NOOP (action 0) in one env; the steps at which lives were lost, the game's end, and the actions executed."""
+    """Plays NOOP (action 0) in one env; the steps at which lives were lost, the game's end, the actions executed."""
     envs = pqn.VecEnv(env_id, 1, seed=0, life_loss=False, relaunch=relaunch)
     envs.reset()
     lives, losses, executed_actions, end = envs.lives[0], [], [], None
@@ -131,7 +148,7 @@ def test_play_is_relaunched_after_every_life_loss(relaunch, presses):
     assert len(losses) == 4 and end is not None and end < 400, (losses, end)
     expected = np.zeros(len(executed), dtype=int)
     for loss in losses:
-        expected[loss + 1: loss + 1 + len(presses)] = presses
+        expected[loss + 1 : loss + 1 + len(presses)] = presses
     np.testing.assert_array_equal(executed, expected)
 
     frozen_losses, frozen_end, frozen_executed = noop_play("Breakout-v5", relaunch, 3000, relaunch_off=True)
@@ -182,12 +199,15 @@ def test_games_without_fire_play_one_noop_after_a_life_loss(relaunch):
     np.testing.assert_array_equal(np.flatnonzero(terminated), np.append(losses, end))
 
 
-@pytest.mark.parametrize("relaunch, at, presses", [
-    ("envpool", 0, [1]),  # envpool's Reset checks no lives: the FIRE step ends the relaunch, no done
-    ("cleanrl", 0, [0, 1, 2]),  # lost on EpisodicLifeEnv.reset's NOOP, which steps below the life check
-    ("cleanrl", 1, [0, 1, 0, 2]),  # lost on FIRE: FireResetEnv calls EpisodicLifeEnv.reset, one more NOOP, then 2
-    ("cleanrl", 2, [0, 1, 2, 0]),  # lost on 2: the same NOOP, and the reset is over
-])
+@pytest.mark.parametrize(
+    "relaunch, at, presses",
+    [
+        ("envpool", 0, [1]),  # envpool's Reset checks no lives: the FIRE step ends the relaunch, no done
+        ("cleanrl", 0, [0, 1, 2]),  # lost on EpisodicLifeEnv.reset's NOOP, which steps below the life check
+        ("cleanrl", 1, [0, 1, 0, 2]),  # lost on FIRE: FireResetEnv calls EpisodicLifeEnv.reset, one more NOOP, then 2
+        ("cleanrl", 2, [0, 1, 2, 0]),  # lost on 2: the same NOOP, and the reset is over
+    ],
+)
 def test_a_life_lost_during_the_presses_is_absorbed_as_in_the_reference(relaunch, at, presses):
     """The references play the relaunch inside their reset, so a life lost there is no done. On the real
     Breakout ROM with the agent holding LEFT, the presses are put in flight so that press `at` falls on the
@@ -200,14 +220,14 @@ def test_a_life_lost_during_the_presses_is_absorbed_as_in_the_reference(relaunch
     executed, terminated, lost = (np.array(column) for column in zip(*trace))
     assert lost[loss] and not lost[start:loss].any()  # the life is still lost on that step
     assert not terminated[loss]
-    np.testing.assert_array_equal(executed[start - 1: start + len(presses) + 1], [3] + presses + [3])
-    later = np.flatnonzero(lost[loss + 1:]) + loss + 1
+    np.testing.assert_array_equal(executed[start - 1 : start + len(presses) + 1], [3] + presses + [3])
+    later = np.flatnonzero(lost[loss + 1 :]) + loss + 1
     if presses[-1] == 0:  # no FIRE after the lost life: Breakout waits for the agent, in CleanRL too
         assert len(later) == 0
     else:  # the next lost life is a done again, relaunched by the full presses
         assert len(later) >= 1 and terminated[later].all()
         full = [1] if relaunch == "envpool" else [0, 1, 2]
-        np.testing.assert_array_equal(executed[later[0] + 1: later[0] + 1 + len(full)], full)
+        np.testing.assert_array_equal(executed[later[0] + 1 : later[0] + 1 + len(full)], full)
 
 
 @pytest.mark.parametrize("relaunch", ["envpool", "cleanrl"])
@@ -222,8 +242,8 @@ def test_a_lives_counter_that_drops_to_zero_loses_no_life(relaunch):
     drops = np.flatnonzero(dropped)
     assert end is not None and len(drops) == 4, drops  # 4 -> 3 -> 2 -> 1 -> 0, then the game ends
     presses = [1] if relaunch == "envpool" else [0, 1, 2]
-    expected = actions[:len(trace)].copy()
+    expected = actions[: len(trace)].copy()
     for drop in drops[:3]:
-        expected[drop + 1: drop + 1 + len(presses)] = presses
+        expected[drop + 1 : drop + 1 + len(presses)] = presses
     np.testing.assert_array_equal(executed, expected)  # after the last drop the agent plays on at once
     np.testing.assert_array_equal(np.flatnonzero(terminated), np.append(drops[:3], end))

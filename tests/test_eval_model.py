@@ -26,23 +26,82 @@ def one_thread(monkeypatch):
 # Tiny CartPole runs, each with its last checkpoint at its last step (the weights --save-model writes).
 # DQN trains with --end-e 0.05 and no --eval-epsilon, so its evaluations play at 0.05.
 TINY = {
-    "pqn_hadamax.py": ["--num-envs", "4", "--num-steps", "16", "--num-minibatches", "4", "--total-timesteps", "640",
-                       "--checkpoint-every", "640"],
-    "dqn_hadamax.py": ["--num-envs", "2", "--total-timesteps", "600", "--learning-starts", "200", "--buffer-size", "600",
-                       "--batch-size", "16", "--target-network-frequency", "100", "--checkpoint-every", "600",
-                       "--end-e", "0.05"],
-    "c51_hadamax.py": ["--num-envs", "2", "--total-timesteps", "600", "--learning-starts", "200", "--buffer-size", "600",
-                       "--batch-size", "16", "--n-atoms", "11", "--target-network-frequency", "100",
-                       "--checkpoint-every", "600"],
-    "rainbow_hadamax.py": ["--num-envs", "2", "--total-timesteps", "600", "--learning-starts", "200", "--buffer-size", "600",
-                           "--batch-size", "16", "--n-atoms", "11", "--v-min", "0", "--v-max", "100",
-                           "--target-network-frequency", "100", "--checkpoint-every", "600"],
+    "pqn_hadamax.py": [
+        "--num-envs",
+        "4",
+        "--num-steps",
+        "16",
+        "--num-minibatches",
+        "4",
+        "--total-timesteps",
+        "640",
+        "--checkpoint-every",
+        "640",
+    ],
+    "dqn_hadamax.py": [
+        "--num-envs",
+        "2",
+        "--total-timesteps",
+        "600",
+        "--learning-starts",
+        "200",
+        "--buffer-size",
+        "600",
+        "--batch-size",
+        "16",
+        "--target-network-frequency",
+        "100",
+        "--checkpoint-every",
+        "600",
+        "--end-e",
+        "0.05",
+    ],
+    "c51_hadamax.py": [
+        "--num-envs",
+        "2",
+        "--total-timesteps",
+        "600",
+        "--learning-starts",
+        "200",
+        "--buffer-size",
+        "600",
+        "--batch-size",
+        "16",
+        "--n-atoms",
+        "11",
+        "--target-network-frequency",
+        "100",
+        "--checkpoint-every",
+        "600",
+    ],
+    "rainbow_hadamax.py": [
+        "--num-envs",
+        "2",
+        "--total-timesteps",
+        "600",
+        "--learning-starts",
+        "200",
+        "--buffer-size",
+        "600",
+        "--batch-size",
+        "16",
+        "--n-atoms",
+        "11",
+        "--v-min",
+        "0",
+        "--v-max",
+        "100",
+        "--target-network-frequency",
+        "100",
+        "--checkpoint-every",
+        "600",
+    ],
 }
 EVAL_EPSILON = {"pqn_hadamax.py": 0.0, "dqn_hadamax.py": 0.05, "c51_hadamax.py": 0.01, "rainbow_hadamax.py": 0.01}
 
 
 def eval_runs(cwd):
-    """{run folder name: (eval.json scores, eval/final_episodic_return values, scalar tags)} of the runs under cwd/runs."""
+    """{run folder: (eval.json scores, eval/final_episodic_return values, scalar tags)} of the runs under cwd/runs."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     found = {}
@@ -50,8 +109,11 @@ def eval_runs(cwd):
         acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
         acc.Reload()
         logged = [e.value for e in acc.Scalars("eval/final_episodic_return")]
-        found[run_dir.name] = (json.loads((run_dir / "eval.json").read_text())["episodic_returns"], logged,
-                               acc.Tags()["scalars"])
+        found[run_dir.name] = (
+            json.loads((run_dir / "eval.json").read_text())["episodic_returns"],
+            logged,
+            acc.Tags()["scalars"],
+        )
     return found
 
 
@@ -59,12 +121,25 @@ def eval_runs(cwd):
 def test_a_reloaded_model_and_checkpoint_replay_the_runs_final_evaluation(tmp_path, script):
     """The model file and the last checkpoint, evaluated with the run's seed (the default), score exactly the
     games of the run's own final evaluation; each evaluation is a run folder of its own, named as one."""
-    run_script(script, "--env-id", "CartPole-v1", *TINY[script], "--no-cuda", "--seed", "3", "--save-model",
-               "--eval-episodes", "3", cwd=tmp_path)
+    run_script(
+        script,
+        "--env-id",
+        "CartPole-v1",
+        *TINY[script],
+        "--no-cuda",
+        "--seed",
+        "3",
+        "--save-model",
+        "--eval-episodes",
+        "3",
+        cwd=tmp_path,
+    )
     (run_dir,) = (tmp_path / "runs").iterdir()
     model = run_dir / f"{script[:-3]}.pt"
-    outputs = [run_script(script, "--no-cuda", "--eval-model", str(path.relative_to(tmp_path)), cwd=tmp_path).stdout
-               for path in (model, run_dir / "checkpoint.pt")]
+    outputs = [
+        run_script(script, "--no-cuda", "--eval-model", str(path.relative_to(tmp_path)), cwd=tmp_path).stdout
+        for path in (model, run_dir / "checkpoint.pt")
+    ]
     assert "evaluating the final model" in outputs[0] and "evaluating the checkpoint at step" in outputs[1]
     assert all(f"evaluation over 3 games at epsilon {EVAL_EPSILON[script]}" in out for out in outputs)
     runs = eval_runs(tmp_path)
@@ -75,8 +150,10 @@ def test_a_reloaded_model_and_checkpoint_replay_the_runs_final_evaluation(tmp_pa
         assert scores == logged == trained[0]
         # An evaluation trains nothing: no checkpoint, no model file, no training curves in its folder.
         assert tags == ["eval/final_episodic_return"]
-        assert sorted(p.name for p in (tmp_path / "runs" / name).iterdir() if not p.name.startswith("events")) == \
-            ["args.json", "eval.json"]
+        assert sorted(p.name for p in (tmp_path / "runs" / name).iterdir() if not p.name.startswith("events")) == [
+            "args.json",
+            "eval.json",
+        ]
 
 
 def saved_file(path, script, **args):
@@ -111,11 +188,15 @@ def test_eval_model_refuses_what_it_cannot_evaluate(tmp_path):
         argv = ["--eval-model", file, *flags]
         return module.load_saved_model(module.tyro.cli(module.Args, args=argv), argv, script)
 
-    with pytest.raises(SystemExit, match=r"^error: --eval-model \S+m.pt was written by dqn_hadamax.py, not pqn_hadamax.py.$"):
+    with pytest.raises(
+        SystemExit, match=r"^error: --eval-model \S+m.pt was written by dqn_hadamax.py, not pqn_hadamax.py.$"
+    ):
         load(module=pqn, script="pqn_hadamax.py")
     with pytest.raises(SystemExit, match="holds a model of CartPole-v1, not of Pong-v5"):
         load("--env-id", "Pong-v5")
-    with pytest.raises(SystemExit, match="was trained with --encoder hadamax; an evaluation takes the game and the network"):
+    with pytest.raises(
+        SystemExit, match="was trained with --encoder hadamax; an evaluation takes the game and the network"
+    ):
         load("--encoder", "nature")
     with pytest.raises(SystemExit, match="no such file"):
         load(file=str(tmp_path / "nothing.pt"))
@@ -143,7 +224,9 @@ def test_weights_that_do_not_fit_the_network_are_refused_in_one_line(tmp_path):
     dqn.check_args(run)
     network = dqn.QNetwork(dqn.make_encoder((4,), "hadamax", depth=3, nature_layer_norm=False), 3)  # 3 actions, not 2
     torch.save({"model": network.state_dict(), "args": asdict(run), "script": "dqn_hadamax.py"}, tmp_path / "m.pt")
-    line = refusal(run_script("dqn_hadamax.py", "--no-cuda", "--eval-model", "m.pt", cwd=tmp_path, timeout=120, check=False))
+    line = refusal(
+        run_script("dqn_hadamax.py", "--no-cuda", "--eval-model", "m.pt", cwd=tmp_path, timeout=120, check=False)
+    )
     assert line.startswith("error: --eval-model m.pt: its weights do not fit the network of its args")
 
 
@@ -161,8 +244,12 @@ def test_an_evaluation_allocates_no_replay_memory(tmp_path):
 def test_the_eval_epsilon_follows_end_e_unless_given(script):
     """CleanRL evaluates at its end-e: --eval-epsilon defaults to --end-e, and an explicit one wins."""
     module = MODULES[script]
-    for given, expected in (({}, 0.01), ({"end_e": 0.05}, 0.05), ({"end_e": 0.05, "eval_epsilon": 0.0}, 0.0),
-                            ({"end_e": 0.05, "eval_epsilon": 0.3}, 0.3)):
+    for given, expected in (
+        ({}, 0.01),
+        ({"end_e": 0.05}, 0.05),
+        ({"end_e": 0.05, "eval_epsilon": 0.0}, 0.0),
+        ({"end_e": 0.05, "eval_epsilon": 0.3}, 0.3),
+    ):
         args = module.Args(**given)
         assert args.eval_epsilon == given.get("eval_epsilon")  # unset until check_args resolves it
         module.check_args(args)
@@ -198,10 +285,14 @@ def test_the_final_evaluation_logs_the_games_and_saves_the_video(tmp_path, monke
     args = pqn.Args(env_id="Breakout-v5", eval_episodes=1, capture_video=True, seed=0)
     writer = SummaryWriter("runs/Breakout-v5__pqn_hadamax-eval__0__1")
     noop = lambda obs: torch.zeros(obs.shape[0], 4)  # noqa: E731
-    scores = pqn.final_evaluation(noop, args, "Breakout-v5__pqn_hadamax-eval__0__1", writer, torch.device("cpu"), "cleanrl")
+    scores = pqn.final_evaluation(
+        noop, args, "Breakout-v5__pqn_hadamax-eval__0__1", writer, torch.device("cpu"), "cleanrl"
+    )
     writer.close()
-    assert json.loads((tmp_path / "runs/Breakout-v5__pqn_hadamax-eval__0__1/eval.json").read_text()) == \
-        {"episodic_returns": scores, "mean": scores[0]}
+    assert json.loads((tmp_path / "runs/Breakout-v5__pqn_hadamax-eval__0__1/eval.json").read_text()) == {
+        "episodic_returns": scores,
+        "mean": scores[0],
+    }
     _, scalars = read_run(tmp_path)
     assert [v for _, v in scalars["eval/final_episodic_return"]] == scores
     assert saved["folder"] == "videos/Breakout-v5__pqn_hadamax-eval__0__1" and saved["name_prefix"] == "eval"

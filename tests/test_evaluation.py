@@ -3,7 +3,6 @@ RGB recording of real play that --capture-video saves."""
 
 import gymnasium as gym
 import numpy as np
-import pytest
 import torch
 
 import pqn_hadamax as pqn
@@ -43,8 +42,10 @@ def test_evaluation_is_not_biased_towards_short_games():
     """Game scores here are 1 or 30 with equal odds (mean 15.5). Keeping the first 8 games to end over 8
     envs favours the 1-step games; giving each env a fixed share of games does not."""
     zeros = lambda obs: torch.zeros(obs.shape[0], 2)  # noqa: E731
-    ours = [np.mean(pqn.evaluate(zeros, "LengthIsScore-v0", 8, seed, torch.device("cpu"), 0.0, "envpool")[0])
-            for seed in range(0, 4000, 8)]
+    ours = [
+        np.mean(pqn.evaluate(zeros, "LengthIsScore-v0", 8, seed, torch.device("cpu"), 0.0, "envpool")[0])
+        for seed in range(0, 4000, 8)
+    ]
     old = [np.mean(first_to_finish(8, seed)) for seed in range(0, 4000, 8)]
     # 500 evaluations of 8 games: the standard error of the mean is about 14.5 / sqrt(4000) = 0.23.
     assert abs(np.mean(ours) - 15.5) < 1.0, np.mean(ours)

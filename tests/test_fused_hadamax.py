@@ -3,6 +3,7 @@
 The kernels are plain tensor code, so most tests run them eagerly (fast, and the same math Inductor
 compiles); one test compiles them and holds the compiled network to the reference too.
 """
+
 import copy
 
 import pytest
@@ -45,8 +46,12 @@ def fused_copy(module: nn.Module, kernels=EAGER_KERNELS) -> nn.Module:
     fused = copy.deepcopy(module)
     if isinstance(fused, pqn.HadamaxBlock):
         return pqn.FusedHadamaxBlock(fused, kernels)
-    blocks = [(parent, name, child) for parent in fused.modules() for name, child in parent.named_children()
-              if isinstance(child, pqn.HadamaxBlock) and child.pool and child.pool == child.pool_stride]
+    blocks = [
+        (parent, name, child)
+        for parent in fused.modules()
+        for name, child in parent.named_children()
+        if isinstance(child, pqn.HadamaxBlock) and child.pool and child.pool == child.pool_stride
+    ]
     assert blocks
     for parent, name, block in blocks:
         setattr(parent, name, pqn.FusedHadamaxBlock(block, kernels))
@@ -61,7 +66,11 @@ def outputs_and_grads(module: nn.Module, x: torch.Tensor, grad_out=None, bf16: b
     grad_out = torch.randn(out.shape, generator=torch.Generator().manual_seed(1)) if grad_out is None else grad_out
     inputs = [x] if x.requires_grad else []
     grads = torch.autograd.grad(out, inputs + list(module.parameters()), grad_out)
-    return out.detach(), dict(zip((["input"] if inputs else []) + [n for n, _ in module.named_parameters()], grads)), grad_out
+    return (
+        out.detach(),
+        dict(zip((["input"] if inputs else []) + [n for n, _ in module.named_parameters()], grads)),
+        grad_out,
+    )
 
 
 def relative_errors(a, b):
@@ -144,8 +153,16 @@ def test_the_fused_forward_picks_the_first_maximum_of_each_window_as_max_pool2d(
     for pool, size, pad in ((4, 12, (0, 0, 0, 0)), (2, 7, (0, 1, 0, 1))):
         y = torch.randint(0, 2, (2, 4, size, size), generator=generator).float()
         y = y.contiguous(memory_format=torch.channels_last)
-        branches = [F.layer_norm(y[:, h * 2:(h + 1) * 2].permute(0, 2, 3, 1), (2,), weight[h * 2:(h + 1) * 2],
-                                 bias[h * 2:(h + 1) * 2], 1e-6).permute(0, 3, 1, 2) for h in (0, 1)]
+        branches = [
+            F.layer_norm(
+                y[:, h * 2 : (h + 1) * 2].permute(0, 2, 3, 1),
+                (2,),
+                weight[h * 2 : (h + 1) * 2],
+                bias[h * 2 : (h + 1) * 2],
+                1e-6,
+            ).permute(0, 3, 1, 2)
+            for h in (0, 1)
+        ]
         product = F.pad(gelu(branches[0]) * gelu(branches[1]), pad, value=float("-inf"))
         _, expected = F.max_pool2d(product, pool, pool, return_indices=True)  # flat indices into the padded map
         _, index = pqn.hadamax_pool_forward(y, weight, bias, 1e-6, pool, pad)
@@ -155,8 +172,11 @@ def test_the_fused_forward_picks_the_first_maximum_of_each_window_as_max_pool2d(
         assert torch.equal(rows * product.shape[3] + cols, expected), pool
 
 
-@pytest.mark.parametrize("ablation", [dict(hadamard=False), dict(activation="relu"), dict(maxpool=False)],
-                         ids=["no_hadamard", "relu", "no_maxpool"])
+@pytest.mark.parametrize(
+    "ablation",
+    [dict(hadamard=False), dict(activation="relu"), dict(maxpool=False)],
+    ids=["no_hadamard", "relu", "no_maxpool"],
+)
 def test_ablations_fall_back_to_the_reference_block_and_say_so(ablation):
     network = pqn.QNetwork(pqn.Hadamax((4, 36, 36), **ablation), 3)
     before = {k: v.clone() for k, v in network.state_dict().items()}
@@ -173,7 +193,10 @@ def test_ablations_fall_back_to_the_reference_block_and_say_so(ablation):
 def test_only_the_blocks_with_a_tiling_pool_are_fused(depth):
     """The 3x3/1 pool's block and the deeper variants' blocks without a pool stay the reference."""
     network = pqn.QNetwork(pqn.Hadamax((4, 36, 36), depth=depth), 3)
-    assert pqn.fuse_hadamax_blocks(network) == (True, f"2 of {depth} Hadamax blocks fused (those with a 4x4/4 or 2x2/2 pool)")
+    assert pqn.fuse_hadamax_blocks(network) == (
+        True,
+        f"2 of {depth} Hadamax blocks fused (those with a 4x4/4 or 2x2/2 pool)",
+    )
     blocks = list(network.encoder.blocks)[:-1]  # the last is the Flatten
     assert [type(b).__name__ for b in blocks] == ["FusedHadamaxBlock"] * 2 + ["HadamaxBlock"] * (depth - 2)
     assert [b.pool for b in blocks[2:]] == [0] * ((depth - 3) // 2) + [3] + [0] * ((depth - 3) // 2)
@@ -235,7 +258,9 @@ def test_the_fft_convolution_benchmark_computes_block_1s_convolution_and_its_wei
     import importlib.util
     import subprocess
     import sys
+
     from conftest import ROOT
+
     spec = importlib.util.spec_from_file_location("conv_fft", ROOT / "benchmarks" / "conv_fft.py")
     conv_fft = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(conv_fft)
@@ -252,8 +277,15 @@ def test_the_fft_convolution_benchmark_computes_block_1s_convolution_and_its_wei
     with pytest.raises(ValueError, match="would wrap"):
         conv_fft.fft_conv2d(x, weight.detach(), bias, 18)
     out = tmp_path / "conv_fft.md"
-    subprocess.run([sys.executable, ROOT / "benchmarks" / "conv_fft.py", "--batch", "2", "--repeats", "1",
-                    "--out", out], check=True, capture_output=True, timeout=120)
-    rows = [line for line in out.read_text().splitlines() if line.startswith("| forward") or
-            line.startswith("| weight gradient")]
+    subprocess.run(
+        [sys.executable, ROOT / "benchmarks" / "conv_fft.py", "--batch", "2", "--repeats", "1", "--out", out],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
+    rows = [
+        line
+        for line in out.read_text().splitlines()
+        if line.startswith("| forward") or line.startswith("| weight gradient")
+    ]
     assert len(rows) == 2 and all(float(row.split("|")[-2]) < 1e-4 for row in rows)

@@ -30,7 +30,9 @@ def mixture_of_n_step_returns(rewards, q_max, last_q_max, gamma, lam):
     out = np.zeros(T)
     for t in range(T):
         horizon = T - t
-        n_step = [sum(gamma**i * rewards[t + i] for i in range(n)) + gamma**n * values[t + n] for n in range(1, horizon + 1)]
+        n_step = [
+            sum(gamma**i * rewards[t + i] for i in range(n)) + gamma**n * values[t + n] for n in range(1, horizon + 1)
+        ]
         weights = [(1 - lam) * lam ** (n - 1) for n in range(1, horizon)] + [lam ** (horizon - 1)]
         out[t] = np.dot(weights, n_step)
     return out
@@ -46,16 +48,26 @@ def test_lambda_returns_match_brute_force(seed):
     dones[-1, 2:5] = 1.0  # and at the last one
     q_max, last_q_max = rng.normal(size=(T, N)), rng.normal(size=N)
     got = pqn.lambda_returns(*(torch.tensor(a) for a in (rewards, dones, q_max, last_q_max)), 0.99, 0.65)
-    np.testing.assert_allclose(got.numpy(), brute_force_lambda_returns(rewards, dones, q_max, last_q_max, 0.99, 0.65), atol=1e-10)
+    np.testing.assert_allclose(
+        got.numpy(), brute_force_lambda_returns(rewards, dones, q_max, last_q_max, 0.99, 0.65), atol=1e-10
+    )
 
 
 def test_lambda_returns_without_dones_are_mixtures_of_n_step_returns():
     rng = np.random.default_rng(3)
     T = 9
     rewards, q_max, last_q_max = rng.normal(size=T), rng.normal(size=T), rng.normal()
-    got = pqn.lambda_returns(torch.tensor(rewards)[:, None], torch.zeros(T, 1, dtype=torch.float64),
-                             torch.tensor(q_max)[:, None], torch.tensor([last_q_max], dtype=torch.float64), 0.9, 0.7)
-    np.testing.assert_allclose(got[:, 0].numpy(), mixture_of_n_step_returns(rewards, q_max, last_q_max, 0.9, 0.7), atol=1e-10)
+    got = pqn.lambda_returns(
+        torch.tensor(rewards)[:, None],
+        torch.zeros(T, 1, dtype=torch.float64),
+        torch.tensor(q_max)[:, None],
+        torch.tensor([last_q_max], dtype=torch.float64),
+        0.9,
+        0.7,
+    )
+    np.testing.assert_allclose(
+        got[:, 0].numpy(), mixture_of_n_step_returns(rewards, q_max, last_q_max, 0.9, 0.7), atol=1e-10
+    )
 
 
 def test_lambda_returns_seed_the_recursion_with_the_next_observation():
@@ -87,10 +99,30 @@ def test_help_documents_every_flag(tmp_path):
     proc = run_script("pqn_hadamax.py", "--help", cwd=tmp_path, timeout=120)
     for field in pqn.Args.__dataclass_fields__:
         assert f"--{field.replace('_', '-')}" in proc.stdout
-    for flag in ["--env-id", "--seed", "--total-timesteps", "--num-envs", "--num-steps", "--num-minibatches",
-                 "--update-epochs", "--learning-rate", "--anneal-lr", "--gamma", "--q-lambda", "--start-e", "--end-e",
-                 "--exploration-fraction", "--max-grad-norm", "--cuda", "--torch-deterministic", "--track",
-                 "--wandb-project-name", "--capture-video", "--save-model", "--encoder"]:
+    for flag in [
+        "--env-id",
+        "--seed",
+        "--total-timesteps",
+        "--num-envs",
+        "--num-steps",
+        "--num-minibatches",
+        "--update-epochs",
+        "--learning-rate",
+        "--anneal-lr",
+        "--gamma",
+        "--q-lambda",
+        "--start-e",
+        "--end-e",
+        "--exploration-fraction",
+        "--max-grad-norm",
+        "--cuda",
+        "--torch-deterministic",
+        "--track",
+        "--wandb-project-name",
+        "--capture-video",
+        "--save-model",
+        "--encoder",
+    ]:
         assert flag in proc.stdout
 
 
@@ -99,8 +131,23 @@ TRAIN_TAGS = {"charts/SPS", "charts/epsilon", "losses/td_loss", "losses/q_values
 
 def test_atari_smoke_run_logs_the_tags(tmp_path):
     """Hadamax on Atari with tiny sizes: the whole loop runs and logs; the parameter count is printed."""
-    proc = run_script("pqn_hadamax.py", "--env-id", "ALE/Breakout-v5", "--no-cuda", "--num-envs", "4", "--num-eval-envs", "1",
-                      "--num-steps", "8", "--num-minibatches", "4", "--total-timesteps", "64", cwd=tmp_path)
+    proc = run_script(
+        "pqn_hadamax.py",
+        "--env-id",
+        "ALE/Breakout-v5",
+        "--no-cuda",
+        "--num-envs",
+        "4",
+        "--num-eval-envs",
+        "1",
+        "--num-steps",
+        "8",
+        "--num-minibatches",
+        "4",
+        "--total-timesteps",
+        "64",
+        cwd=tmp_path,
+    )
     assert "4,125,124 parameters" in proc.stdout
     run_dir, scalars = read_run(tmp_path)
     assert run_dir.name.startswith("Breakout-v5__pqn_hadamax__1__")
@@ -110,9 +157,31 @@ def test_atari_smoke_run_logs_the_tags(tmp_path):
 
 def test_atari_games_end_and_are_logged_as_whole_games(tmp_path):
     """Nature encoder (cheap), pure exploration on Breakout: games end and their unclipped scores are logged."""
-    run_script("pqn_hadamax.py", "--env-id", "Breakout-v5", "--encoder", "nature", "--no-cuda", "--num-envs", "4",
-               "--num-eval-envs", "0", "--num-steps", "32", "--num-minibatches", "4", "--update-epochs", "1",
-               "--start-e", "1", "--end-e", "1", "--total-timesteps", "2048", cwd=tmp_path)
+    run_script(
+        "pqn_hadamax.py",
+        "--env-id",
+        "Breakout-v5",
+        "--encoder",
+        "nature",
+        "--no-cuda",
+        "--num-envs",
+        "4",
+        "--num-eval-envs",
+        "0",
+        "--num-steps",
+        "32",
+        "--num-minibatches",
+        "4",
+        "--update-epochs",
+        "1",
+        "--start-e",
+        "1",
+        "--end-e",
+        "1",
+        "--total-timesteps",
+        "2048",
+        cwd=tmp_path,
+    )
     _, scalars = read_run(tmp_path)
     returns = [v for _, v in scalars["charts/episodic_return"]]
     lengths = [v for _, v in scalars["charts/episodic_length"]]
@@ -124,9 +193,26 @@ def test_atari_games_end_and_are_logged_as_whole_games(tmp_path):
 @pytest.mark.slow
 def test_script_runs_alone_in_an_empty_folder(tmp_path):
     shutil.copy(pqn.__file__, tmp_path / "pqn_hadamax.py")
-    proc = run_script("pqn_hadamax.py", "--env-id", "Pong-v5", "--no-cuda", "--num-envs", "2", "--num-eval-envs", "1",
-                      "--num-steps", "8", "--num-minibatches", "2", "--total-timesteps", "32", "--save-model",
-                      "--eval-episodes", "1", cwd=tmp_path)
+    proc = run_script(
+        "pqn_hadamax.py",
+        "--env-id",
+        "Pong-v5",
+        "--no-cuda",
+        "--num-envs",
+        "2",
+        "--num-eval-envs",
+        "1",
+        "--num-steps",
+        "8",
+        "--num-minibatches",
+        "2",
+        "--total-timesteps",
+        "32",
+        "--save-model",
+        "--eval-episodes",
+        "1",
+        cwd=tmp_path,
+    )
     run_dir, scalars = read_run(tmp_path)
     assert TRAIN_TAGS <= set(scalars) and "eval/final_episodic_return" in scalars
     assert (run_dir / "pqn_hadamax.pt").exists() and (run_dir / "eval.json").exists()
@@ -136,16 +222,40 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
 
 
 # The published PQN CartPole setting (SPEC 2) on the Hadamard MLP.
-CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--num-envs", "32", "--num-steps", "64", "--update-epochs", "4",
-                  "--num-minibatches", "16", "--learning-rate", "1e-4", "--q-lambda", "0.95", "--end-e", "0.2",
-                  "--exploration-fraction", "0.2", "--total-timesteps", "300000", "--seed", "1", "--no-cuda"]
+CARTPOLE_FLAGS = [
+    "--env-id",
+    "CartPole-v1",
+    "--num-envs",
+    "32",
+    "--num-steps",
+    "64",
+    "--update-epochs",
+    "4",
+    "--num-minibatches",
+    "16",
+    "--learning-rate",
+    "1e-4",
+    "--q-lambda",
+    "0.95",
+    "--end-e",
+    "0.2",
+    "--exploration-fraction",
+    "0.2",
+    "--total-timesteps",
+    "300000",
+    "--seed",
+    "1",
+    "--no-cuda",
+]
 
 
 @pytest.mark.slow
 def test_pqn_learns_cartpole(tmp_path):
     train, greedy = cartpole_returns("pqn_hadamax.py", CARTPOLE_FLAGS, tmp_path)
-    print(f"PQN CartPole: mean of the last 50 training games {np.mean(train[-50:]):.1f}, "
-          f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
+    print(
+        f"PQN CartPole: mean of the last 50 training games {np.mean(train[-50:]):.1f}, "
+        f"last 10 greedy games {np.mean(greedy[-10:]):.1f}"
+    )
     # Seeds 1-4 on the Zen 2 of 12-22 (a seed learns differently on different CPUs): 424-494, greedy 500 each.
     assert np.mean(train[-50:]) >= 300  # with epsilon 0.2 still exploring
     assert np.mean(greedy[-10:]) >= 300

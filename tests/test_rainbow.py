@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+
 import rainbow_hadamax as rb
 from conftest import ROOT, cartpole_returns, kill_after_first_checkpoint, read_run, run_script
 
@@ -40,7 +41,7 @@ def test_the_statistical_helpers_accept_right_and_reject_wrong_distributions():
     rng = np.random.default_rng(0)
     p = rng.dirichlet(np.ones(40))
     assert chi_square_pvalue(rng.multinomial(20000, p), p) > 1e-3
-    assert chi_square_pvalue(rng.multinomial(20000, p), p ** 0.8) < 1e-6
+    assert chi_square_pvalue(rng.multinomial(20000, p), p**0.8) < 1e-6
     assert normal_ks_pvalue(rng.normal(size=5000)) > 1e-3
     assert normal_ks_pvalue(rng.normal(size=5000) * 1.1) < 1e-3
 
@@ -58,7 +59,7 @@ def test_noisy_linear_mean_path_is_a_plain_linear_layer(noise):
         assert mu.abs().max() <= bound and mu.abs().max() > 0.9 * bound
     assert abs(layer.weight_mu.std().item() - bound / math.sqrt(3)) < 0.02 * bound
     torch.testing.assert_close(layer.weight_sigma, torch.full((fan_out, fan_in), 0.5 * bound))
-    # The bias sigma: sigma0 / sqrt(out) in CleanRL's independent noise, sigma0 / sqrt(in) in the paper's factorised one.
+    # The bias sigma: sigma0 / sqrt(out) in CleanRL's independent noise, sigma0 / sqrt(in) in the factorised one.
     bias_sigma = 0.5 / math.sqrt(fan_out if noise == "independent" else fan_in)
     torch.testing.assert_close(layer.bias_sigma, torch.full((fan_out,), bias_sigma))
     plain = torch.nn.Linear(fan_in, fan_out)
@@ -97,8 +98,7 @@ def draw_noise(layer, draws, x):
         weight_noise.append((weight - layer.weight_mu) / layer.weight_sigma)
         bias_noise.append((bias - layer.bias_mu) / layer.bias_sigma)
         outputs.append(layer(x[None])[0])
-    return (torch.stack(weight_noise), torch.stack(bias_noise).double().numpy(),
-            torch.stack(outputs).double().numpy())
+    return (torch.stack(weight_noise), torch.stack(bias_noise).double().numpy(), torch.stack(outputs).double().numpy())
 
 
 def noise_draws(noise: str, fan_in: int, fan_out: int, draws: int):
@@ -115,7 +115,7 @@ def noise_draws(noise: str, fan_in: int, fan_out: int, draws: int):
 
 
 def test_independent_noise_draws_a_unit_normal_per_weight_and_bias():
-    """CleanRL's NoisyLinear: weight_epsilon (out, in) and bias_epsilon (out,) are fresh unit normals, entry by entry."""
+    """CleanRL's NoisyLinear: weight_epsilon (out, in) and bias_epsilon (out,) are fresh unit normals, one per entry."""
     fan_in, fan_out, draws = 24, 16, 4000
     layer, x, weight_noise, bias_noise, outputs = noise_draws("independent", fan_in, fan_out, draws)
     # Every draw is a full-rank matrix (a factorised draw has rank 1).
@@ -126,8 +126,9 @@ def test_independent_noise_draws_a_unit_normal_per_weight_and_bias():
     # ... independent of every other entry: neither the entries nor their squares correlate (in a factorised
     # draw the squares of entries that share a row or column do, with correlation ~0.39, and so do they with
     # the bias noise of their row). Two rows, two columns and the bias: same-row, same-column and other pairs.
-    entries = np.concatenate([weight_noise[:, :2, :].reshape(draws, -1), weight_noise[:, 2:, :2].reshape(draws, -1),
-                              bias_noise], axis=1)
+    entries = np.concatenate(
+        [weight_noise[:, :2, :].reshape(draws, -1), weight_noise[:, 2:, :2].reshape(draws, -1), bias_noise], axis=1
+    )
     for values in (entries, entries**2):
         corr = np.corrcoef(values.T)
         off_diagonal = corr[~np.eye(len(corr), dtype=bool)]
@@ -137,8 +138,9 @@ def test_independent_noise_draws_a_unit_normal_per_weight_and_bias():
     assert abs(lag) < 5 / math.sqrt(draws)
     # Outputs: mean = the mean path; Var y_i = sum_j sigma_ij^2 x_j^2 + sigma_b_i^2.
     mean_path = layer(x[None], noise=False)[0].double().numpy()
-    expected_var = (layer.weight_sigma.double().numpy() ** 2 * x.double().numpy() ** 2).sum(1) \
-        + layer.bias_sigma.double().numpy() ** 2
+    expected_var = (layer.weight_sigma.double().numpy() ** 2 * x.double().numpy() ** 2).sum(
+        1
+    ) + layer.bias_sigma.double().numpy() ** 2
     assert np.all(np.abs(outputs.mean(0) - mean_path) < 5 * np.sqrt(expected_var / draws))
     np.testing.assert_allclose(outputs.var(0), expected_var, rtol=0.2)
     assert abs(np.mean(outputs.var(0) / expected_var) - 1) < 0.05
@@ -166,8 +168,10 @@ def test_factorised_noise_has_rank_one_and_the_papers_statistics():
     # Outputs: mean = the mean path; Var y_i = sqrt(2/pi) (sqrt(2/pi) sum_j sigma_ij^2 x_j^2 + sigma_b_i^2).
     mean_path = layer(x[None], noise=False)[0].double().numpy()
     c = np.sqrt(2 / np.pi)
-    expected_var = c * (c * (layer.weight_sigma.double().numpy() ** 2 * x.double().numpy() ** 2).sum(1)
-                        + layer.bias_sigma.double().numpy() ** 2)
+    expected_var = c * (
+        c * (layer.weight_sigma.double().numpy() ** 2 * x.double().numpy() ** 2).sum(1)
+        + layer.bias_sigma.double().numpy() ** 2
+    )
     stderr = np.sqrt(expected_var / draws)
     assert np.all(np.abs(outputs.mean(0) - mean_path) < 5 * stderr)
     np.testing.assert_allclose(outputs.var(0), expected_var, rtol=0.25)
@@ -227,8 +231,22 @@ def test_the_loops_noise_draw_gives_each_network_its_own_stream(noise):
 def test_the_noise_benchmark_runs_and_writes_its_table(tmp_path):
     """benchmarks/rainbow_noise.py, which measured reset_noise's gain, still runs (one turn, the Nature CNN)."""
     out = tmp_path / "noise.md"
-    subprocess.run([sys.executable, ROOT / "benchmarks" / "rainbow_noise.py", "--encoders", "nature", "--repeats", "1",
-                    "--out", out], check=True, capture_output=True, text=True, timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            ROOT / "benchmarks" / "rainbow_noise.py",
+            "--encoders",
+            "nature",
+            "--repeats",
+            "1",
+            "--out",
+            out,
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     rows = [line for line in out.read_text().splitlines() if line.startswith("| nature |")]
     assert len(rows) == 6  # the draw, a gradient step and a cycle, under each spin count
     assert "(300000)" in rows[0] and "(10000)" in rows[1]  # each process ran under its own GOMP_SPINCOUNT
@@ -270,9 +288,12 @@ def test_acting_reuses_the_noisy_weights_until_mu_sigma_or_the_noise_change():
     q = acting(net)
     kept = [m.acting_weights for m in layers]
     assert torch.equal(acting(net), q) and all(m.acting_weights is w for m, w in zip(layers, kept))  # reused
-    for name, change in [("a gradient step", gradient_step), ("a noise reset", net.reset_noise),
-                         ("a load", lambda: net.load_state_dict(make().state_dict())),
-                         ("one layer's noise", layers[-1].reset_noise)]:
+    for name, change in [
+        ("a gradient step", gradient_step),
+        ("a noise reset", net.reset_noise),
+        ("a load", lambda: net.load_state_dict(make().state_dict())),
+        ("one layer's noise", layers[-1].reset_noise),
+    ]:
         change()
         new_q = acting(net)
         assert not torch.equal(new_q, q), name  # the change reached the acting pass
@@ -308,8 +329,10 @@ def stream_hidden_by_hand(stream, features, noise, layer_norm, activation):
 def dueling_by_hand(net, features, actions, atoms, noise, layer_norm, activation):
     """The log-probabilities from torso features: per stream NoisyLinear, [LayerNorm eps 1e-6], activation,
     NoisyLinear; logits V + A - mean_a A per atom; log-softmax over the atoms."""
-    value, advantage = (noisy_linear_by_hand(s.out, stream_hidden_by_hand(s, features, noise, layer_norm, activation), noise)
-                        for s in (net.value, net.advantage))
+    value, advantage = (
+        noisy_linear_by_hand(s.out, stream_hidden_by_hand(s, features, noise, layer_norm, activation), noise)
+        for s in (net.value, net.advantage)
+    )
     value, advantage = value.view(-1, 1, atoms), advantage.view(-1, actions, atoms)
     return torch.log_softmax(value + advantage - advantage.mean(1, keepdim=True), 2)
 
@@ -335,8 +358,9 @@ def test_dueling_combination_and_distribution():
         torch.testing.assert_close(net.head(features), expected)
         log_probs = net(x)
         torch.testing.assert_close(log_probs, torch.log_softmax(expected, 2))
-        torch.testing.assert_close(log_probs, dueling_by_hand(net, features, actions, atoms, True, True, "gelu"),
-                                   rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(
+            log_probs, dueling_by_hand(net, features, actions, atoms, True, True, "gelu"), rtol=1e-4, atol=1e-5
+        )
         torch.testing.assert_close(log_probs.exp().sum(2), torch.ones(7, actions))
         support = torch.linspace(-10, 10, atoms)
         torch.testing.assert_close(net.q_values(x), (log_probs.exp() * support).sum(2))
@@ -355,7 +379,9 @@ def test_the_nature_network_is_cleanrls_noisy_dueling_distributional_network():
     net = rb.make_network((4, 84, 84), actions, rb.Args(encoder="nature"))
     assert sum(p.numel() for p in net.parameters()) == 6_868_842
     convs = Counter({(32, 4, 8, 8): 1, (32,): 1, (64, 32, 4, 4): 1, (64,): 2, (64, 64, 3, 3): 1})
-    assert shapes(net) == convs + stream_shapes(3136, 512, atoms, False) + stream_shapes(3136, 512, actions * atoms, False)
+    assert shapes(net) == convs + stream_shapes(3136, 512, atoms, False) + stream_shapes(
+        3136, 512, actions * atoms, False
+    )
     assert not any(isinstance(m, (torch.nn.LayerNorm, rb.ChannelLayerNorm)) for m in net.modules())
     conv_layers = [m for m in net.modules() if isinstance(m, torch.nn.Conv2d)]
     for conv in conv_layers:  # PyTorch's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases
@@ -399,9 +425,12 @@ def test_the_hadamax_variant_swaps_only_the_torso(activation):
         assert features.shape == (2, 7744)
         torch.testing.assert_close(net.torso(obs), features)
         for noise in (True, False):
-            torch.testing.assert_close(net(obs, noise=noise),
-                                       dueling_by_hand(net, features, actions, atoms, noise, True, activation),
-                                       rtol=1e-4, atol=1e-5)
+            torch.testing.assert_close(
+                net(obs, noise=noise),
+                dueling_by_hand(net, features, actions, atoms, noise, True, activation),
+                rtol=1e-4,
+                atol=1e-5,
+            )
 
 
 def test_impala_and_mlp_variants_put_the_streams_on_the_torso():
@@ -413,15 +442,18 @@ def test_impala_and_mlp_variants_put_the_streams_on_the_torso():
     obs = torch.randint(0, 256, (2, 4, 84, 84), dtype=torch.uint8)
     with torch.no_grad():
         features = net.torso._torso(obs.float() / 255.0)
-        torch.testing.assert_close(net(obs), dueling_by_hand(net, features, 4, 11, True, False, "relu"), rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(
+            net(obs), dueling_by_hand(net, features, 4, 11, True, False, "relu"), rtol=1e-4, atol=1e-5
+        )
     # Vector observations: the whole MLP is the torso (256), then streams with LayerNorm and the MLP's activation.
     for encoder, activation in (("hadamax", "gelu"), ("nature", "relu")):
         net = rb.make_network((4,), 2, rb.Args(env_id="CartPole-v1", encoder=encoder, n_atoms=11))
         assert isinstance(net.torso, rb.MLPEncoder) and net.value.hidden.in_features == 256
         obs = torch.randn(5, 4)
         with torch.no_grad():
-            torch.testing.assert_close(net(obs), dueling_by_hand(net, net.torso(obs), 2, 11, True, True, activation),
-                                       rtol=1e-4, atol=1e-5)
+            torch.testing.assert_close(
+                net(obs), dueling_by_hand(net, net.torso(obs), 2, 11, True, True, activation), rtol=1e-4, atol=1e-5
+            )
 
 
 @pytest.mark.parametrize("encoder", ["nature", "hadamax"])
@@ -430,13 +462,23 @@ def test_representation_metrics_cover_the_torso_and_both_streams(encoder):
     net = rb.make_network((4, 84, 84), 6, rb.Args(encoder=encoder))
     obs = torch.randint(0, 256, (40, 4, 84, 84), dtype=torch.uint8)
     metrics = net.representation(obs)
-    assert set(metrics) == {"representation/srank_layer1", "representation/srank_layer2", "representation/srank_layer3",
-                            "representation/srank_penultimate", "representation/dead_fraction"}
+    assert set(metrics) == {
+        "representation/srank_layer1",
+        "representation/srank_layer2",
+        "representation/srank_layer3",
+        "representation/srank_penultimate",
+        "representation/dead_fraction",
+    }
     with torch.no_grad():  # the penultimate features: both streams' hidden layers (mean weights), 2 x 512 units
         features = net.torso(obs)
         activation = "gelu" if encoder == "hadamax" else "relu"
-        hidden = torch.cat([stream_hidden_by_hand(s, features, False, encoder == "hadamax", activation)
-                            for s in (net.value, net.advantage)], 1)
+        hidden = torch.cat(
+            [
+                stream_hidden_by_hand(s, features, False, encoder == "hadamax", activation)
+                for s in (net.value, net.advantage)
+            ],
+            1,
+        )
     assert hidden.shape == (40, 1024)
     assert metrics["representation/srank_penultimate"] == rb.srank(hidden)
     assert metrics["representation/dead_fraction"] == pytest.approx((hidden.var(0) < 1e-4).float().mean().item())
@@ -483,15 +525,17 @@ def test_double_q_target_matches_brute_force(v_min, v_max, atoms):
     rewards[44:48] = v_min + dz * rng.integers(0, atoms, 4)  # terminal and exactly on an atom
     next_q_online = rng.normal(size=(B, A))
     next_probs = rng.dirichlet(np.ones(atoms), size=(B, A))
-    got = rb.double_q_target(*(torch.tensor(a, dtype=torch.float64) for a in (next_q_online, next_probs, rewards, discounts)),
-                             v_min, v_max).numpy()
+    got = rb.double_q_target(
+        *(torch.tensor(a, dtype=torch.float64) for a in (next_q_online, next_probs, rewards, discounts)), v_min, v_max
+    ).numpy()
     expected = brute_force_target(next_q_online, next_probs, rewards, discounts, v_min, v_max)
     np.testing.assert_allclose(got, expected, atol=1e-9)
     np.testing.assert_allclose(got.sum(1), 1.0, atol=1e-12)  # mass is conserved
     assert np.allclose(got[24:32, -1], 1.0) and np.allclose(got[32:40, 0], 1.0)
     # float32, as in training
-    got32 = rb.double_q_target(*(torch.tensor(a, dtype=torch.float32) for a in (next_q_online, next_probs, rewards, discounts)),
-                               v_min, v_max).numpy()
+    got32 = rb.double_q_target(
+        *(torch.tensor(a, dtype=torch.float32) for a in (next_q_online, next_probs, rewards, discounts)), v_min, v_max
+    ).numpy()
     np.testing.assert_allclose(got32, expected, atol=2e-5)
 
 
@@ -501,8 +545,9 @@ def test_double_q_selects_with_the_online_network_and_evaluates_with_the_target(
     next_probs[0, 0, 0] = 1.0  # target network: action 0 returns v_min, action 1 returns v_max
     next_probs[0, 1, -1] = 1.0
     online_prefers_0 = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
-    target = rb.double_q_target(online_prefers_0, next_probs, torch.zeros(1, dtype=torch.float64),
-                                torch.ones(1, dtype=torch.float64), -5.0, 5.0)
+    target = rb.double_q_target(
+        online_prefers_0, next_probs, torch.zeros(1, dtype=torch.float64), torch.ones(1, dtype=torch.float64), -5.0, 5.0
+    )
     assert target[0, 0] == 1.0  # the online argmax (action 0), not the target argmax (action 1)
 
 
@@ -523,7 +568,9 @@ def simulate(num_envs, steps, rng, reset_on_termination, log):
     """Random episodes of random lengths (1 to ~25 steps), ending by termination or truncation; observations
     name their transition (env, global step). With reset_on_termination False a termination is a life
     loss: play goes on, so the next observation is the real one (ale-py); otherwise every end resets."""
-    log.extend([] for _ in range(num_envs))  # per env: (obs, action, reward, terminated, truncated, real_next_obs, reset)
+    log.extend(
+        [] for _ in range(num_envs)
+    )  # per env: (obs, action, reward, terminated, truncated, real_next_obs, reset)
     obs = np.zeros((num_envs, 4), dtype=np.float32)
     obs[:, 0] = np.arange(num_envs)
     for t in range(steps):
@@ -540,7 +587,9 @@ def simulate(num_envs, steps, rng, reset_on_termination, log):
         final[~reset] = nxt[~reset]
         real_next = np.where(reset[:, None], final, nxt)
         for e in range(num_envs):
-            log[e].append((obs[e].copy(), actions[e], rewards[e], terminated[e], truncated[e], real_next[e].copy(), reset[e]))
+            log[e].append(
+                (obs[e].copy(), actions[e], rewards[e], terminated[e], truncated[e], real_next[e].copy(), reset[e])
+            )
         yield obs, actions, rewards, terminated, truncated, final, reset
         obs = nxt
 
@@ -827,9 +876,20 @@ def test_replay_refuses_what_does_not_fit_in_memory():
 # --------------------------------------------------------------------------------------------------
 def test_defaults_are_cleanrl_rainbow():
     a = rb.Args()
-    assert (a.total_timesteps, a.buffer_size, a.batch_size, a.gamma, a.learning_starts, a.train_frequency) == \
-        (10_000_000, 1_000_000, 32, 0.99, 80_000, 4)
-    assert (a.n_step, a.prioritized_replay_alpha, a.prioritized_replay_beta, a.prioritized_replay_eps) == (3, 0.5, 0.4, 1e-6)
+    assert (a.total_timesteps, a.buffer_size, a.batch_size, a.gamma, a.learning_starts, a.train_frequency) == (
+        10_000_000,
+        1_000_000,
+        32,
+        0.99,
+        80_000,
+        4,
+    )
+    assert (a.n_step, a.prioritized_replay_alpha, a.prioritized_replay_beta, a.prioritized_replay_eps) == (
+        3,
+        0.5,
+        0.4,
+        1e-6,
+    )
     assert (a.learning_rate, a.adam_eps, a.target_network_frequency, a.tau) == (6.25e-5, 1.5e-4, 8000, 1.0)
     assert (a.n_atoms, a.v_min, a.v_max, a.noisy_sigma0, a.env_id) == (51, -10, 10, 0.5, "Breakout-v5")
     assert (a.noise, a.importance_weight_norm) == ("independent", "batch")  # CleanRL's code
@@ -856,21 +916,55 @@ def test_help_documents_every_flag(tmp_path):
     proc = run_script("rainbow_hadamax.py", "--help", cwd=tmp_path, timeout=120)
     for field in rb.Args.__dataclass_fields__:
         assert f"--{field.replace('_', '-')}" in proc.stdout
-    for flag in ["--env-id", "--seed", "--total-timesteps", "--learning-rate", "--num-envs", "--buffer-size", "--gamma",
-                 "--tau", "--target-network-frequency", "--batch-size", "--learning-starts", "--train-frequency",
-                 "--n-step", "--prioritized-replay-alpha", "--prioritized-replay-beta", "--prioritized-replay-eps",
-                 "--n-atoms", "--v-min", "--v-max"]:
+    for flag in [
+        "--env-id",
+        "--seed",
+        "--total-timesteps",
+        "--learning-rate",
+        "--num-envs",
+        "--buffer-size",
+        "--gamma",
+        "--tau",
+        "--target-network-frequency",
+        "--batch-size",
+        "--learning-starts",
+        "--train-frequency",
+        "--n-step",
+        "--prioritized-replay-alpha",
+        "--prioritized-replay-beta",
+        "--prioritized-replay-eps",
+        "--n-atoms",
+        "--v-min",
+        "--v-max",
+    ]:
         assert flag in proc.stdout
 
 
 TRAIN_TAGS = {"charts/SPS", "charts/beta", "losses/loss", "losses/q_values"}
-SMOKE = ["--env-id", "Pong-v5", "--no-cuda", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "64",
-         "--learning-starts", "32", "--buffer-size", "1000", "--batch-size", "4"]
+SMOKE = [
+    "--env-id",
+    "Pong-v5",
+    "--no-cuda",
+    "--num-envs",
+    "2",
+    "--num-eval-envs",
+    "1",
+    "--total-timesteps",
+    "64",
+    "--learning-starts",
+    "32",
+    "--buffer-size",
+    "1000",
+    "--batch-size",
+    "4",
+]
 
 
 def test_atari_smoke_run_logs_the_tags(tmp_path):
     proc = run_script("rainbow_hadamax.py", *SMOKE, cwd=tmp_path)
-    assert "16,386,698 parameters" in proc.stdout  # Hadamax blocks + two noisy 7744-512 streams over 51 atoms, 6 actions
+    assert (
+        "16,386,698 parameters" in proc.stdout
+    )  # Hadamax blocks + two noisy 7744-512 streams over 51 atoms, 6 actions
     run_dir, scalars = read_run(tmp_path)
     assert run_dir.name.startswith("Pong-v5__rainbow_hadamax__1__")
     assert TRAIN_TAGS <= set(scalars)
@@ -883,19 +977,56 @@ def test_atari_smoke_run_logs_the_tags(tmp_path):
 
 @pytest.mark.parametrize("num_envs, train_frequency, expected", [(4, 2, 150), (3, 4, 75), (1, 1, 300)])
 def test_gradient_steps_keep_the_update_to_data_ratio(tmp_path, num_envs, train_frequency, expected):
-    proc = run_script("rainbow_hadamax.py", "--env-id", "CartPole-v1", "--no-cuda", "--num-envs", str(num_envs),
-                      "--num-eval-envs", "0", "--train-frequency", str(train_frequency), "--total-timesteps", "400",
-                      "--learning-starts", "100", "--buffer-size", "1000", "--batch-size", "8", cwd=tmp_path)
+    proc = run_script(
+        "rainbow_hadamax.py",
+        "--env-id",
+        "CartPole-v1",
+        "--no-cuda",
+        "--num-envs",
+        str(num_envs),
+        "--num-eval-envs",
+        "0",
+        "--train-frequency",
+        str(train_frequency),
+        "--total-timesteps",
+        "400",
+        "--learning-starts",
+        "100",
+        "--buffer-size",
+        "1000",
+        "--batch-size",
+        "8",
+        cwd=tmp_path,
+    )
     steps = int(re.findall(r"gradient steps ([\d,]+)", proc.stdout)[-1].replace(",", ""))
     # Training starts after agent step 100: (400 - 100) / train_frequency gradient steps, within one vector step.
     assert abs(steps - expected) <= num_envs / train_frequency
 
 
-@pytest.mark.parametrize("flags, rank", [([], 256), (["--noise", "factorised", "--importance-weight-norm", "buffer"], 1)])
+@pytest.mark.parametrize(
+    "flags, rank", [([], 256), (["--noise", "factorised", "--importance-weight-norm", "buffer"], 1)]
+)
 def test_the_noise_flag_reaches_the_networks(tmp_path, flags, rank):
-    run_script("rainbow_hadamax.py", "--env-id", "CartPole-v1", "--no-cuda", "--num-eval-envs", "0", "--total-timesteps",
-               "300", "--learning-starts", "100", "--buffer-size", "1000", "--batch-size", "8", "--checkpoint-every",
-               "300", *flags, cwd=tmp_path)
+    run_script(
+        "rainbow_hadamax.py",
+        "--env-id",
+        "CartPole-v1",
+        "--no-cuda",
+        "--num-eval-envs",
+        "0",
+        "--total-timesteps",
+        "300",
+        "--learning-starts",
+        "100",
+        "--buffer-size",
+        "1000",
+        "--batch-size",
+        "8",
+        "--checkpoint-every",
+        "300",
+        *flags,
+        cwd=tmp_path,
+    )
     run_dir, _ = read_run(tmp_path)
     checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     for part in ("model", "target_network"):  # the hidden layers' noise: independent (full rank) or factorised (rank 1)
@@ -908,8 +1039,17 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
     shutil.copy(rb.__file__, tmp_path / "rainbow_hadamax.py")
     # The Nature encoder keeps the greedy game cheap: an untrained greedy agent plays a whole Pong game
     # (800+ steps), minutes for Hadamax at batch 1 on 2 busy cores; the smoke test above runs Hadamax.
-    proc = run_script("rainbow_hadamax.py", *SMOKE, "--encoder", "nature", "--save-model", "--eval-episodes", "1",
-                      cwd=tmp_path, timeout=900)
+    proc = run_script(
+        "rainbow_hadamax.py",
+        *SMOKE,
+        "--encoder",
+        "nature",
+        "--save-model",
+        "--eval-episodes",
+        "1",
+        cwd=tmp_path,
+        timeout=900,
+    )
     run_dir, scalars = read_run(tmp_path)
     assert TRAIN_TAGS <= set(scalars) and "eval/final_episodic_return" in scalars
     assert (run_dir / "rainbow_hadamax.pt").exists() and (run_dir / "eval.json").exists()
@@ -920,18 +1060,43 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
 
 # CartPole-v1 on the Hadamard MLP. Discounted returns reach 1 / (1 - 0.99) = 100, hence the support [0, 100];
 # the rest is scaled down from Atari's defaults to a 30k-step task.
-CARTPOLE_FLAGS = ["--env-id", "CartPole-v1", "--seed", "1", "--no-cuda", "--total-timesteps", "20000",
-                  "--learning-starts", "1000", "--train-frequency", "2", "--target-network-frequency", "500",
-                  "--learning-rate", "1e-3", "--v-min", "0", "--v-max", "100", "--buffer-size", "20000",
-                  "--num-eval-envs", "4", "--eval-epsilon", "0"]  # greedy eval envs beside training
+CARTPOLE_FLAGS = [
+    "--env-id",
+    "CartPole-v1",
+    "--seed",
+    "1",
+    "--no-cuda",
+    "--total-timesteps",
+    "20000",
+    "--learning-starts",
+    "1000",
+    "--train-frequency",
+    "2",
+    "--target-network-frequency",
+    "500",
+    "--learning-rate",
+    "1e-3",
+    "--v-min",
+    "0",
+    "--v-max",
+    "100",
+    "--buffer-size",
+    "20000",
+    "--num-eval-envs",
+    "4",
+    "--eval-epsilon",
+    "0",
+]  # greedy eval envs beside training
 
 
 @pytest.mark.slow
 def test_rainbow_learns_cartpole(tmp_path, monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # small batches gain nothing from a second thread (as DQN, C51)
     train, greedy = cartpole_returns("rainbow_hadamax.py", CARTPOLE_FLAGS, tmp_path)
-    print(f"Rainbow CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
-          f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
+    print(
+        f"Rainbow CartPole: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
+        f"last 10 greedy games {np.mean(greedy[-10:]):.1f}"
+    )
     # The same seed learns differently on different CPUs (their float kernels differ), so the thresholds come
     # from seeds 1-6 on one machine (Zen 2, 12-22): last 20 training games 198-461 (seed 1: 261, as in CI,
     # where 300 had failed), last 10 greedy games 256-478. Random play: 22; an untrained greedy agent: about 9.
@@ -942,10 +1107,34 @@ def test_rainbow_learns_cartpole(tmp_path, monkeypatch):
 # --------------------------------------------------------------------------------------------------
 # Checkpoints, resume, divergence, determinism, representation tracking (as the other scripts)
 # --------------------------------------------------------------------------------------------------
-RESUMABLE = ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "2000",
-             "--learning-starts", "200", "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11",
-             "--v-min", "0", "--v-max", "100", "--target-network-frequency", "100", "--checkpoint-every", "500",
-             "--no-cuda", "--torch-deterministic"]
+RESUMABLE = [
+    "--env-id",
+    "CartPole-v1",
+    "--num-envs",
+    "2",
+    "--num-eval-envs",
+    "1",
+    "--total-timesteps",
+    "2000",
+    "--learning-starts",
+    "200",
+    "--buffer-size",
+    "1000",
+    "--batch-size",
+    "16",
+    "--n-atoms",
+    "11",
+    "--v-min",
+    "0",
+    "--v-max",
+    "100",
+    "--target-network-frequency",
+    "100",
+    "--checkpoint-every",
+    "500",
+    "--no-cuda",
+    "--torch-deterministic",
+]
 
 
 def test_a_killed_run_resumes_to_the_same_weights_and_replay_memory(tmp_path):
@@ -978,10 +1167,24 @@ def test_a_fresh_atari_game_after_a_resume_starts_new_episodes_in_the_memory():
     memory = make_memory(2, 50, stack=4, frame_shape=(84, 84), dtype=np.uint8)
     rng = np.random.default_rng(0)
     for _ in range(10):
-        memory.add(rng.integers(0, 255, (2, 4, 84, 84), dtype=np.uint8), np.zeros(2), np.ones(2), np.zeros(2, bool),
-                   np.zeros(2, bool), None, np.zeros(2, bool))
+        memory.add(
+            rng.integers(0, 255, (2, 4, 84, 84), dtype=np.uint8),
+            np.zeros(2),
+            np.ones(2),
+            np.zeros(2, bool),
+            np.zeros(2, bool),
+            None,
+            np.zeros(2, bool),
+        )
     before = set(memory.sampleable())
     memory.start_new_episodes()  # the last n transitions per env can no longer complete: they stay out
-    memory.add(rng.integers(0, 255, (2, 4, 84, 84), dtype=np.uint8), np.zeros(2), np.ones(2), np.zeros(2, bool),
-               np.zeros(2, bool), None, np.zeros(2, bool))
+    memory.add(
+        rng.integers(0, 255, (2, 4, 84, 84), dtype=np.uint8),
+        np.zeros(2),
+        np.ones(2),
+        np.zeros(2, bool),
+        np.zeros(2, bool),
+        None,
+        np.zeros(2, bool),
+    )
     assert set(memory.sampleable()) == before and (memory.history[:, 10] == 0).all()

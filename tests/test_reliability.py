@@ -71,17 +71,94 @@ def test_rng_states_round_trip():
 
 # Per-script runs for the kill-and-resume test: small CartPole runs with several checkpoints.
 RESUMABLE = {
-    "pqn_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "4", "--num-steps", "16", "--num-minibatches", "4",
-                       "--total-timesteps", "1280", "--checkpoint-every", "320", "--exploration-fraction", "0.5"],
-    "dqn_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "2000",
-                       "--learning-starts", "200", "--buffer-size", "1000", "--batch-size", "16",
-                       "--target-network-frequency", "100", "--checkpoint-every", "500", "--exploration-fraction", "0.2"],
-    "c51_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "2000",
-                       "--learning-starts", "200", "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11",
-                       "--target-network-frequency", "100", "--checkpoint-every", "500", "--exploration-fraction", "0.2"],
-    "rainbow_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--total-timesteps", "2000",
-                           "--learning-starts", "200", "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11",
-                           "--v-min", "0", "--v-max", "100", "--target-network-frequency", "100", "--checkpoint-every", "500"],
+    "pqn_hadamax.py": [
+        "--env-id",
+        "CartPole-v1",
+        "--num-envs",
+        "4",
+        "--num-steps",
+        "16",
+        "--num-minibatches",
+        "4",
+        "--total-timesteps",
+        "1280",
+        "--checkpoint-every",
+        "320",
+        "--exploration-fraction",
+        "0.5",
+    ],
+    "dqn_hadamax.py": [
+        "--env-id",
+        "CartPole-v1",
+        "--num-envs",
+        "2",
+        "--num-eval-envs",
+        "1",
+        "--total-timesteps",
+        "2000",
+        "--learning-starts",
+        "200",
+        "--buffer-size",
+        "1000",
+        "--batch-size",
+        "16",
+        "--target-network-frequency",
+        "100",
+        "--checkpoint-every",
+        "500",
+        "--exploration-fraction",
+        "0.2",
+    ],
+    "c51_hadamax.py": [
+        "--env-id",
+        "CartPole-v1",
+        "--num-envs",
+        "2",
+        "--num-eval-envs",
+        "1",
+        "--total-timesteps",
+        "2000",
+        "--learning-starts",
+        "200",
+        "--buffer-size",
+        "1000",
+        "--batch-size",
+        "16",
+        "--n-atoms",
+        "11",
+        "--target-network-frequency",
+        "100",
+        "--checkpoint-every",
+        "500",
+        "--exploration-fraction",
+        "0.2",
+    ],
+    "rainbow_hadamax.py": [
+        "--env-id",
+        "CartPole-v1",
+        "--num-envs",
+        "2",
+        "--num-eval-envs",
+        "1",
+        "--total-timesteps",
+        "2000",
+        "--learning-starts",
+        "200",
+        "--buffer-size",
+        "1000",
+        "--batch-size",
+        "16",
+        "--n-atoms",
+        "11",
+        "--v-min",
+        "0",
+        "--v-max",
+        "100",
+        "--target-network-frequency",
+        "100",
+        "--checkpoint-every",
+        "500",
+    ],
 }
 
 
@@ -121,17 +198,82 @@ def test_a_killed_run_resumes_to_the_same_weights(tmp_path, script):
 
 # Per-script runs for the divergence test: one checkpoint, at the end (total steps = --checkpoint-every).
 DIVERGING = {
-    "pqn_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "4", "--num-steps", "16", "--num-minibatches", "4",
-                       "--checkpoint-every", "640", "--total-timesteps", "640", "--no-cuda"],
-    "dqn_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--learning-starts", "200",
-                       "--buffer-size", "1000", "--batch-size", "16", "--checkpoint-every", "640",
-                       "--total-timesteps", "640", "--no-cuda"],
-    "c51_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--learning-starts", "200",
-                       "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11", "--checkpoint-every", "640",
-                       "--total-timesteps", "640", "--no-cuda"],
-    "rainbow_hadamax.py": ["--env-id", "CartPole-v1", "--num-envs", "2", "--num-eval-envs", "1", "--learning-starts", "200",
-                           "--buffer-size", "1000", "--batch-size", "16", "--n-atoms", "11", "--checkpoint-every", "640",
-                           "--total-timesteps", "640", "--no-cuda"],
+    "pqn_hadamax.py": [
+        "--env-id",
+        "CartPole-v1",
+        "--num-envs",
+        "4",
+        "--num-steps",
+        "16",
+        "--num-minibatches",
+        "4",
+        "--checkpoint-every",
+        "640",
+        "--total-timesteps",
+        "640",
+        "--no-cuda",
+    ],
+    "dqn_hadamax.py": [
+        "--env-id",
+        "CartPole-v1",
+        "--num-envs",
+        "2",
+        "--num-eval-envs",
+        "1",
+        "--learning-starts",
+        "200",
+        "--buffer-size",
+        "1000",
+        "--batch-size",
+        "16",
+        "--checkpoint-every",
+        "640",
+        "--total-timesteps",
+        "640",
+        "--no-cuda",
+    ],
+    "c51_hadamax.py": [
+        "--env-id",
+        "CartPole-v1",
+        "--num-envs",
+        "2",
+        "--num-eval-envs",
+        "1",
+        "--learning-starts",
+        "200",
+        "--buffer-size",
+        "1000",
+        "--batch-size",
+        "16",
+        "--n-atoms",
+        "11",
+        "--checkpoint-every",
+        "640",
+        "--total-timesteps",
+        "640",
+        "--no-cuda",
+    ],
+    "rainbow_hadamax.py": [
+        "--env-id",
+        "CartPole-v1",
+        "--num-envs",
+        "2",
+        "--num-eval-envs",
+        "1",
+        "--learning-starts",
+        "200",
+        "--buffer-size",
+        "1000",
+        "--batch-size",
+        "16",
+        "--n-atoms",
+        "11",
+        "--checkpoint-every",
+        "640",
+        "--total-timesteps",
+        "640",
+        "--no-cuda",
+    ],
 }
 
 
@@ -233,14 +375,21 @@ import test_dqn  # noqa: E402
 import test_pqn  # noqa: E402
 import test_rainbow  # noqa: E402
 
-BAD_INPUT = {"pqn_hadamax.py": test_pqn.BAD_INPUT, "dqn_hadamax.py": test_dqn.BAD_INPUT,
-             "c51_hadamax.py": test_c51.BAD_INPUT, "rainbow_hadamax.py": test_rainbow.BAD_INPUT}
+BAD_INPUT = {
+    "pqn_hadamax.py": test_pqn.BAD_INPUT,
+    "dqn_hadamax.py": test_dqn.BAD_INPUT,
+    "c51_hadamax.py": test_c51.BAD_INPUT,
+    "rainbow_hadamax.py": test_rainbow.BAD_INPUT,
+}
 
 
 # Flags every script shares, refused the same way by each.
 SHARED_BAD_INPUT = [
     (["--encoder", "nature", "--no-hadamard"], "error: --no-hadamard changes the Hadamax encoder only"),
-    (["--encoder", "impala", "--activation", "relu", "--depth", "5"], "error: --activation relu, --depth 5 changes the Hadamax"),
+    (
+        ["--encoder", "impala", "--activation", "relu", "--depth", "5"],
+        "error: --activation relu, --depth 5 changes the Hadamax",
+    ),
     (["--capture-video"], "records the final evaluation, which --save-model runs; add --save-model"),
     (["--eval-epsilon", "1.5"], "--eval-epsilon must lie in [0, 1]"),
 ]
@@ -260,11 +409,14 @@ def refused_runs(tmp_path_factory):
             cases = [["--no-cuda", *flags] for flags, _ in BAD_INPUT[script] + SHARED_BAD_INPUT]
             runs[script] = [(proc, folder / str(i)) for i, proc in enumerate(run_script_many(script, cases, folder))]
         return runs[script]
+
     return of
 
 
-@pytest.mark.parametrize("script, case, flags, message",
-                         [(s, i, f, m) for s, cases in BAD_INPUT.items() for i, (f, m) in enumerate(cases + SHARED_BAD_INPUT)])
+@pytest.mark.parametrize(
+    "script, case, flags, message",
+    [(s, i, f, m) for s, cases in BAD_INPUT.items() for i, (f, m) in enumerate(cases + SHARED_BAD_INPUT)],
+)
 def test_bad_input_is_refused_in_one_line(refused_runs, script, case, flags, message):
     from conftest import refusal
 
@@ -279,19 +431,38 @@ def test_run_script_many_gives_what_separate_runs_give(tmp_path):
     `python SCRIPT FLAGS`, for a refusal, a tyro error and a run that completes, and a hung run killed."""
     from conftest import run_script, run_script_many
 
-    cases = [["--no-cuda", "--eval-epsilon", "1.5"], ["--no-such-flag"],
-             ["--env-id", "CartPole-v1", "--no-cuda", "--total-timesteps", "64", "--num-envs", "2", "--num-steps", "4",
-              "--num-minibatches", "1", "--num-eval-envs", "1"]]
+    cases = [
+        ["--no-cuda", "--eval-epsilon", "1.5"],
+        ["--no-such-flag"],
+        [
+            "--env-id",
+            "CartPole-v1",
+            "--no-cuda",
+            "--total-timesteps",
+            "64",
+            "--num-envs",
+            "2",
+            "--num-steps",
+            "4",
+            "--num-minibatches",
+            "1",
+            "--num-eval-envs",
+            "1",
+        ],
+    ]
     forked = run_script_many("pqn_hadamax.py", cases, tmp_path / "forked")
     for i, (flags, proc) in enumerate(zip(cases, forked)):
         (tmp_path / f"alone{i}").mkdir()
         alone = run_script("pqn_hadamax.py", *flags, cwd=tmp_path / f"alone{i}", check=False)
         assert proc.returncode == alone.returncode, (flags, proc.stderr, alone.stderr)
-        assert proc.stderr.replace(str(tmp_path / "forked" / str(i)), "X") == \
-            alone.stderr.replace(str(tmp_path / f"alone{i}"), "X"), flags
+        assert proc.stderr.replace(str(tmp_path / "forked" / str(i)), "X") == alone.stderr.replace(
+            str(tmp_path / f"alone{i}"), "X"
+        ), flags
         assert (tmp_path / "forked" / str(i) / "runs").exists() == (tmp_path / f"alone{i}" / "runs").exists()
     assert [p.returncode for p in forked[:2]] == [1, 2] and forked[2].returncode == 0
-    (hung,) = run_script_many("pqn_hadamax.py", [["--env-id", "CartPole-v1", "--no-cuda"]], tmp_path / "hung", timeout=3)
+    (hung,) = run_script_many(
+        "pqn_hadamax.py", [["--env-id", "CartPole-v1", "--no-cuda"]], tmp_path / "hung", timeout=3
+    )
     assert hung.returncode == -9
 
 
@@ -338,7 +509,9 @@ def test_precision_sets_tf32_on_a_gpu_and_leaves_the_cpu_alone():
         assert pqn.set_precision("fp32", cuda, True) == "strict IEEE fp32, deterministic cuDNN"
         assert (matmul.fp32_precision, conv.fp32_precision) == ("ieee", "ieee")
         assert (cudnn.deterministic, cudnn.benchmark) == (True, False)
-        assert pqn.set_precision("tf32", cuda, False) == "TF32 matmuls and convolutions, cuDNN autotuned (cudnn.benchmark)"
+        assert (
+            pqn.set_precision("tf32", cuda, False) == "TF32 matmuls and convolutions, cuDNN autotuned (cudnn.benchmark)"
+        )
         assert (matmul.fp32_precision, conv.fp32_precision) == ("tf32", "tf32")
         assert (cudnn.deterministic, cudnn.benchmark) == (False, True)
         assert pqn.set_precision("bf16", cuda, True).endswith("deterministic cuDNN, network under bf16 autocast")

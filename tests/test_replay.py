@@ -20,8 +20,14 @@ def play(env_id, num_envs, steps, buffer_size, seed=0):
     reward, terminated, truncated, real next obs, steps since the episode began) and event counts.
     """
     envs = dqn.VecEnv(env_id, num_envs, seed)
-    rb = dqn.ReplayBuffer(envs.single_observation_space.shape, np.uint8 if envs.is_atari else np.float32,
-                          num_envs, buffer_size, envs.num_actions, seed)
+    rb = dqn.ReplayBuffer(
+        envs.single_observation_space.shape,
+        np.uint8 if envs.is_atari else np.float32,
+        num_envs,
+        buffer_size,
+        envs.num_actions,
+        seed,
+    )
     rng = np.random.default_rng(seed)
     obs, records = envs.reset(), {}
     since_reset = np.zeros(num_envs, dtype=np.int64)
@@ -37,8 +43,15 @@ def play(env_id, num_envs, steps, buffer_size, seed=0):
             np.testing.assert_array_equal(final_obs[:, :-1], obs[:, 1:])
         np.testing.assert_array_equal(final_obs[~reset], next_obs[~reset])
         for i in range(num_envs):
-            records[(i, int(rb.head[i]))] = (obs[i].copy(), actions[i], np.sign(reward[i]), terminated[i], truncated[i],
-                                             final_obs[i].copy(), int(since_reset[i]))
+            records[(i, int(rb.head[i]))] = (
+                obs[i].copy(),
+                actions[i],
+                np.sign(reward[i]),
+                terminated[i],
+                truncated[i],
+                final_obs[i].copy(),
+                int(since_reset[i]),
+            )
         rb.add(obs, actions, np.sign(reward), terminated, final_obs, reset)
         counts["resets"] += int(reset.sum())
         counts["truncations"] += int(truncated.sum())
@@ -130,10 +143,18 @@ def synthetic_episode_buffer(reset_kind):
         obs = stack(*frames[-4:])
         last = t == 5
         nxt = frames[-3:] + [100 if last else t + 2]
-        rb.add(obs, np.array([t % 3]), np.array([1.0]), np.array([last and reset_kind == "terminated"]), stack(*nxt),
-               np.array([last]))
+        rb.add(
+            obs,
+            np.array([t % 3]),
+            np.array([1.0]),
+            np.array([last and reset_kind == "terminated"]),
+            stack(*nxt),
+            np.array([last]),
+        )
         frames = nxt
-    rb.add(stack(0, 0, 0, 200), np.array([1]), np.array([0.0]), np.array([False]), stack(0, 0, 200, 201), np.array([False]))
+    rb.add(
+        stack(0, 0, 0, 200), np.array([1]), np.array([0.0]), np.array([False]), stack(0, 0, 200, 201), np.array([False])
+    )
     return rb
 
 
@@ -144,7 +165,15 @@ def test_a_truncated_transition_keeps_its_real_next_observation(reset_kind):
     assert len(slot) == 7  # 6 + 1 transitions; the final frame's slot starts none
     obs, actions, rewards, terminated, next_obs = rb.gather(env, slot)
     newest = lambda x: x[:, :, 0, 0].tolist()
-    assert newest(obs) == [[0, 0, 0, 1], [0, 0, 1, 2], [0, 1, 2, 3], [1, 2, 3, 4], [2, 3, 4, 5], [3, 4, 5, 6], [0, 0, 0, 200]]
+    assert newest(obs) == [
+        [0, 0, 0, 1],
+        [0, 0, 1, 2],
+        [0, 1, 2, 3],
+        [1, 2, 3, 4],
+        [2, 3, 4, 5],
+        [3, 4, 5, 6],
+        [0, 0, 0, 200],
+    ]
     assert newest(next_obs)[5] == [4, 5, 6, 100]  # the real last observation, not the next episode's first
     assert newest(next_obs)[6] == [0, 0, 200, 201]
     assert terminated.tolist() == [False] * 5 + [reset_kind == "terminated", False]
@@ -164,30 +193,38 @@ def test_memory_per_transition_measured_on_a_real_fill():
     before = rss_bytes()
     rb = dqn.ReplayBuffer((4, 84, 84), np.uint8, num_envs, size, 6, 0)
     actions, rewards = np.arange(num_envs) % 6, np.ones(num_envs)
-    no, resets = np.zeros(num_envs, dtype=bool), np.random.default_rng(1).random((size // num_envs + 8, num_envs)) < 1e-3
+    no, resets = (
+        np.zeros(num_envs, dtype=bool),
+        np.random.default_rng(1).random((size // num_envs + 8, num_envs)) < 1e-3,
+    )
     for t in range(size // num_envs + 8):
         rb.add(pool[t % 9], actions, rewards, no, pool[(t + 1) % 9], resets[t])
     grown = rss_bytes() - before
     assert rb.head.min() >= rb.capacity  # every slot written
     held = sum(a.nbytes for a in (rb.frames, rb.actions, rb.rewards, rb.terminated, rb.valid, rb.age))
     per_transition = grown / size
-    print(f"\nreplay memory: {per_transition:,.0f} bytes per transition measured (RSS growth over a {size:,} fill), "
-          f"{held / size:,.0f} allocated; 1M transitions: {per_transition * 1e6 / 1e9:.3f} GB "
-          f"({per_transition * 1e6 / 2**30:.3f} GiB)")
+    print(
+        f"\nreplay memory: {per_transition:,.0f} bytes per transition measured (RSS growth over a {size:,} fill), "
+        f"{held / size:,.0f} allocated; 1M transitions: {per_transition * 1e6 / 1e9:.3f} GB "
+        f"({per_transition * 1e6 / 2**30:.3f} GiB)"
+    )
     assert held == rb.nbytes
     assert 84 * 84 <= per_transition <= 84 * 84 + 64
     assert per_transition * 1_000_000 < 7.2e9
 
 
 def test_a_buffer_larger_than_free_memory_is_refused_before_allocating():
-    with pytest.raises(SystemExit, match=r"error: a replay buffer of 10,000,000,000 transitions needs .* GB .* lower --buffer-size"):
+    with pytest.raises(
+        SystemExit, match=r"error: a replay buffer of 10,000,000,000 transitions needs .* GB .* lower --buffer-size"
+    ):
         dqn.ReplayBuffer((4, 84, 84), np.uint8, 1, 10**10, 6, 0)
 
 
 @pytest.mark.parametrize("script", ["dqn_hadamax.py", "c51_hadamax.py"])
 def test_the_scripts_refuse_a_buffer_larger_than_free_memory(tmp_path, script):
-    proc = run_script(script, "--env-id", "Pong-v5", "--no-cuda", "--buffer-size", str(10**10), cwd=tmp_path, timeout=120,
-                      check=False)
+    proc = run_script(
+        script, "--env-id", "Pong-v5", "--no-cuda", "--buffer-size", str(10**10), cwd=tmp_path, timeout=120, check=False
+    )
     assert refusal(proc).startswith("error: a replay buffer of 10,000,000,000 transitions")
     assert not (tmp_path / "runs").exists()
 

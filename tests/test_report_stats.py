@@ -2,6 +2,7 @@
 checked against exact enumerations of every resample and hand-computed values, and of --returns final; and
 that the Atari-3 tables (docs/results.md's of the runs, the README's of the report) hold what the committed
 runs under results/runs/atari3 do."""
+
 import itertools
 import json
 import math
@@ -16,8 +17,9 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 TOOLS = REPO / "tools"
 sys.path.insert(0, str(TOOLS))
-import atari_report as ar  # noqa: E402
 from test_tools import fake_runs, figures, is_png, write_fake_tb_run  # noqa: E402,F401  (fixtures reused)
+
+import atari_report as ar  # noqa: E402
 
 
 def raw(game, z):
@@ -30,12 +32,12 @@ def brute_iqm(values):
     """Peel off the minimum and the maximum floor(n/4) times, average the rest."""
     x = sorted(values)
     k = len(x) // 4
-    return sum(x[k:len(x) - k]) / (len(x) - 2 * k)
+    return sum(x[k : len(x) - k]) / (len(x) - 2 * k)
 
 
 def brute_atari3(means):
     f = sum(c * math.log10(1 + max(0.0, 100 * means[g])) for g, c in ar.ATARI3.items())
-    return 10 ** f - 1
+    return 10**f - 1
 
 
 # 3 games x 2 seeds, per-run Z; chosen so that the statistics take many distinct values
@@ -173,8 +175,10 @@ def test_a_dominating_agent_has_probability_one_and_interval_one():
 def test_csv_with_a_seed_column(tmp_path):
     path = tmp_path / "s.csv"
     path.write_text("game,seed,a,b\nPong,1,1.0,2.0\nPong,2,3.0,\nBreakout,1,5.0,6.0\n")
-    assert ar.read_scores_csv(path) == {"a": {"Pong": [1.0, 3.0], "Breakout": [5.0]},
-                                        "b": {"Pong": [2.0], "Breakout": [6.0]}}
+    assert ar.read_scores_csv(path) == {
+        "a": {"Pong": [1.0, 3.0], "Breakout": [5.0]},
+        "b": {"Pong": [2.0], "Breakout": [6.0]},
+    }
     ar.write_scores_csv(ar.read_scores_csv(path), tmp_path / "t.csv", per_seed=True)
     assert ar.read_scores_csv(tmp_path / "t.csv") == ar.read_scores_csv(path)
     # the existing format still reads as before: one value per game
@@ -189,7 +193,11 @@ def test_runs_are_ordered_by_seed_and_a_row_without_one_seed_gets_its_index(tmp_
     ar.write_scores_csv(scores, tmp_path / "r.csv", per_seed=True, seeds=ar.runs_to_scores(runs, "seed"))
     # row 0 pairs a's seed 1 with b's seed 3: no one seed, so its index; rows 1, 2 hold a's seeds alone
     assert (tmp_path / "r.csv").read_text().splitlines() == [
-        "game,seed,a,b", "Pong,0,1.0,30.0", "Pong,2,2.0,", "Pong,10,10.0,"]
+        "game,seed,a,b",
+        "Pong,0,1.0,30.0",
+        "Pong,2,2.0,",
+        "Pong,10,10.0,",
+    ]
 
 
 def test_seed_band_matches_exact_enumeration():
@@ -237,16 +245,32 @@ def test_learning_curve_band_is_the_seed_interval(fake_runs, figures):  # noqa: 
 
 
 def test_cli_writes_intervals_plots_and_json(fake_runs, tmp_path):  # noqa: F811
-    cmd = [sys.executable, TOOLS / "atari_report.py", fake_runs, "--out", tmp_path, "--resamples", "300",
-           "--bootstrap-seed", "3", "--csv-runs-out", tmp_path / "runs.csv"]
+    cmd = [
+        sys.executable,
+        TOOLS / "atari_report.py",
+        fake_runs,
+        "--out",
+        tmp_path,
+        "--resamples",
+        "300",
+        "--bootstrap-seed",
+        "3",
+        "--csv-runs-out",
+        tmp_path / "runs.csv",
+    ]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
     assert ar.read_scores_csv(tmp_path / "runs.csv") == ar.runs_to_scores(ar.read_runs(fake_runs))
     # the seed column holds the runs' seeds: Pong's first row pairs both agents' seed 1
     rows = [line.split(",")[:2] for line in (tmp_path / "runs.csv").read_text().splitlines()[1:]]
     assert rows == [["CartPole", "1"], ["Pong", "1"], ["Pong", "2"]]
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["bootstrap"] == {"confidence": 0.95, "method": "percentile", "resamples": 300, "seed": 3,
-                                    "resampling": "stratified: the runs of each game, with replacement"}
+    assert summary["bootstrap"] == {
+        "confidence": 0.95,
+        "method": "percentile",
+        "resamples": 300,
+        "seed": 3,
+        "resampling": "stratified: the runs of each game, with replacement",
+    }
     had = summary["intervals"]["pqn_hadamax_hadamax"]
     point = summary["summary"]["pqn_hadamax_hadamax"]
     for m in ("median_hns", "mean_hns", "iqm_hns"):
@@ -263,8 +287,11 @@ def test_cli_writes_intervals_plots_and_json(fake_runs, tmp_path):  # noqa: F811
     median, (lo, hi) = point["median_hns"], had["median_hns"]
     assert f"| pqn_hadamax_hadamax | 1 | {median:.2f} [{lo:.2f}, {hi:.2f}] |" in out
     assert "P(pqn_hadamax_hadamax > pqn_hadamax_nature) = 1.00 [1.00, 1.00] over 1 games" in out
-    for png in ["intervals.png", "probability_of_improvement_pqn_hadamax_hadamax_vs_pqn_hadamax_nature.png",
-                "learning_curves.png"]:
+    for png in [
+        "intervals.png",
+        "probability_of_improvement_pqn_hadamax_hadamax_vs_pqn_hadamax_nature.png",
+        "learning_curves.png",
+    ]:
         assert is_png(tmp_path / png), png
     again = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
     assert again == out  # the default seed is fixed: the same report each time
@@ -277,6 +304,7 @@ def test_returns_final_reads_eval_json(tmp_path, capsys):
     with_eval, logged_only, without = sorted(tmp_path.iterdir())
     (with_eval / "eval.json").write_text(json.dumps({"episodic_returns": [10.0, 20.0, 0.0], "mean": 10.0}))
     from torch.utils.tensorboard import SummaryWriter
+
     writer = SummaryWriter(str(logged_only))  # no eval.json, the final evaluation logged only
     for i, score in enumerate([3.0, 4.0]):
         writer.add_scalar(ar.FINAL_TAG, score, i)
@@ -286,9 +314,15 @@ def test_returns_final_reads_eval_json(tmp_path, capsys):
     assert "__3__" in capsys.readouterr().err and without.name.startswith("Pong-v5__dqn_hadamax__3")
     assert [list(r["steps"]) for r in sorted(runs, key=lambda r: r["seed"])] == [[500, 950], [950]]  # curves kept
     assert {r["final"] for r in ar.read_runs(tmp_path, "training")} == {5.0, 7.0, 8.0}  # unchanged
-    assert ar.returns_line(runs) == "scored: dqn_hadamax_nature: eval/final_episodic_return (final evaluation, eval.json)"
-    out = subprocess.run([sys.executable, TOOLS / "atari_report.py", tmp_path, "--returns", "final",
-                          "--resamples", "200"], capture_output=True, text=True, check=True).stdout
+    assert (
+        ar.returns_line(runs) == "scored: dqn_hadamax_nature: eval/final_episodic_return (final evaluation, eval.json)"
+    )
+    out = subprocess.run(
+        [sys.executable, TOOLS / "atari_report.py", tmp_path, "--returns", "final", "--resamples", "200"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     assert out.startswith("scored: dqn_hadamax_nature: eval/final_episodic_return (final evaluation, eval.json)")
 
 
@@ -300,7 +334,7 @@ def results_table_rows(page: Path, header: str) -> dict[tuple, list[str]]:
     lines = page.read_text().splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith(header))
     rows = {}
-    for line in lines[start + 2:]:
+    for line in lines[start + 2 :]:
         if not line.startswith("|"):
             break
         cells = [c.strip().translate(SUPERSCRIPTS).strip() for c in line.strip("|").split("|")]
@@ -340,7 +374,7 @@ def test_the_readme_atari3_table_is_the_report_of_the_committed_runs():
     lines = (REPO / "README.md").read_text().splitlines()
     start = lines.index(header)
     table = {}
-    for line in lines[start + 2:]:
+    for line in lines[start + 2 :]:
         if not line.startswith("|"):
             break
         cells = [c.strip() for c in line.strip("|").split("|")]

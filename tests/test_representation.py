@@ -62,8 +62,13 @@ def test_metrics_cover_every_hadamax_block():
     encoder = pqn.make_encoder((4, 84, 84))
     obs = torch.randint(0, 256, (48, 4, 84, 84), dtype=torch.uint8)
     metrics = pqn.representation_metrics(encoder, obs)
-    assert set(metrics) == {"representation/srank_layer1", "representation/srank_layer2", "representation/srank_layer3",
-                            "representation/srank_penultimate", "representation/dead_fraction"}
+    assert set(metrics) == {
+        "representation/srank_layer1",
+        "representation/srank_layer2",
+        "representation/srank_layer3",
+        "representation/srank_penultimate",
+        "representation/dead_fraction",
+    }
     assert all(1 <= metrics[f"representation/srank_layer{i}"] <= 48 for i in (1, 2, 3))
     nature = pqn.representation_metrics(pqn.make_encoder((4, 84, 84), encoder="nature"), obs)
     assert "representation/srank_layer3" in nature

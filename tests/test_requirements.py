@@ -16,7 +16,9 @@ OPTIONAL = {"wandb", "moviepy"}  # installed by hand for --track and --capture-v
 
 
 def project_files():
-    return sorted([*ROOT.glob("*.py"), *ROOT.glob("tools/*.py"), *ROOT.glob("benchmarks/*.py"), *ROOT.glob("tests/*.py")])
+    return sorted(
+        [*ROOT.glob("*.py"), *ROOT.glob("tools/*.py"), *ROOT.glob("benchmarks/*.py"), *ROOT.glob("tests/*.py")]
+    )
 
 
 def imports(path):

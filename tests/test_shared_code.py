@@ -7,21 +7,79 @@ import pytest
 
 from conftest import ROOT, SCRIPTS
 
-SHARED = ["ATARI_SETTINGS", "atari_rom", "check_env_id", "VecEnv", "variance_scaling_", "same_padding", "pad_same",
-          "ChannelLayerNorm", "HadamaxBlock", "Hadamax", "NatureEncoder", "ImpalaEncoder", "MLPEncoder", "make_encoder",
-          "check_shared_args", "tune_malloc", "pick_device", "set_precision", "save_atomically", "load_checkpoint", "rng_states",
-          "set_rng_states", "srank", "representation_metrics", "GameRecorder", "evaluate", "EVAL_FLAGS", "load_saved_model",
-          "final_evaluation", "GELU_SIGMOID_SCALE", "FUSED_INDUCTOR_OPTIONS", "_pool_tiles", "_layer_norm",
-          "hadamax_pool_forward", "hadamax_pool_backward", "HadamaxPool", "FusedHadamaxBlock", "fuse_hadamax_blocks",
-          "open_run_logs", "crossed", "format_duration", "print_progress", "save_model"]
+SHARED = [
+    "ATARI_SETTINGS",
+    "atari_rom",
+    "check_env_id",
+    "VecEnv",
+    "variance_scaling_",
+    "same_padding",
+    "pad_same",
+    "ChannelLayerNorm",
+    "HadamaxBlock",
+    "Hadamax",
+    "NatureEncoder",
+    "ImpalaEncoder",
+    "MLPEncoder",
+    "make_encoder",
+    "check_shared_args",
+    "tune_malloc",
+    "pick_device",
+    "set_precision",
+    "save_atomically",
+    "load_checkpoint",
+    "rng_states",
+    "set_rng_states",
+    "srank",
+    "representation_metrics",
+    "GameRecorder",
+    "evaluate",
+    "EVAL_FLAGS",
+    "load_saved_model",
+    "final_evaluation",
+    "GELU_SIGMOID_SCALE",
+    "FUSED_INDUCTOR_OPTIONS",
+    "_pool_tiles",
+    "_layer_norm",
+    "hadamax_pool_forward",
+    "hadamax_pool_backward",
+    "HadamaxPool",
+    "FusedHadamaxBlock",
+    "fuse_hadamax_blocks",
+    "open_run_logs",
+    "crossed",
+    "format_duration",
+    "print_progress",
+    "save_model",
+]
 # Shared by all but Rainbow, whose evaluation plays with the noise off (and its MLP on one thread).
 SHARED_BUT_RAINBOW = ["evaluate_saved_model"]
 # The uniform replay memory of DQN and C51.
 SHARED_DQN_C51 = ["available_memory", "ReplayBuffer", "linear_schedule", "steps_due"]
-SHARED_ARGS = ["exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
-               "capture_video", "save_model", "eval_model", "eval_episodes", "env_id", "encoder", "hadamard",
-               "maxpool", "activation", "depth", "precision", "checkpoint_every", "resume", "track_representation",
-               "representation_every"]
+SHARED_ARGS = [
+    "exp_name",
+    "seed",
+    "torch_deterministic",
+    "cuda",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "capture_video",
+    "save_model",
+    "eval_model",
+    "eval_episodes",
+    "env_id",
+    "encoder",
+    "hadamard",
+    "maxpool",
+    "activation",
+    "depth",
+    "precision",
+    "checkpoint_every",
+    "resume",
+    "track_representation",
+    "representation_every",
+]
 
 
 def definitions(path: pathlib.Path) -> dict[str, str]:
@@ -40,7 +98,8 @@ def definitions(path: pathlib.Path) -> dict[str, str]:
                 if isinstance(item, ast.AnnAssign):
                     doc = body[i + 1] if i + 1 < len(body) and isinstance(body[i + 1], ast.Expr) else None
                     found[f"Args.{item.target.id}"] = ast.get_source_segment(source, item) + (
-                        "\n" + ast.get_source_segment(source, doc) if doc else "")
+                        "\n" + ast.get_source_segment(source, doc) if doc else ""
+                    )
     return found
 
 
@@ -68,14 +127,23 @@ def test_no_script_imports_another_project_file():
     local = {p.stem for p in ROOT.glob("*.py")} | {"tools", "tests", "conftest"}
     for script in present_scripts():
         for node in ast.walk(ast.parse((ROOT / script).read_text())):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
-                [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else ([node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            )
             for name in names:
                 assert name.split(".")[0] not in local, f"{script} imports {name}"
 
 
-@pytest.mark.parametrize("script, names", [("dqn_hadamax.py", SHARED_BUT_RAINBOW), ("c51_hadamax.py", SHARED_BUT_RAINBOW),
-                                           ("c51_hadamax.py", SHARED_DQN_C51)])
+@pytest.mark.parametrize(
+    "script, names",
+    [
+        ("dqn_hadamax.py", SHARED_BUT_RAINBOW),
+        ("c51_hadamax.py", SHARED_BUT_RAINBOW),
+        ("c51_hadamax.py", SHARED_DQN_C51),
+    ],
+)
 def test_pieces_shared_by_some_scripts_are_identical(script, names):
     reference = definitions(ROOT / ("pqn_hadamax.py" if names is SHARED_BUT_RAINBOW else "dqn_hadamax.py"))
     other = definitions(ROOT / script)
@@ -89,8 +157,19 @@ def test_every_script_has_the_same_sections_in_the_same_order():
     for script in SCRIPTS:
         source = (ROOT / script).read_text()
         names = [n.name for n in ast.parse(source).body if isinstance(n, (ast.ClassDef, ast.FunctionDef))]
-        first = {name: names.index(name) for name in ("Args", "make_network", "HadamaxBlock", "main", "VecEnv",
-                                                      "make_encoder", "final_evaluation", "fuse_hadamax_blocks")}
+        first = {
+            name: names.index(name)
+            for name in (
+                "Args",
+                "make_network",
+                "HadamaxBlock",
+                "main",
+                "VecEnv",
+                "make_encoder",
+                "final_evaluation",
+                "fuse_hadamax_blocks",
+            )
+        }
         assert list(first) == sorted(first, key=first.get), (script, first)
         assert source.index("# Map of this file") < source.index("\nimport ")
         assert source.rstrip().endswith('if __name__ == "__main__":\n    main()')

@@ -6,6 +6,7 @@ tools/slurm_local.sh; on a laptop: `sudo tools/slurm_local.sh start`. They submi
 partition of whichever cluster answers, with run folders under pytest's tmp_path, which the nodes
 must see (on a real cluster, pass a --basetemp on a shared file system).
 """
+
 import json
 import os
 import re
@@ -26,14 +27,16 @@ SLURM_LOCAL_PIDS = Path(os.environ.get("SLURM_LOCAL_DIR", "/var/tmp/slurm_local"
 
 def _cluster_absent() -> str | None:
     if shutil.which("sbatch") is None:
-        return "no Slurm here: sbatch is not on the PATH (apt-get install slurm-wlm munge; sudo tools/slurm_local.sh start)"
+        return "no Slurm here: sbatch is not on the PATH (apt-get install slurm-wlm munge; tools/slurm_local.sh start)"
     try:
         sinfo = subprocess.run(["sinfo", "-h", "-o", "%P %a"], capture_output=True, text=True, timeout=60)
     except subprocess.TimeoutExpired:
         return "sbatch is on the PATH but sinfo did not answer within 60 s"
     if sinfo.returncode != 0:
-        return f"sbatch is on the PATH but no Slurm cluster answers sinfo ({sinfo.stderr.strip()[-120:]}); " \
-               "sudo tools/slurm_local.sh start"
+        return (
+            f"sbatch is on the PATH but no Slurm cluster answers sinfo ({sinfo.stderr.strip()[-120:]}); "
+            "sudo tools/slurm_local.sh start"
+        )
     return None
 
 
@@ -42,8 +45,18 @@ pytestmark = [pytest.mark.slurm, pytest.mark.skipif(ABSENT is not None, reason=s
 
 # Small enough for CI's 2 cores (1 CPU and 1 GB a run), with 8 checkpoints to interrupt between.
 RESOURCES = ["--launcher", "submitit", "--cpus-per-task", 1, "--mem-gb", 1, "--gpus-per-node", 0, "--timeout-min", 10]
-FLAGS = ["--total-timesteps", 4096, "--num-envs", 4, "--checkpoint-every", 512, "--eval-episodes", 2,
-         "--torch-deterministic", "--no-cuda"]
+FLAGS = [
+    "--total-timesteps",
+    4096,
+    "--num-envs",
+    4,
+    "--checkpoint-every",
+    512,
+    "--eval-episodes",
+    2,
+    "--torch-deterministic",
+    "--no-cuda",
+]
 
 
 def sweep(cwd, *args, timeout=240, **kwargs):
@@ -56,8 +69,21 @@ def sweep(cwd, *args, timeout=240, **kwargs):
 def grid(tmp_path_factory):
     """The 2 scripts x 2 seeds CartPole sweep, run once through Slurm for the tests below."""
     cwd = tmp_path_factory.mktemp("grid")
-    args = ["--name", "grid", "--scripts", "pqn_hadamax.py", "dqn_hadamax.py", "--games", "CartPole-v1",
-            "--seeds", 1, 2, *RESOURCES, "--", *FLAGS]
+    args = [
+        "--name",
+        "grid",
+        "--scripts",
+        "pqn_hadamax.py",
+        "dqn_hadamax.py",
+        "--games",
+        "CartPole-v1",
+        "--seeds",
+        1,
+        2,
+        *RESOURCES,
+        "--",
+        *FLAGS,
+    ]
     start = time.time()
     result = sweep(cwd, *args)
     print(f"grid sweep on Slurm: {time.time() - start:.0f} s")
@@ -79,7 +105,11 @@ def test_a_sweep_runs_on_slurm_and_a_rerun_submits_nothing(grid):
     assert "4 runs, 0 already done, 4 to run" in result.stdout and "submitted 4 jobs" in result.stdout
     done = [json.loads(m.read_text()) for m in sorted((cwd / "sweeps" / "grid").glob("*/done.json"))]
     assert [(Path(d["script"]).name, d["seed"]) for d in done] == [
-        ("dqn_hadamax.py", 1), ("dqn_hadamax.py", 2), ("pqn_hadamax.py", 1), ("pqn_hadamax.py", 2)]
+        ("dqn_hadamax.py", 1),
+        ("dqn_hadamax.py", 2),
+        ("pqn_hadamax.py", 1),
+        ("pqn_hadamax.py", 2),
+    ]
     assert all(d["game"] == "CartPole" and d["final_score"] >= 8 for d in done)  # a CartPole game lasts 8 steps or more
 
     out = sweep(cwd, "collect", cwd / "sweeps" / "grid", "--csv-out", cwd / "scores.csv").stdout
@@ -112,8 +142,11 @@ def training_process(run_dir: Path) -> int | None:
     """The pid of the training script running in run_dir (the sweep's child inside the Slurm job)."""
     for proc in Path("/proc").iterdir():
         try:
-            if proc.name.isdigit() and Path(os.readlink(proc / "cwd")) == run_dir and \
-                    b"pqn_hadamax.py" in (proc / "cmdline").read_bytes():
+            if (
+                proc.name.isdigit()
+                and Path(os.readlink(proc / "cwd")) == run_dir
+                and b"pqn_hadamax.py" in (proc / "cmdline").read_bytes()
+            ):
                 return int(proc.name)
         except OSError:  # gone meanwhile, or not ours
             continue
@@ -132,13 +165,33 @@ def test_a_preempted_or_killed_run_continues_from_its_checkpoint_with_the_same_c
     submission finishes, and the curves are those of the grid's uninterrupted run."""
     grid_cwd, _, grid_result = grid
     assert grid_result.returncode == 0, grid_result.stderr
-    cmd = [sys.executable, str(SWEEP), "--name", "pre", "--scripts", "pqn_hadamax.py", "--games", "CartPole-v1",
-           "--seeds", 1, *RESOURCES, "--", *FLAGS]
-    proc = subprocess.Popen(list(map(str, cmd)), cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, env=os.environ | {"OMP_NUM_THREADS": "1"})
+    cmd = [
+        sys.executable,
+        str(SWEEP),
+        "--name",
+        "pre",
+        "--scripts",
+        "pqn_hadamax.py",
+        "--games",
+        "CartPole-v1",
+        "--seeds",
+        1,
+        *RESOURCES,
+        "--",
+        *FLAGS,
+    ]
+    proc = subprocess.Popen(
+        list(map(str, cmd)),
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=os.environ | {"OMP_NUM_THREADS": "1"},
+    )
     try:
-        run_dir = wait_for(lambda: next((tmp_path / "sweeps" / "pre").glob("pqn_hadamax__*"), None),
-                           "run folder", 60, proc).resolve()
+        run_dir = wait_for(
+            lambda: next((tmp_path / "sweeps" / "pre").glob("pqn_hadamax__*"), None), "run folder", 60, proc
+        ).resolve()
         log = run_dir / "log.txt"
         text = lambda: log.read_text() if log.exists() else ""  # noqa: E731
         wait_for(lambda: checkpoint_steps(text()), "first checkpoint", 90, proc)
@@ -151,7 +204,9 @@ def test_a_preempted_or_killed_run_continues_from_its_checkpoint_with_the_same_c
         wait_for(lambda: checkpoint_steps(text().split("resuming from")[-1]), "checkpoint of the resumed run", 60, proc)
         pid = training_process(run_dir)
         assert pid, f"no training process runs in {run_dir} after the resume"
-        env = dict(kv.split("=", 1) for kv in (Path("/proc") / str(pid) / "environ").read_text().split("\0") if "=" in kv)
+        env = dict(
+            kv.split("=", 1) for kv in (Path("/proc") / str(pid) / "environ").read_text().split("\0") if "=" in kv
+        )
         requeued_at = checkpoint_steps(text())[-1]
         subprocess.run(["scontrol", "requeue", env["SLURM_JOB_ID"]], check=True, timeout=30)
 
@@ -172,7 +227,9 @@ def test_a_preempted_or_killed_run_continues_from_its_checkpoint_with_the_same_c
     assert "killed by signal 9" in log_text and "killed by signal 15" in log_text
     assert checkpoint_steps(log_text)[-1] == 4096 and signalled_at < 4096
     done = json.loads((run_dir / "done.json").read_text())
-    (grid_run,) = [json.loads(m.read_text()) for m in (grid_cwd / "sweeps" / "grid").glob("pqn_hadamax__*__1__*/done.json")]
+    (grid_run,) = [
+        json.loads(m.read_text()) for m in (grid_cwd / "sweeps" / "grid").glob("pqn_hadamax__*__1__*/done.json")
+    ]
     assert Path(done["tb_run"]).name.split("__")[:3] == Path(grid_run["tb_run"]).name.split("__")[:3]
     scalars, whole = read_scalars(Path(done["tb_run"])), read_scalars(Path(grid_run["tb_run"]))
 
@@ -186,24 +243,47 @@ def test_a_preempted_or_killed_run_continues_from_its_checkpoint_with_the_same_c
         if tag != "charts/SPS":
             assert scalars[tag] == whole[tag], tag
     assert done["final_score"] == grid_run["final_score"]
-    print(f"SIGKILL after the checkpoint at step {killed_at}, scontrol requeue after the one at {requeued_at}, "
-          f"USR2 after the one at {signalled_at}; "
-          f"{sum(map(len, scalars.values()))} scalars in {len(scalars)} tags equal to the uninterrupted run's; "
-          f"charts/SPS at steps {sps_steps[0]}..{sps_steps[-1]}, {len(sps_steps)} points, steps "
-          f"{sorted(set(b - a for a, b in zip(sps_steps, sps_steps[1:])))} apart; final score {done['final_score']:.2f} "
-          f"in both")
+    print(
+        f"SIGKILL after the checkpoint at step {killed_at}, scontrol requeue after the one at {requeued_at}, "
+        f"USR2 after the one at {signalled_at}; "
+        f"{sum(map(len, scalars.values()))} scalars in {len(scalars)} tags equal to the uninterrupted run's; "
+        f"charts/SPS at steps {sps_steps[0]}..{sps_steps[-1]}, {len(sps_steps)} points, steps "
+        f"{sorted(set(b - a for a, b in zip(sps_steps, sps_steps[1:])))} apart; final score {done['final_score']:.2f} "
+        f"in both"
+    )
 
 
 def test_a_failing_run_is_reported_by_its_log_and_the_others_finish(tmp_path):
     # CartPole has no images: the impala encoder is refused by the script in one line
-    result = sweep(tmp_path, "--name", "bad", "--scripts", "pqn_hadamax.py", "--games", "CartPole-v1",
-                   "--encoders", "impala", "hadamax", *RESOURCES, "--", "--total-timesteps", 512, "--num-envs", 4,
-                   "--eval-episodes", 1, "--no-cuda")
+    result = sweep(
+        tmp_path,
+        "--name",
+        "bad",
+        "--scripts",
+        "pqn_hadamax.py",
+        "--games",
+        "CartPole-v1",
+        "--encoders",
+        "impala",
+        "hadamax",
+        *RESOURCES,
+        "--",
+        "--total-timesteps",
+        512,
+        "--num-envs",
+        4,
+        "--eval-episodes",
+        1,
+        "--no-cuda",
+    )
     assert result.returncode == 1, result.stdout + result.stderr
     failed = [ln for ln in result.stderr.splitlines() if ln.startswith("FAILED")]
     assert len(failed) == 1, result.stderr
-    assert re.fullmatch(r"FAILED pqn_hadamax__CartPole-v1__impala__1__\w+ \(job \d+_\d\) exited with 1: error: --encoder "
-                        r"impala needs image observations; use hadamax or nature\. \(log: /\S+/log\.txt\)", failed[0]), failed[0]
+    assert re.fullmatch(
+        r"FAILED pqn_hadamax__CartPole-v1__impala__1__\w+ \(job \d+_\d\) exited with 1: error: --encoder "
+        r"impala needs image observations; use hadamax or nature\. \(log: /\S+/log\.txt\)",
+        failed[0],
+    ), failed[0]
     done = list((tmp_path / "sweeps" / "bad").glob("*/done.json"))
     assert [d.parent.name.split("__")[2] for d in done] == ["hadamax"]
     assert "done pqn_hadamax__CartPole-v1__hadamax__1__" in result.stdout
@@ -211,16 +291,29 @@ def test_a_failing_run_is_reported_by_its_log_and_the_others_finish(tmp_path):
 
 def test_a_request_no_node_can_hold_is_refused_before_submitting(tmp_path):
     # Slurm would accept it and leave it pending for ever (reason PartitionConfig)
-    result = sweep(tmp_path, "--name", "big", "--scripts", "pqn_hadamax.py", "--games", "CartPole-v1",
-                   *RESOURCES, "--cpus-per-task", 100_000, timeout=60)
+    result = sweep(
+        tmp_path,
+        "--name",
+        "big",
+        "--scripts",
+        "pqn_hadamax.py",
+        "--games",
+        "CartPole-v1",
+        *RESOURCES,
+        "--cpus-per-task",
+        100_000,
+        timeout=60,
+    )
     assert result.returncode == 1
     assert result.stderr.strip().startswith("error: no node of the default partition has --cpus-per-task 100000")
     assert len(result.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "sweeps" / "big" / "submitit").exists()
 
 
-@pytest.mark.skipif(not (os.geteuid() == 0 and SLURM_LOCAL_PIDS.exists()),
-                    reason="the cluster was not started by tools/slurm_local.sh as root, so it is not ours to restart")
+@pytest.mark.skipif(
+    not (os.geteuid() == 0 and SLURM_LOCAL_PIDS.exists()),
+    reason="the cluster was not started by tools/slurm_local.sh as root, so it is not ours to restart",
+)
 def test_slurm_local_stops_its_daemons_by_pid_and_starts_again():
     pids = [int(line.split()[1]) for line in SLURM_LOCAL_PIDS.read_text().splitlines()]
     stop = subprocess.run([str(SLURM_LOCAL), "stop"], capture_output=True, text=True, timeout=60)

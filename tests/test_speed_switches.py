@@ -66,8 +66,9 @@ def test_compiled_acting_matches_eager_and_training_follows_acting():
     optimizer = pqn.make_optimizer(net, 1e-2)
     for network in (training, acting):  # the CPU's pair, then the GPU's: the compiled acting network trains
         before = pqn.max_q(acting, obs, bf16=False)
-        pqn.train_step(network, optimizer, obs, torch.zeros(40, dtype=torch.long), torch.full((40,), 5.0), 10.0,
-                       bf16=False)
+        pqn.train_step(
+            network, optimizer, obs, torch.zeros(40, dtype=torch.long), torch.full((40,), 5.0), 10.0, bf16=False
+        )
         after = pqn.max_q(acting, obs, bf16=False)
         torch.testing.assert_close(after, pqn.max_q(net, obs, bf16=False), rtol=1e-5, atol=1e-5)
         assert not torch.allclose(before, after)
@@ -75,8 +76,10 @@ def test_compiled_acting_matches_eager_and_training_follows_acting():
 
 def learns_cartpole(tmp_path, *flags):
     train, greedy = cartpole_returns("pqn_hadamax.py", CARTPOLE_FLAGS + list(flags), tmp_path, timeout=1800)
-    print(f"PQN CartPole {' '.join(flags)}: mean of the last 50 training games {np.mean(train[-50:]):.1f}, "
-          f"last 10 greedy games {np.mean(greedy[-10:]):.1f}")
+    print(
+        f"PQN CartPole {' '.join(flags)}: mean of the last 50 training games {np.mean(train[-50:]):.1f}, "
+        f"last 10 greedy games {np.mean(greedy[-10:]):.1f}"
+    )
     assert np.mean(train[-50:]) >= 300  # the thresholds of tests/test_pqn.py::test_pqn_learns_cartpole
     assert np.mean(greedy[-10:]) >= 300
 
@@ -102,15 +105,34 @@ def test_benchmark_rows_and_table():
     spec.loader.exec_module(speed)
     row = speed.parse_row("pqn:hadamax:bf16+compile")
     assert (row["module"], row["encoder"], row["precision"], row["compile"]) == ("pqn_hadamax", "hadamax", "bf16", True)
-    meta = dict(machine="test machine", peak={"fp32": 100.0, "bf16": 500.0}, load_start="1", load_end="1",
-                mode="quick", env_id="Breakout-v5", date="today")
-    measured = dict(row, switches="bf16+compile", env_sps=3000.0, learner_sps=100.0, bound_sps=96.8, e2e_sps=90.0,
-                    e2e_steady_sps=99.0, efficiency=0.93, flops_per_step=2.2e9, gflops=198.0, peak_share=0.4,
-                    peak_rss_mb=1500.0)
+    meta = dict(
+        machine="test machine",
+        peak={"fp32": 100.0, "bf16": 500.0},
+        load_start="1",
+        load_end="1",
+        mode="quick",
+        env_id="Breakout-v5",
+        date="today",
+    )
+    measured = dict(
+        row,
+        switches="bf16+compile",
+        env_sps=3000.0,
+        learner_sps=100.0,
+        bound_sps=96.8,
+        e2e_sps=90.0,
+        e2e_steady_sps=99.0,
+        efficiency=0.93,
+        flops_per_step=2.2e9,
+        gflops=198.0,
+        peak_share=0.4,
+        peak_rss_mb=1500.0,
+    )
     missing = dict(speed.parse_row("dqn:nature:fp32"), switches="fp32", status="not present")
     table = speed.markdown(meta, [measured, missing])
-    assert ("| pqn_hadamax.py | hadamax | bf16+compile | 3,000 | 100 | 97 | 90 | 99 | 93% | 2.200 | 198.0 | 40% "
-            "| 1,500 |") in table
+    assert (
+        "| pqn_hadamax.py | hadamax | bf16+compile | 3,000 | 100 | 97 | 90 | 99 | 93% | 2.200 | 198.0 | 40% | 1,500 |"
+    ) in table
     assert "| dqn_hadamax.py | nature | fp32 | not present |" in table
     assert "test machine" in table
 
@@ -140,8 +162,11 @@ def test_dqn_family_compiled_passes_match_eager(module):
     online, target = replay_agent_networks(module)
     *passes, note = module.compile_networks(online, target, torch.device("cpu"))
     assert note == "--compile: no-grad passes compiled"
-    eager = {dqn: lambda: (online, online, target), c51: lambda: (online, online.logits, target.logits),
-             rainbow: lambda: (online.act, online, target, online.q_values)}[module]()
+    eager = {
+        dqn: lambda: (online, online, target),
+        c51: lambda: (online, online.logits, target.logits),
+        rainbow: lambda: (online.act, online, target, online.q_values),
+    }[module]()
     assert passes[1] == eager[1]  # on the CPU training stays eager (bound methods compare equal)
     if module is rainbow:
         online.reset_noise()
@@ -157,8 +182,11 @@ def test_dqn_family_compiled_passes_match_eager(module):
             torch.testing.assert_close(passes[2](obs), eager[2](obs), rtol=1e-5, atol=1e-5)
 
 
-REPLAY_CARTPOLE = {"dqn_hadamax.py": (test_dqn.CARTPOLE_FLAGS, 20), "c51_hadamax.py": (test_c51.CARTPOLE_FLAGS, 20),
-                   "rainbow_hadamax.py": (test_rainbow.CARTPOLE_FLAGS, 10)}
+REPLAY_CARTPOLE = {
+    "dqn_hadamax.py": (test_dqn.CARTPOLE_FLAGS, 20),
+    "c51_hadamax.py": (test_c51.CARTPOLE_FLAGS, 20),
+    "rainbow_hadamax.py": (test_rainbow.CARTPOLE_FLAGS, 10),
+}
 
 
 @pytest.mark.long
@@ -168,8 +196,10 @@ def test_dqn_family_learns_cartpole_with_the_opt_in_switches(tmp_path, script, s
     """The thresholds of each script's own CartPole learning test, with the switch on."""
     flags, greedy_games = REPLAY_CARTPOLE[script]
     train, greedy = cartpole_returns(script, flags + list(switch), tmp_path, timeout=1800)
-    print(f"{script} CartPole {' '.join(switch)}: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
-          f"last {greedy_games} greedy games {np.mean(greedy[-greedy_games:]):.1f}")
+    print(
+        f"{script} CartPole {' '.join(switch)}: mean of the last 20 training games {np.mean(train[-20:]):.1f}, "
+        f"last {greedy_games} greedy games {np.mean(greedy[-greedy_games:]):.1f}"
+    )
     assert np.mean(train[-20:]) >= 300
 
 
@@ -178,8 +208,10 @@ def test_dqn_family_fused_adam_matches_the_per_tensor_loop(module):
     """make_optimizer's fused Adam is the same update as the default loop (up to rounding)."""
     nets = replay_agent_networks(module)
     nets[1].load_state_dict(nets[0].state_dict())
-    optimizers = [module.make_optimizer(nets[0], 1e-3, 0.01 / 32),
-                  torch.optim.Adam(nets[1].parameters(), lr=1e-3, eps=0.01 / 32, foreach=False)]
+    optimizers = [
+        module.make_optimizer(nets[0], 1e-3, 0.01 / 32),
+        torch.optim.Adam(nets[1].parameters(), lr=1e-3, eps=0.01 / 32, foreach=False),
+    ]
     rng = torch.Generator().manual_seed(1)
     for _ in range(30):
         obs = torch.randn(64, 4, generator=rng)

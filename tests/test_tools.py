@@ -4,6 +4,7 @@ The sweep tests drive a tiny fake training script (written into tmp_path) that t
 scripts' flags and writes what they write (runs/{run_name}/args.json and a TensorBoard event file
 with charts/episodic_return), so they run in seconds and do not depend on the agents' code.
 """
+
 import csv
 import json
 import logging
@@ -51,9 +52,11 @@ def test_paper_per_game_improvement_counts():
 
 def tiny_table() -> dict:
     """Raw scores chosen so that the Z values are round numbers."""
+
     def raw(game, z):
         random, human = ar.RANDOM_HUMAN[game]
         return random + z * (human - random)
+
     z = {"BattleZone": 1.0, "NameThisGame": 0.5, "Phoenix": -0.2}
     return {"a": {g: [raw(g, v)] for g, v in z.items()}}
 
@@ -64,7 +67,7 @@ def test_atari3_estimate_by_hand():
     # Z in percent 100, 50, -20 -> phi = log10(101), log10(51), log10(1) = 0
     f = 0.3706 * math.log10(101) + 0.5133 * math.log10(51) + 0.1015 * 0.0
     s = ar.aggregate(tiny_table())["a"]
-    assert s["atari3_pct"] == pytest.approx(10 ** f - 1)
+    assert s["atari3_pct"] == pytest.approx(10**f - 1)
     assert math.isnan(s["atari10_pct"])  # 7 of its games are missing
     assert s["median_hns"] == pytest.approx(0.5)
     assert s["games_above_human"] == 0  # Z > 1 strictly
@@ -73,9 +76,9 @@ def test_atari3_estimate_by_hand():
 def test_atari10_estimate_by_hand():
     z = {g: 0.01 * i for i, g in enumerate(ar.ATARI10)}  # 0%, 1%, ..., 9%
     f = sum(c * math.log10(1 + i) for i, c in enumerate(ar.ATARI10.values()))
-    assert ar.subset_estimate(z, ar.ATARI10) == pytest.approx(10 ** f - 1)
+    assert ar.subset_estimate(z, ar.ATARI10) == pytest.approx(10**f - 1)
     # the weights sum to 0.9809, so an agent at exactly human level everywhere is estimated at 91%
-    assert ar.subset_estimate({g: 1.0 for g in ar.ATARI10}, ar.ATARI10) == pytest.approx(101 ** 0.9809 - 1)
+    assert ar.subset_estimate({g: 1.0 for g in ar.ATARI10}, ar.ATARI10) == pytest.approx(101**0.9809 - 1)
     assert ar.subset_estimate({g: -0.5 for g in ar.ATARI10}, ar.ATARI10) == 0.0  # below random clips to 0
 
 
@@ -124,9 +127,23 @@ def is_png(path: Path) -> bool:
 
 
 def test_cli_on_paper_csv_writes_plots_and_json(tmp_path):
-    out = subprocess.run([sys.executable, TOOLS / "atari_report.py", TOOLS / "paper_200M_scores.csv",
-                          "--out", tmp_path, "--compare", "hadamax_pqn", "pqn", "--csv-out", tmp_path / "t.csv"],
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [
+            sys.executable,
+            TOOLS / "atari_report.py",
+            TOOLS / "paper_200M_scores.csv",
+            "--out",
+            tmp_path,
+            "--compare",
+            "hadamax_pqn",
+            "pqn",
+            "--csv-out",
+            tmp_path / "t.csv",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     assert "| hadamax_pqn | 57 | 3.07 |" in out
     assert is_png(tmp_path / "score_profile.png")
     assert is_png(tmp_path / "improvement_hadamax_pqn_vs_pqn.png")
@@ -148,8 +165,14 @@ def write_fake_tb_run(root: Path, env_id, seed, encoder, points, eval_points=Non
         writer.add_scalar(ar.EVAL_TAG, value, step)
     writer.add_scalar("charts/SPS", 1.0, total)
     writer.close()
-    args = {"env_id": env_id, "exp_name": exp_name, "seed": seed, "encoder": encoder, "total_timesteps": total,
-            "script": script}
+    args = {
+        "env_id": env_id,
+        "exp_name": exp_name,
+        "seed": seed,
+        "encoder": encoder,
+        "total_timesteps": total,
+        "script": script,
+    }
     (root / name / "args.json").write_text(json.dumps(args))
 
 
@@ -161,7 +184,9 @@ def fake_runs(tmp_path_factory):
         # training returns only; the last 10% of 1000 steps holds steps 900 and 1000
         write_fake_tb_run(root, "Pong-v5", seed, "hadamax", [(100, -21), (500, 0), (900, last - 2), (1000, last + 2)])
     # PQN's reference (purejaxql) reports its test envs: eval returns are scored where logged
-    write_fake_tb_run(root, "ALE/Pong-v5", 1, "nature", [(950, 99.0)], eval_points=[(800, 0.0), (920, -5.0), (990, -3.0)])
+    write_fake_tb_run(
+        root, "ALE/Pong-v5", 1, "nature", [(950, 99.0)], eval_points=[(800, 0.0), (920, -5.0), (990, -3.0)]
+    )
     # CartPole is not an Atari game: kept raw
     write_fake_tb_run(root, "CartPole-v1", 1, "hadamax", [(10, 20.0), (990, 500.0)])
     return root
@@ -170,8 +195,12 @@ def fake_runs(tmp_path_factory):
 def test_read_runs_final_scores(fake_runs):
     runs = ar.read_runs(fake_runs)
     finals = {(r["label"], r["game"], r["seed"]): r["final"] for r in runs}
-    assert finals == {("pqn_hadamax_hadamax", "Pong", 1): 10.0, ("pqn_hadamax_hadamax", "Pong", 2): 20.0,
-                      ("pqn_hadamax_nature", "Pong", 1): -4.0, ("pqn_hadamax_hadamax", "CartPole", 1): 500.0}
+    assert finals == {
+        ("pqn_hadamax_hadamax", "Pong", 1): 10.0,
+        ("pqn_hadamax_hadamax", "Pong", 2): 20.0,
+        ("pqn_hadamax_nature", "Pong", 1): -4.0,
+        ("pqn_hadamax_hadamax", "CartPole", 1): 500.0,
+    }
     scores = ar.runs_to_scores(runs)
     assert scores["pqn_hadamax_hadamax"] == {"CartPole": [500.0], "Pong": [10.0, 20.0]}
     s = ar.aggregate(scores)["pqn_hadamax_hadamax"]
@@ -180,13 +209,20 @@ def test_read_runs_final_scores(fake_runs):
 
 
 def test_cli_on_runs_folder(fake_runs, tmp_path):
-    out = subprocess.run([sys.executable, TOOLS / "atari_report.py", fake_runs, "--out", tmp_path,
-                          "--csv-out", tmp_path / "scores.csv"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, TOOLS / "atari_report.py", fake_runs, "--out", tmp_path, "--csv-out", tmp_path / "scores.csv"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     # the per-game table: CartPole has no random/human score and one run, so no interval
     assert "| CartPole | - | - | 500.0 (1) | - |" in out
     assert "| Pong | -20.7 | 14.6 | 15.0 [10.0, 20.0] (2) | -4.0 (1) |" in out
-    for png in ["score_profile.png", "learning_curves.png",
-                "improvement_pqn_hadamax_hadamax_vs_pqn_hadamax_nature.png"]:
+    for png in [
+        "score_profile.png",
+        "learning_curves.png",
+        "improvement_pqn_hadamax_hadamax_vs_pqn_hadamax_nature.png",
+    ]:
         assert is_png(tmp_path / png), png
     with open(tmp_path / "scores.csv") as f:
         rows = {r["game"]: r for r in csv.DictReader(f)}
@@ -226,10 +262,15 @@ def test_a_panel_whose_seed_counts_differ_from_the_first_gets_its_own_legend(fak
     ar.plot_curves(breakout + runs, Path(os.devnull), bins=4)
     by_title = {ax.get_title(): ax.get_legend() for ax in figures[0].axes}
     assert by_title["Pong"] is None  # the same counts as Breakout, the first panel
-    labels = {title: sorted(t.get_text() for t in legend.get_texts())
-              for title, legend in by_title.items() if legend is not None}
-    assert labels == {"Breakout": ["pqn_hadamax_hadamax (2 seeds)", "pqn_hadamax_nature (1 seed)"],
-                      "CartPole": ["pqn_hadamax_hadamax (1 seed)"]}
+    labels = {
+        title: sorted(t.get_text() for t in legend.get_texts())
+        for title, legend in by_title.items()
+        if legend is not None
+    }
+    assert labels == {
+        "Breakout": ["pqn_hadamax_hadamax (2 seeds)", "pqn_hadamax_nature (1 seed)"],
+        "CartPole": ["pqn_hadamax_hadamax (1 seed)"],
+    }
 
 
 def test_a_resumed_run_is_marked_where_it_was_resumed(tmp_path, figures, caplog):
@@ -269,7 +310,8 @@ def test_a_resumed_run_is_marked_where_it_was_resumed(tmp_path, figures, caplog)
 
 
 def test_a_run_resumed_too_late_for_a_game_to_end_is_scored_on_the_window_before_its_resume_and_says_why(
-        tmp_path, capsys):
+    tmp_path, capsys
+):
     """NameThisGame's games last about 2,700 steps per env: resumed at 352k of 500k with 128 envs, no new
     game ends before the run does. The 10% window then moves back to end at the last game before the
     resume (here 750-850 of 1,000 steps: the games at 780 and 850, not the one at 300), and says so."""
@@ -277,8 +319,14 @@ def test_a_run_resumed_too_late_for_a_game_to_end_is_scored_on_the_window_before
 
     from torch.utils.tensorboard import SummaryWriter
 
-    write_fake_tb_run(tmp_path, "NameThisGame-v5", 1, "hadamax", [(300, 1000.0), (749, 500.0), (780, 1500.0), (850, 2160.0)],
-                      total=1000)
+    write_fake_tb_run(
+        tmp_path,
+        "NameThisGame-v5",
+        1,
+        "hadamax",
+        [(300, 1000.0), (749, 500.0), (780, 1500.0), (850, 2160.0)],
+        total=1000,
+    )
     (run_dir,) = tmp_path.iterdir()
     time.sleep(1.1)  # event files are ordered by the second they were opened in
     writer = SummaryWriter(str(run_dir), purge_step=861)  # resumed from a checkpoint at step 860
@@ -286,18 +334,30 @@ def test_a_run_resumed_too_late_for_a_game_to_end_is_scored_on_the_window_before
         writer.add_scalar("charts/SPS", 30.0, step)  # progress, but no game ends
     writer.close()
     run = ar.read_run(run_dir, "training")
-    assert run["final"] == (1500.0 + 2160.0) / 2 and run["games"] == 2 and run["fallback"] and run["resumed_at"] == [860]
-    assert ("no episode ended in the last 10% of steps (resumed at 860: the games in flight were lost); "
-            "scoring the 2 that ended in the 10% of steps up to its last one, at step 850") in capsys.readouterr().err
+    assert (
+        run["final"] == (1500.0 + 2160.0) / 2 and run["games"] == 2 and run["fallback"] and run["resumed_at"] == [860]
+    )
+    assert (
+        "no episode ended in the last 10% of steps (resumed at 860: the games in flight were lost); "
+        "scoring the 2 that ended in the 10% of steps up to its last one, at step 850"
+    ) in capsys.readouterr().err
     # a run with games in its window is scored on all of them, without the fallback
     write_fake_tb_run(tmp_path, "Phoenix-v5", 1, "hadamax", [(100, 1.0), (900, 3.0), (950, 5.0)], total=1000)
     out = tmp_path / "report"
     ar.main([str(tmp_path), "--returns", "training", "--out", str(out), "--resamples", "10"])
     runs = {r["game"]: r for r in json.loads((out / "summary.json").read_text())["runs"]}
-    assert {k: runs["NameThisGame"][k] for k in ("score", "games", "fallback", "resumed_at")} == \
-        {"score": 1830.0, "games": 2, "fallback": True, "resumed_at": [860]}
-    assert {k: runs["Phoenix"][k] for k in ("score", "games", "fallback", "resumed_at")} == \
-        {"score": 4.0, "games": 2, "fallback": False, "resumed_at": []}
+    assert {k: runs["NameThisGame"][k] for k in ("score", "games", "fallback", "resumed_at")} == {
+        "score": 1830.0,
+        "games": 2,
+        "fallback": True,
+        "resumed_at": [860],
+    }
+    assert {k: runs["Phoenix"][k] for k in ("score", "games", "fallback", "resumed_at")} == {
+        "score": 4.0,
+        "games": 2,
+        "fallback": False,
+        "resumed_at": [],
+    }
 
 
 def test_each_script_is_scored_on_the_returns_its_reference_reports(tmp_path, capsys):
@@ -312,10 +372,16 @@ def test_each_script_is_scored_on_the_returns_its_reference_reports(tmp_path, ca
     assert finals("eval") == {"dqn_hadamax_nature": 9.0, "pqn_hadamax_nature": 3.0}  # C51 logged no eval returns
     assert "c51_hadamax__2" in capsys.readouterr().err
     line = ar.returns_line(ar.read_runs(tmp_path))
-    assert line == ("scored: c51_hadamax_nature: charts/episodic_return (training games); dqn_hadamax_nature: "
-                    "charts/episodic_return (training games); pqn_hadamax_nature: eval/episodic_return (eval envs)")
-    out = subprocess.run([sys.executable, TOOLS / "atari_report.py", tmp_path, "--returns", "training"],
-                         capture_output=True, text=True, check=True).stdout
+    assert line == (
+        "scored: c51_hadamax_nature: charts/episodic_return (training games); dqn_hadamax_nature: "
+        "charts/episodic_return (training games); pqn_hadamax_nature: eval/episodic_return (eval envs)"
+    )
+    out = subprocess.run(
+        [sys.executable, TOOLS / "atari_report.py", tmp_path, "--returns", "training"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     assert out.startswith("scored: c51_hadamax_nature: charts/episodic_return (training games); ")
     assert "eval/episodic_return" not in out.splitlines()[0]
 
@@ -366,8 +432,10 @@ writer.close()
 def fake_script(tmp_path):
     path = tmp_path / "fake_agent.py"
     calls, fail_once = tmp_path / "calls.txt", tmp_path / "fail_once"
-    path.write_text(f"CALLS, FAIL_ONCE = {str(calls)!r}, {str(fail_once)!r}\n"
-                    f"CRASH_AFTER_CHECKPOINT = {str(tmp_path / 'crash_after_checkpoint')!r}\n" + textwrap.dedent(FAKE_SCRIPT))
+    path.write_text(
+        f"CALLS, FAIL_ONCE = {str(calls)!r}, {str(fail_once)!r}\n"
+        f"CRASH_AFTER_CHECKPOINT = {str(tmp_path / 'crash_after_checkpoint')!r}\n" + textwrap.dedent(FAKE_SCRIPT)
+    )
     return path, calls, fail_once
 
 
@@ -380,8 +448,22 @@ def sweep(tmp_path, *args, check=True):
 
 def test_sweep_local_resume_and_collect(tmp_path, fake_script):
     script, calls, fail_once = fake_script
-    grid = ["--name", "s", "--scripts", script, "--games", "Pong,CartPole-v1", "--seeds", 1, 2,
-            "--workers", 2, "--", "--total-timesteps", 50]
+    grid = [
+        "--name",
+        "s",
+        "--scripts",
+        script,
+        "--games",
+        "Pong,CartPole-v1",
+        "--seeds",
+        1,
+        2,
+        "--workers",
+        2,
+        "--",
+        "--total-timesteps",
+        50,
+    ]
     fail_once.touch()  # the first run to start crashes, and leaves no marker
     assert sweep(tmp_path, *grid, check=False).returncode == 1
     markers = sorted((tmp_path / "sweeps" / "s").glob("*/done.json"))
@@ -405,11 +487,14 @@ def test_sweep_local_resume_and_collect(tmp_path, fake_script):
     assert "4 finished runs" in out
     with open(tmp_path / "scores.csv") as f:
         rows = {r["game"]: r for r in csv.DictReader(f)}
-    assert rows == {"CartPole": {"game": "CartPole", "fake_agent_hadamax": "150.0"},
-                    "Pong": {"game": "Pong", "fake_agent_hadamax": "150.0"}}
+    assert rows == {
+        "CartPole": {"game": "CartPole", "fake_agent_hadamax": "150.0"},
+        "Pong": {"game": "Pong", "fake_agent_hadamax": "150.0"},
+    }
     # atari_report reads the sweep folder's TensorBoard runs directly, to the same table
     assert ar.runs_to_scores(ar.read_runs(tmp_path / "sweeps" / "s")) == {
-        "fake_agent_hadamax": {"CartPole": [100.0, 200.0], "Pong": [100.0, 200.0]}}
+        "fake_agent_hadamax": {"CartPole": [100.0, 200.0], "Pong": [100.0, 200.0]}
+    }
 
 
 def test_sweep_resumes_a_run_from_its_checkpoint(tmp_path, fake_script):
@@ -420,19 +505,36 @@ def test_sweep_resumes_a_run_from_its_checkpoint(tmp_path, fake_script):
     assert first.returncode == 1
     (run_dir,) = (tmp_path / "sweeps" / "r").iterdir()
     log = run_dir / "log.txt"
-    assert first.stderr.strip() == f"FAILED {run_dir.name} exited with 1: simulated crash after a checkpoint (log: {log})"
+    assert (
+        first.stderr.strip() == f"FAILED {run_dir.name} exited with 1: simulated crash after a checkpoint (log: {log})"
+    )
     (checkpoint,) = run_dir.glob("runs/*/checkpoint.pt")
 
     sweep(tmp_path, *grid)
     assert calls.read_text().splitlines()[-1] == f"{run_dir} --resume {checkpoint.relative_to(run_dir)}"
     done = json.loads((run_dir / "done.json").read_text())
     assert Path(done["tb_run"]) == checkpoint.parent and done["final_score"] == 200.0
-    assert [ln.split(" ")[1] for ln in log.read_text().splitlines() if ln.startswith("sweep.py:")] == ["starting", "resuming"]
+    assert [ln.split(" ")[1] for ln in log.read_text().splitlines() if ln.startswith("sweep.py:")] == [
+        "starting",
+        "resuming",
+    ]
 
 
 def run_crashed_after_its_checkpoint(tmp_path, script, name, seed, steps):
     """A sweep of one fake run that crashed after its checkpoint: (its grid, its run folder, its checkpoint)."""
-    grid = ["--name", name, "--scripts", script, "--games", "CartPole-v1", "--seeds", seed, "--", "--total-timesteps", steps]
+    grid = [
+        "--name",
+        name,
+        "--scripts",
+        script,
+        "--games",
+        "CartPole-v1",
+        "--seeds",
+        seed,
+        "--",
+        "--total-timesteps",
+        steps,
+    ]
     (tmp_path / "crash_after_checkpoint").touch()
     assert sweep(tmp_path, *grid, check=False).returncode == 1
     (run_dir,) = (tmp_path / "sweeps" / name).iterdir()
@@ -444,6 +546,7 @@ def test_carry_packs_a_run_at_its_checkpoint_and_a_sweep_on_another_machine_resu
     import tarfile
 
     import sweep as sw
+
     script, calls, _ = fake_script
     grid, run_dir, checkpoint = run_crashed_after_its_checkpoint(tmp_path, script, "k", 3, 4000)
     (checkpoint.parent / "fake_agent.pt").write_text("a final model: not carried")
@@ -456,11 +559,15 @@ def test_carry_packs_a_run_at_its_checkpoint_and_a_sweep_on_another_machine_resu
     tb = checkpoint.parent.relative_to(run_dir)
     # the log first (read for the step without unpacking the rest), then the checkpoint before the events
     assert names[:2] == ["log.txt", str(tb / "checkpoint.pt")] and str(tb / "fake_agent.pt") not in names
-    assert sorted(names) == sorted(str(p.relative_to(run_dir)) for p in run_dir.rglob("*")
-                                   if p.is_file() and p.name != "fake_agent.pt")
+    assert sorted(names) == sorted(
+        str(p.relative_to(run_dir)) for p in run_dir.rglob("*") if p.is_file() and p.name != "fake_agent.pt"
+    )
     assert sw.archived_step(archive) == 2000
     mtime = archive.stat().st_mtime_ns
-    assert "holds its checkpoint at step 2,000 already" in sweep(tmp_path, "carry", tmp_path / "sweeps" / "k", carry_dir).stdout
+    assert (
+        "holds its checkpoint at step 2,000 already"
+        in sweep(tmp_path, "carry", tmp_path / "sweeps" / "k", carry_dir).stdout
+    )
     assert archive.stat().st_mtime_ns == mtime
 
     (tmp_path / "sweeps").rename(tmp_path / "lost_machine")  # a new machine: only the committed archive is left
@@ -471,7 +578,10 @@ def test_carry_packs_a_run_at_its_checkpoint_and_a_sweep_on_another_machine_resu
     log = (run_dir / "log.txt").read_text().splitlines()
     assert [ln.split(" ")[1] for ln in log if ln.startswith("sweep.py:")] == ["starting", "restored", "resuming"]
     assert not archive.exists()  # the run is done: nothing left to carry
-    assert "no checkpoint" not in out and "nothing to carry" not in sweep(tmp_path, "carry", tmp_path / "sweeps" / "k", carry_dir).stdout
+    assert (
+        "no checkpoint" not in out
+        and "nothing to carry" not in sweep(tmp_path, "carry", tmp_path / "sweeps" / "k", carry_dir).stdout
+    )
 
 
 def test_a_sweep_keeps_its_own_checkpoint_where_it_is_later_than_the_carried_one(tmp_path, fake_script):
@@ -490,6 +600,7 @@ def test_a_sweep_keeps_its_own_checkpoint_where_it_is_later_than_the_carried_one
 
 def test_carry_helpers_read_the_last_checkpoint_step_and_restore_a_packed_run(tmp_path):
     import sweep as sw
+
     run_dir = tmp_path / "sweeps" / "run"
     (run_dir / "runs" / "tb").mkdir(parents=True)
     (run_dir / "runs" / "tb" / "checkpoint.pt").write_text("carried")
@@ -499,8 +610,13 @@ def test_carry_helpers_read_the_last_checkpoint_step_and_restore_a_packed_run(tm
     assert sw.local_checkpoint_step(run_dir) == 1_228_800
     (run_dir / "runs" / "tb" / "checkpoint.pt").unlink()  # a log's checkpoint line counts only beside a checkpoint
     assert sw.local_checkpoint_step(run_dir) == 0
-    assert sw.checkpoint_step("step 4,096/500,000\ncheckpoint saved to x at step 50,000\n"
-                              "checkpoint saved to x at step 102,400\n") == 102_400 and sw.checkpoint_step("") == 0
+    assert (
+        sw.checkpoint_step(
+            "step 4,096/500,000\ncheckpoint saved to x at step 50,000\ncheckpoint saved to x at step 102,400\n"
+        )
+        == 102_400
+        and sw.checkpoint_step("") == 0
+    )
     sw.restore_run(tmp_path / "carry" / "run.tar.xz", run_dir)
     assert (run_dir / "runs" / "tb" / "checkpoint.pt").read_text() == "carried"
     assert (run_dir / "log.txt").read_text().splitlines()[-1].startswith("sweep.py: restored from ")
@@ -508,6 +624,7 @@ def test_carry_helpers_read_the_last_checkpoint_step_and_restore_a_packed_run(tm
 
 def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path, fake_script):
     import sweep as sw
+
     script, calls, _ = fake_script
     grid = ["--name", "c", "--scripts", script, "--games", "CartPole-v1", "--seeds", 1, 2]
     flags = ["--", "--total-timesteps", 80]
@@ -529,10 +646,13 @@ def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path,
         assert starts and all(line.endswith(" on " + sw.describe(done["machine"])) for line in starts)  # each attempt's
         tb_name = Path(done["tb_run"]).name
         assert sorted(f.name for f in (copy / tb_name).iterdir()) == sorted(
-            f.name for f in Path(done["tb_run"]).iterdir() if f.suffix != ".pt")
+            f.name for f in Path(done["tb_run"]).iterdir() if f.suffix != ".pt"
+        )
         assert not list(copy.rglob("*.pt")) and (copy / "log.txt").read_text() == (run_dir / "log.txt").read_text()
-    assert any(Path(done["tb_run"], "checkpoint.pt").exists() for done in
-               (json.loads((d / "done.json").read_text()) for d in runs))  # there was a checkpoint to leave out
+    assert any(
+        Path(done["tb_run"], "checkpoint.pt").exists()
+        for done in (json.loads((d / "done.json").read_text()) for d in runs)
+    )  # there was a checkpoint to leave out
     # runs finished before --results was given are copied when it is
     sweep(tmp_path, *grid, "--results", tmp_path / "later", *flags)
     assert sorted(d.name for d in (tmp_path / "later").iterdir()) == [d.name for d in runs]
@@ -543,7 +663,9 @@ def test_sweep_results_copies_each_finished_run_without_its_checkpoint(tmp_path,
     n_calls = len(calls.read_text().splitlines())
     assert "2 runs, 2 already done, 0 to run" in sweep(tmp_path, *grid, "--results", tmp_path / "later", *flags).stdout
     assert len(calls.read_text().splitlines()) == n_calls and not (tmp_path / "sweeps" / "c").exists()
-    out = sweep(tmp_path, "collect", tmp_path / "later", "--returns", "training", "--csv-out", tmp_path / "t.csv").stdout
+    out = sweep(
+        tmp_path, "collect", tmp_path / "later", "--returns", "training", "--csv-out", tmp_path / "t.csv"
+    ).stdout
     assert "2 finished runs" in out and "scored on their training returns" in out
     with open(tmp_path / "t.csv") as f:
         assert list(csv.DictReader(f)) == [{"game": "CartPole", "fake_agent_hadamax": "150.0"}]
@@ -557,10 +679,13 @@ def test_machine_names_the_cpu_and_the_instruction_sets_that_set_its_speed(tmp_p
     """A run's wall time means little without its machine: the first processor's name and which of AVX2, AVX-512,
     AVX512-BF16 and AMX-BF16 it has, read from /proc/cpuinfo (only whole flags count: avx512f is not avx512_bf16)."""
     cpuinfo = tmp_path / "cpuinfo"
-    cpuinfo.write_text("processor\t: 0\ncpu family\t: 25\nmodel\t\t: 17\nmodel name\t: AMD EPYC 9R14\n"
-                       "flags\t\t: fpu sse2 avx2 avx512f avx512bw\n\n"
-                       "processor\t: 1\ncpu family\t: 6\nmodel\t\t: 143\nmodel name\t: other\nflags\t\t: amx_bf16\n")
+    cpuinfo.write_text(
+        "processor\t: 0\ncpu family\t: 25\nmodel\t\t: 17\nmodel name\t: AMD EPYC 9R14\n"
+        "flags\t\t: fpu sse2 avx2 avx512f avx512bw\n\n"
+        "processor\t: 1\ncpu family\t: 6\nmodel\t\t: 143\nmodel name\t: other\nflags\t\t: amx_bf16\n"
+    )
     import sweep as sw
+
     host = sw.machine(str(cpuinfo))
     assert host["cpu"] == "AMD EPYC 9R14" and host["flags"] == ["avx2", "avx512f"] and host["cores"] >= 1
     assert host["model"] == "family 25 model 17"  # the first processor's, as its name and flags
@@ -575,6 +700,7 @@ def test_steal_share_is_the_hypervisors_part_of_the_cpu_time_between_two_samples
     """/proc/stat's first line: user nice system idle iowait irq softirq steal guest guest_nice (jiffies). Between
     the two samples below 1,000 jiffies passed, 400 of them stolen: 0.4. Guest time is inside user, not added."""
     import sweep as sw
+
     stat = tmp_path / "stat"
     stat.write_text("cpu  1000 0 100 500 0 0 0 400 50 0\ncpu0 1 2 3\n")
     first = sw.cpu_jiffies(str(stat))
@@ -590,14 +716,17 @@ def test_attempt_spans_time_each_event_file_and_leave_out_the_gaps(tmp_path):
     not the span from the first event to the last (which would count the hours between attempts)."""
     import time
 
-    import sweep as sw
     from tensorboard.compat.proto.event_pb2 import Event
     from tensorboard.compat.proto.summary_pb2 import Summary
     from tensorboard.summary.writer.record_writer import RecordWriter
 
+    import sweep as sw
+
     base = 1_797_000_000.0
-    attempts = {"events.out.tfevents.1.a": (0.0, 100.0, 400.0),  # the writer's first event, then two scalars
-                "events.out.tfevents.2.b": (5000.0, 5010.0, 5600.0)}  # resumed long after the first ended
+    attempts = {
+        "events.out.tfevents.1.a": (0.0, 100.0, 400.0),  # the writer's first event, then two scalars
+        "events.out.tfevents.2.b": (5000.0, 5010.0, 5600.0),
+    }  # resumed long after the first ended
     for name, offsets in attempts.items():
         with open(tmp_path / name, "wb") as f:
             writer = RecordWriter(f)
@@ -607,7 +736,10 @@ def test_attempt_spans_time_each_event_file_and_leave_out_the_gaps(tmp_path):
                 writer.write(Event(wall_time=base + offset, step=step, summary=value).SerializeToString())
     spans = sw.attempt_spans(tmp_path)
     utc = [time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(base + t)) for t in (0.0, 400.0, 5000.0, 5600.0)]
-    assert spans == [{"start": utc[0], "end": utc[1], "wall_s": 400.0}, {"start": utc[2], "end": utc[3], "wall_s": 600.0}]
+    assert spans == [
+        {"start": utc[0], "end": utc[1], "wall_s": 400.0},
+        {"start": utc[2], "end": utc[3], "wall_s": 600.0},
+    ]
     assert sum(s["wall_s"] for s in spans) == 1000.0  # not 5600: the gap between the attempts is left out
     assert sw.attempt_spans(tmp_path / "nothing") == []
 
@@ -622,15 +754,29 @@ def test_last_line_skips_blank_and_box_drawing_lines(tmp_path):
     assert sw.last_line(log) == "(empty log)"
 
 
-@pytest.mark.parametrize("error, line", [
-    ("Job (task=0) failed during processing with trace:\n----------------------\nTraceback (most recent call last):\n"
-     '  File "sweep.py", line 120, in run_one\nRuntimeError: r1 exited with 1: error: bad flag. (log: /s/r1/log.txt)\n\n'
-     "----------------------\nYou can check full logs with 'job.stderr(0)'", "r1 (job 7_1) exited with 1: error: bad flag. (log: /s/r1/log.txt)"),
-    ("Traceback (most recent call last):\nsubmitit.core.utils.UncompletedJobError: Job not requeued because: timed-out too many times.",
-     "r1 (job 7_1): submitit.core.utils.UncompletedJobError: Job not requeued because: timed-out too many times."),
-    ("Job 7_1 (task: 0) with path /s/7_1_0_result.pkl\nhas not produced any output (state: CANCELLED)",
-     "r1 (job 7_1): Job 7_1 (task: 0) with path /s/7_1_0_result.pkl"),
-])
+@pytest.mark.parametrize(
+    "error, line",
+    [
+        (
+            "Job (task=0) failed during processing with trace:\n----------------------\n"
+            "Traceback (most recent call last):\n"
+            '  File "sweep.py", line 120, in run_one\n'
+            "RuntimeError: r1 exited with 1: error: bad flag. (log: /s/r1/log.txt)\n\n"
+            "----------------------\nYou can check full logs with 'job.stderr(0)'",
+            "r1 (job 7_1) exited with 1: error: bad flag. (log: /s/r1/log.txt)",
+        ),
+        (
+            "Traceback (most recent call last):\n"
+            "submitit.core.utils.UncompletedJobError: Job not requeued because: timed-out too many times.",
+            "r1 (job 7_1): submitit.core.utils.UncompletedJobError: "
+            "Job not requeued because: timed-out too many times.",
+        ),
+        (
+            "Job 7_1 (task: 0) with path /s/7_1_0_result.pkl\nhas not produced any output (state: CANCELLED)",
+            "r1 (job 7_1): Job 7_1 (task: 0) with path /s/7_1_0_result.pkl",
+        ),
+    ],
+)
 def test_a_failed_job_is_reported_in_one_line(error, line):
     import sweep as sw
 
@@ -643,16 +789,28 @@ gpu|64+|512000+|gpu:a100:2,gpu:v100:2
 """
 
 
-@pytest.mark.parametrize("flags, why", [
-    ([], None),
-    (["--cpus-per-task", "3"], "no node of the default partition has --cpus-per-task 3, --mem-gb 1 and --gpus-per-node 0 "
-                               "for one run (its largest: 2 CPUs, 23 GB, 0 GPUs); ask for what a node has"),
-    (["--gpus-per-node", "1"], "no node of the default partition has --cpus-per-task 1, --mem-gb 1 and --gpus-per-node 1"),
-    (["--slurm-partition", "gpu", "--gpus-per-node", "4", "--cpus-per-task", "64", "--mem-gb", "500"], None),
-    (["--slurm-partition", "gpu", "--gpus-per-node", "4", "--cpus-per-task", "65"], "(its largest: 64 CPUs, 500 GB, 4 GPUs)"),
-    (["--slurm-partition", "gpu", "--gpus-per-node", "5"], "no node of partition gpu has"),
-    (["--slurm-partition", "debug"], "partition debug has no nodes (sinfo lists: cpu*, gpu)"),
-])
+@pytest.mark.parametrize(
+    "flags, why",
+    [
+        ([], None),
+        (
+            ["--cpus-per-task", "3"],
+            "no node of the default partition has --cpus-per-task 3, --mem-gb 1 and --gpus-per-node 0 "
+            "for one run (its largest: 2 CPUs, 23 GB, 0 GPUs); ask for what a node has",
+        ),
+        (
+            ["--gpus-per-node", "1"],
+            "no node of the default partition has --cpus-per-task 1, --mem-gb 1 and --gpus-per-node 1",
+        ),
+        (["--slurm-partition", "gpu", "--gpus-per-node", "4", "--cpus-per-task", "64", "--mem-gb", "500"], None),
+        (
+            ["--slurm-partition", "gpu", "--gpus-per-node", "4", "--cpus-per-task", "65"],
+            "(its largest: 64 CPUs, 500 GB, 4 GPUs)",
+        ),
+        (["--slurm-partition", "gpu", "--gpus-per-node", "5"], "no node of partition gpu has"),
+        (["--slurm-partition", "debug"], "partition debug has no nodes (sinfo lists: cpu*, gpu)"),
+    ],
+)
 def test_a_request_is_checked_against_the_nodes_of_its_partition(flags, why):
     import argparse
 
@@ -669,23 +827,65 @@ def test_a_request_is_checked_against_the_nodes_of_its_partition(flags, why):
 
 def test_sweep_presets_and_run_ids(tmp_path, fake_script):
     script = fake_script[0]
-    out = sweep(tmp_path, "--name", "p", "--scripts", script, "--games", "atari10", "--seeds", 1, 2, 3,
-                "--encoders", "hadamax", "nature", "--dry-run").stdout
+    out = sweep(
+        tmp_path,
+        "--name",
+        "p",
+        "--scripts",
+        script,
+        "--games",
+        "atari10",
+        "--seeds",
+        1,
+        2,
+        3,
+        "--encoders",
+        "hadamax",
+        "nature",
+        "--dry-run",
+    ).stdout
     assert "60 runs, 0 already done, 60 to run" in out
     assert "--env-id Phoenix-v5 --seed 3 --encoder nature" in out
-    out2 = sweep(tmp_path, "--name", "p", "--scripts", script, "--games", "atari10", "--seeds", 1, 2, 3,
-                 "--encoders", "hadamax", "nature", "--dry-run").stdout
+    out2 = sweep(
+        tmp_path,
+        "--name",
+        "p",
+        "--scripts",
+        script,
+        "--games",
+        "atari10",
+        "--seeds",
+        1,
+        2,
+        3,
+        "--encoders",
+        "hadamax",
+        "nature",
+        "--dry-run",
+    ).stdout
     assert out == out2  # deterministic run ids and order
     assert "57 runs" in sweep(tmp_path, "--name", "p", "--scripts", script, "--games", "atari57", "--dry-run").stdout
 
 
 def test_sweep_submitit_local(tmp_path, fake_script):
     script, calls, _ = fake_script
-    grid = ["--name", "sub", "--scripts", script, "--games", "Breakout", "--seeds", 1, 3,
-            "--launcher", "submitit-local", "--timeout-min", 5]
+    grid = [
+        "--name",
+        "sub",
+        "--scripts",
+        script,
+        "--games",
+        "Breakout",
+        "--seeds",
+        1,
+        3,
+        "--launcher",
+        "submitit-local",
+        "--timeout-min",
+        5,
+    ]
     sweep(tmp_path, *grid)
-    finals = sorted(json.loads(m.read_text())["final_score"]
-                    for m in (tmp_path / "sweeps" / "sub").glob("*/done.json"))
+    finals = sorted(json.loads(m.read_text())["final_score"] for m in (tmp_path / "sweeps" / "sub").glob("*/done.json"))
     assert finals == [100.0, 300.0]
     assert "0 to run" in sweep(tmp_path, *grid).stdout
     assert len(calls.read_text().splitlines()) == 2
@@ -694,8 +894,25 @@ def test_sweep_submitit_local(tmp_path, fake_script):
 @pytest.mark.skipif(not (REPO / "pqn_hadamax.py").exists(), reason="pqn_hadamax.py not written yet")
 def test_sweep_with_pqn_hadamax_on_cartpole(tmp_path, monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # two runs share the 2 cores; spare them oversubscription
-    sweep(tmp_path, "--name", "cp", "--games", "CartPole-v1", "--seeds", 1, 2, "--workers", 2,
-          "--", "--total-timesteps", 2048, "--num-envs", 4, "--num-steps", 8)
+    sweep(
+        tmp_path,
+        "--name",
+        "cp",
+        "--games",
+        "CartPole-v1",
+        "--seeds",
+        1,
+        2,
+        "--workers",
+        2,
+        "--",
+        "--total-timesteps",
+        2048,
+        "--num-envs",
+        4,
+        "--num-steps",
+        8,
+    )
     done = [json.loads(m.read_text()) for m in sorted((tmp_path / "sweeps" / "cp").glob("*/done.json"))]
     assert [d["seed"] for d in done] == [1, 2]
     assert all(d["label"] == "pqn_hadamax_hadamax" and d["score_tag"] == ar.EVAL_TAG for d in done)

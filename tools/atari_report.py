@@ -92,9 +92,10 @@ The report's first line names the returns scored for each agent. If no episode e
 window, the window moves back to end at the last logged episode (the same width, 10% of the training
 steps) and a warning says so: a resumed Atari run loses its games in flight, so a game longer than the
 steps left after the resume ends nowhere in the last 10%, and the window before the resume scores the
-policy a little earlier on several games rather than on its last one alone. The agent label of a run is `{exp_name}_{encoder}` from its args.json, so one script
-run with two encoders gives two agents.
+policy a little earlier on several games rather than on its last one alone. The agent label of a run is
+`{exp_name}_{encoder}` from its args.json, so one script run with two encoders gives two agents.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -112,17 +113,30 @@ HERE = Path(__file__).resolve().parent
 RANDOM_HUMAN_CSV = HERE / "atari57_random_human.csv"
 
 # Aitchison et al. (2023) subset weights, as listed in the paper's appendix.
-ATARI10 = {"Amidar": 0.0825, "Bowling": 0.0559, "Frostbite": 0.0691, "KungFuMaster": 0.0986,
-           "Riverraid": 0.0486, "BattleZone": 0.1888, "DoubleDunk": 0.0852,
-           "NameThisGame": 0.1287, "Phoenix": 0.1643, "Qbert": 0.0592}
+ATARI10 = {
+    "Amidar": 0.0825,
+    "Bowling": 0.0559,
+    "Frostbite": 0.0691,
+    "KungFuMaster": 0.0986,
+    "Riverraid": 0.0486,
+    "BattleZone": 0.1888,
+    "DoubleDunk": 0.0852,
+    "NameThisGame": 0.1287,
+    "Phoenix": 0.1643,
+    "Qbert": 0.0592,
+}
 ATARI3 = {"BattleZone": 0.3706, "NameThisGame": 0.5133, "Phoenix": 0.1015}
 
 EVAL_TAG, TRAIN_TAG = "eval/episodic_return", "charts/episodic_return"
 FINAL_TAG = "eval/final_episodic_return"  # --save-model's final evaluation, also in runs/{run_name}/eval.json
 TAG_NAMES = {EVAL_TAG: "eval envs", TRAIN_TAG: "training games", FINAL_TAG: "final evaluation, eval.json"}
 # The returns each script's reference program reports (purejaxql's test envs; CleanRL's training games).
-REFERENCE_TAG = {"pqn_hadamax.py": EVAL_TAG, "dqn_hadamax.py": TRAIN_TAG, "c51_hadamax.py": TRAIN_TAG,
-                 "rainbow_hadamax.py": TRAIN_TAG}
+REFERENCE_TAG = {
+    "pqn_hadamax.py": EVAL_TAG,
+    "dqn_hadamax.py": TRAIN_TAG,
+    "c51_hadamax.py": TRAIN_TAG,
+    "rainbow_hadamax.py": TRAIN_TAG,
+}
 FINAL_FRACTION = 0.1  # the final score averages the last 10% of training steps
 
 
@@ -155,7 +169,7 @@ def iqm(values) -> float:
     """Interquartile mean: drop the floor(n/4) lowest and highest values, average the rest."""
     x = np.sort(np.asarray(values, dtype=float))
     k = len(x) // 4
-    return float(x[k:len(x) - k].mean())
+    return float(x[k : len(x) - k].mean())
 
 
 def subset_estimate(z: dict[str, float], coefs: dict[str, float]) -> float:
@@ -163,7 +177,7 @@ def subset_estimate(z: dict[str, float], coefs: dict[str, float]) -> float:
     if not all(g in z for g in coefs):
         return math.nan
     f = sum(c * math.log10(1 + max(0.0, 100 * z[g])) for g, c in coefs.items())
-    return 10 ** f - 1
+    return 10**f - 1
 
 
 def score_profile(z_values, taus) -> np.ndarray:
@@ -188,8 +202,10 @@ def per_game_means(scores: dict[str, dict[str, list[float]]]) -> dict[str, dict[
 
 def normalized(scores: dict[str, dict[str, list[float]]]) -> dict[str, dict[str, float]]:
     """Per agent, per known game: Z of the mean score over seeds."""
-    return {a: {g: normalize(g, x) for g, x in games.items() if g in RANDOM_HUMAN}
-            for a, games in per_game_means(scores).items()}
+    return {
+        a: {g: normalize(g, x) for g, x in games.items() if g in RANDOM_HUMAN}
+        for a, games in per_game_means(scores).items()
+    }
 
 
 def aggregate(scores: dict[str, dict[str, list[float]]]) -> dict[str, dict]:
@@ -214,16 +230,24 @@ def aggregate(scores: dict[str, dict[str, list[float]]]) -> dict[str, dict]:
 # ---------------------------------------------------------------- intervals (rliable's, Agarwal et al. 2021)
 
 INTERVAL_METRICS = ("median_hns", "iqm_hns", "mean_hns", "atari10_pct", "atari3_pct")
-METRIC_NAMES = {"median_hns": "median HNS", "iqm_hns": "IQM HNS", "mean_hns": "mean HNS",
-                "atari10_pct": "Atari-10 (%)", "atari3_pct": "Atari-3 (%)"}
+METRIC_NAMES = {
+    "median_hns": "median HNS",
+    "iqm_hns": "IQM HNS",
+    "mean_hns": "mean HNS",
+    "atari10_pct": "Atari-10 (%)",
+    "atari3_pct": "Atari-3 (%)",
+}
 CONFIDENCE = 0.95
 RESAMPLES, BOOTSTRAP_SEED = 2000, 0  # the CLI's defaults (--resamples, --bootstrap-seed)
 
 
 def run_z(scores_of_agent: dict[str, list[float]]) -> dict[str, np.ndarray]:
     """One agent's per-run Z, per known game (games without random/human scores left out, as in aggregate)."""
-    return {g: normalize(g, np.asarray(xs, dtype=float)) for g, xs in sorted(scores_of_agent.items())
-            if g in RANDOM_HUMAN and len(xs)}
+    return {
+        g: normalize(g, np.asarray(xs, dtype=float))
+        for g, xs in sorted(scores_of_agent.items())
+        if g in RANDOM_HUMAN and len(xs)
+    }
 
 
 def stratified_resample(runs: dict[str, np.ndarray], resamples: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -243,19 +267,23 @@ def resample_metrics(resampled: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     means = np.stack([resampled[g].mean(axis=1) for g in games], axis=1)  # (R, games)
     pooled = np.sort(np.concatenate([resampled[g] for g in games], axis=1), axis=1)  # (R, runs)
     k = pooled.shape[1] // 4
-    out = {"median_hns": np.median(means, axis=1), "mean_hns": means.mean(axis=1),
-           "iqm_hns": pooled[:, k:pooled.shape[1] - k].mean(axis=1)}
+    out = {
+        "median_hns": np.median(means, axis=1),
+        "mean_hns": means.mean(axis=1),
+        "iqm_hns": pooled[:, k : pooled.shape[1] - k].mean(axis=1),
+    }
     for key, coefs in (("atari10_pct", ATARI10), ("atari3_pct", ATARI3)):
         if all(g in resampled for g in coefs):
             f = sum(c * np.log10(1 + np.maximum(0.0, 100 * means[:, games.index(g)])) for g, c in coefs.items())
-            out[key] = 10 ** f - 1
+            out[key] = 10**f - 1
         else:
             out[key] = np.full(len(means), math.nan)
     return out
 
 
-def bootstrap_replicates(runs: dict[str, np.ndarray], resamples: int = RESAMPLES,
-                         seed: int = BOOTSTRAP_SEED) -> dict[str, np.ndarray]:
+def bootstrap_replicates(
+    runs: dict[str, np.ndarray], resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED
+) -> dict[str, np.ndarray]:
     """The bootstrap distribution of each metric of INTERVAL_METRICS for one agent: runs[game] = its per-run
     Z; `resamples` stratified resamples (the runs of each game drawn with replacement, games kept) from
     numpy's default_rng(seed), each scored as aggregate() scores the data -> {metric: (resamples,)}."""
@@ -268,8 +296,9 @@ def percentile_interval(replicates: np.ndarray, confidence: float = CONFIDENCE) 
     return [float(v) for v in np.percentile(replicates, [tail, 100 - tail])]
 
 
-def interval_estimates(scores: dict[str, dict[str, list[float]]], resamples: int = RESAMPLES,
-                       seed: int = BOOTSTRAP_SEED) -> dict[str, dict[str, list[float] | None]]:
+def interval_estimates(
+    scores: dict[str, dict[str, list[float]]], resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED
+) -> dict[str, dict[str, list[float] | None]]:
     """Per agent, per metric of INTERVAL_METRICS: the 95% stratified-bootstrap percentile interval [lo, hi],
     or None where it is undefined: the metric itself is (Atari-10 without its games), or the agent has one
     run per game (a scores CSV of means), whose resamples are all the data itself (a degenerate interval
@@ -285,8 +314,9 @@ def interval_estimates(scores: dict[str, dict[str, list[float]]], resamples: int
     return out
 
 
-def per_game_intervals(scores: dict[str, dict[str, list[float]]], resamples: int = RESAMPLES,
-                       seed: int = BOOTSTRAP_SEED) -> dict[str, dict[str, list[float] | None]]:
+def per_game_intervals(
+    scores: dict[str, dict[str, list[float]]], resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED
+) -> dict[str, dict[str, list[float] | None]]:
     """Per agent and game: the 95% percentile bootstrap interval of the mean raw score over its runs (the runs
     resampled with replacement, from default_rng(seed), agents then games in sorted order), or None with one
     run."""
@@ -320,12 +350,16 @@ def probability_of_improvement(x: dict[str, list[float]], y: dict[str, list[floa
     common = sorted(set(x) & set(y))
     if not common:
         return math.nan
-    return float(_improvement_probabilities({g: np.asarray(x[g], float)[None] for g in common},
-                                            {g: np.asarray(y[g], float)[None] for g in common})[0])
+    return float(
+        _improvement_probabilities(
+            {g: np.asarray(x[g], float)[None] for g in common}, {g: np.asarray(y[g], float)[None] for g in common}
+        )[0]
+    )
 
 
-def improvement_replicates(x: dict[str, list[float]], y: dict[str, list[float]], resamples: int = RESAMPLES,
-                           seed: int = BOOTSTRAP_SEED) -> np.ndarray:
+def improvement_replicates(
+    x: dict[str, list[float]], y: dict[str, list[float]], resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED
+) -> np.ndarray:
     """The bootstrap distribution of P(X > Y): within each common game, X's runs and Y's runs are resampled
     with replacement, independently of each other (rliable's StratifiedIndependentBootstrap), from
     default_rng(seed) -> (resamples,)."""
@@ -336,8 +370,9 @@ def improvement_replicates(x: dict[str, list[float]], y: dict[str, list[float]],
     return _improvement_probabilities(xr, yr)
 
 
-def improvement_estimate(scores: dict[str, dict[str, list[float]]], a: str, b: str, resamples: int = RESAMPLES,
-                         seed: int = BOOTSTRAP_SEED) -> dict:
+def improvement_estimate(
+    scores: dict[str, dict[str, list[float]]], a: str, b: str, resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED
+) -> dict:
     """P(A > B) over the known Atari games both have, with its 95% percentile interval (None when every
     common game has one run of each: nothing to resample)."""
     x, y = run_z(scores[a]), run_z(scores[b])
@@ -358,14 +393,18 @@ def _fmt(x, digits, ci=None) -> str:
 def markdown_table(summary: dict[str, dict], intervals: dict[str, dict] | None = None) -> str:
     """The aggregate table; with `intervals` (interval_estimates), each metric that has one is followed by
     its 95% interval in brackets."""
-    lines = ["| agent | games | median HNS | mean HNS | IQM HNS | Atari-10 (%) | Atari-3 (%) | > human |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| agent | games | median HNS | mean HNS | IQM HNS | Atari-10 (%) | Atari-3 (%) | > human |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for agent, s in summary.items():
         ci = (intervals or {}).get(agent, {})
         cell = lambda m, digits: _fmt(s[m], digits, ci.get(m))  # noqa: E731
-        lines.append(f"| {agent} | {s['num_games']} | {cell('median_hns', 2)} | {cell('mean_hns', 2)}"
-                     f" | {cell('iqm_hns', 2)} | {cell('atari10_pct', 0)} | {cell('atari3_pct', 0)}"
-                     f" | {s['games_above_human']} |")
+        lines.append(
+            f"| {agent} | {s['num_games']} | {cell('median_hns', 2)} | {cell('mean_hns', 2)}"
+            f" | {cell('iqm_hns', 2)} | {cell('atari10_pct', 0)} | {cell('atari3_pct', 0)}"
+            f" | {s['games_above_human']} |"
+        )
     return "\n".join(lines)
 
 
@@ -373,10 +412,14 @@ def intervals_note(summary: dict[str, dict], intervals: dict[str, dict], resampl
     """What the brackets are, and which agents have none (one run per game)."""
     single = [a for a, s in summary.items() if s["num_games"] and all(v is None for v in intervals[a].values())]
     if len(single) == sum(1 for s in summary.values() if s["num_games"]):
-        return ("no intervals: one run per game (a table of means; a CSV with a seed column or a runs folder"
-                " gives 95% bootstrap intervals)")
-    note = (f"[lo, hi]: 95% stratified bootstrap interval (percentile method, {resamples} resamples of the runs"
-            f" within each game, seed {seed})")
+        return (
+            "no intervals: one run per game (a table of means; a CSV with a seed column or a runs folder"
+            " gives 95% bootstrap intervals)"
+        )
+    note = (
+        f"[lo, hi]: 95% stratified bootstrap interval (percentile method, {resamples} resamples of the runs"
+        f" within each game, seed {seed})"
+    )
     if single:
         note += f"; none for {', '.join(single)}: one run per game"
     return note
@@ -395,8 +438,10 @@ def per_game_table(scores: dict[str, dict[str, list[float]]], game_intervals: di
     """Per game: random and human scores, then per agent the mean raw score over its runs, its 95% interval
     (per_game_intervals) and its number of runs."""
     games = sorted({g for runs in scores.values() for g in runs})
-    lines = ["| game | random | human | " + " | ".join(f"{a} (runs)" for a in scores) + " |",
-             "|---|---:|---:|" + "---:|" * len(scores)]
+    lines = [
+        "| game | random | human | " + " | ".join(f"{a} (runs)" for a in scores) + " |",
+        "|---|---:|---:|" + "---:|" * len(scores),
+    ]
     for g in games:
         ref = [f"{v:,.1f}" for v in RANDOM_HUMAN[g]] if g in RANDOM_HUMAN else ["-", "-"]
         cells = []
@@ -405,31 +450,47 @@ def per_game_table(scores: dict[str, dict[str, list[float]]], game_intervals: di
                 cells.append("-")
                 continue
             ci = game_intervals[a][g]
-            cells.append(f"{np.mean(runs[g]):,.1f}" + (f" [{ci[0]:,.1f}, {ci[1]:,.1f}]" if ci else "")
-                         + f" ({len(runs[g])})")
+            cells.append(
+                f"{np.mean(runs[g]):,.1f}" + (f" [{ci[0]:,.1f}, {ci[1]:,.1f}]" if ci else "") + f" ({len(runs[g])})"
+            )
         lines.append(f"| {g} | {ref[0]} | {ref[1]} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def report_text(scores: dict[str, dict[str, list[float]]], summary: dict[str, dict],
-                intervals: dict[str, dict] | None = None, game_intervals: dict[str, dict] | None = None) -> str:
+def report_text(
+    scores: dict[str, dict[str, list[float]]],
+    summary: dict[str, dict],
+    intervals: dict[str, dict] | None = None,
+    game_intervals: dict[str, dict] | None = None,
+) -> str:
     """The aggregate table; with `game_intervals`, the per-game table of raw scores (per_game_table); else raw
     mean scores of the games that cannot be normalized (CartPole)."""
     text = markdown_table(summary, intervals)
     if game_intervals is not None:
-        return text + "\n\nper game: mean raw score over the runs [its 95% bootstrap interval] (runs)\n\n" + \
-            per_game_table(scores, game_intervals)
+        return (
+            text
+            + "\n\nper game: mean raw score over the runs [its 95% bootstrap interval] (runs)\n\n"
+            + per_game_table(scores, game_intervals)
+        )
     unknown = sorted({g for games in scores.values() for g in games} - set(RANDOM_HUMAN))
     if unknown:
         means = per_game_means(scores)
-        rows = [f"| {g} | " + " | ".join(f"{m[g]:.1f}" if g in m else "-" for m in means.values()) + " |"
-                for g in unknown]
-        text += ("\n\nraw mean scores (no random/human reference)\n\n| game | " + " | ".join(means) + " |\n|---|"
-                 + "---:|" * len(means) + "\n" + "\n".join(rows))
+        rows = [
+            f"| {g} | " + " | ".join(f"{m[g]:.1f}" if g in m else "-" for m in means.values()) + " |" for g in unknown
+        ]
+        text += (
+            "\n\nraw mean scores (no random/human reference)\n\n| game | "
+            + " | ".join(means)
+            + " |\n|---|"
+            + "---:|" * len(means)
+            + "\n"
+            + "\n".join(rows)
+        )
     return text
 
 
 # ---------------------------------------------------------------- inputs
+
 
 def read_scores_csv(path: Path) -> dict[str, dict[str, list[float]]]:
     """scores[agent][game] = raw scores from a CSV: one row per game (one value per game), or, with a
@@ -452,8 +513,12 @@ def read_scores_csv(path: Path) -> dict[str, dict[str, list[float]]]:
     return scores
 
 
-def write_scores_csv(scores: dict[str, dict[str, list[float]]], path: Path, per_seed: bool = False,
-                     seeds: dict[str, dict[str, list]] | None = None) -> None:
+def write_scores_csv(
+    scores: dict[str, dict[str, list[float]]],
+    path: Path,
+    per_seed: bool = False,
+    seeds: dict[str, dict[str, list]] | None = None,
+) -> None:
     """One row per game, one column per agent, the mean over seeds (what read_scores_csv reads); with
     `per_seed`, one row per game and run index (`game,seed,...`: the i-th run of each agent, in order). The
     seed cell is the runs' seed where `seeds` (parallel to scores) gives all of a row's runs the same one,
@@ -475,8 +540,13 @@ def write_scores_csv(scores: dict[str, dict[str, list[float]]], path: Path, per_
             for i in range(max(len(runs.get(g, [])) for runs in scores.values())):
                 cells = [runs.get(g, []) for runs in scores.values()]
                 row_seeds = {str(seeds[a][g][i]) for a in scores if i < len(scores[a].get(g, []))} if seeds else ()
-                w.writerow([g, row_seeds.pop() if len(row_seeds) == 1 else i,
-                            *(repr(float(c[i])) if i < len(c) else "" for c in cells)])
+                w.writerow(
+                    [
+                        g,
+                        row_seeds.pop() if len(row_seeds) == 1 else i,
+                        *(repr(float(c[i])) if i < len(c) else "" for c in cells),
+                    ]
+                )
 
 
 def _not_a_purge_warning(record: logging.LogRecord) -> bool:
@@ -505,8 +575,10 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
         tag = REFERENCE_TAG.get(args.get("script", ""), TRAIN_TAG)
         if tag == EVAL_TAG and tag not in tags and TRAIN_TAG in tags:
             if returns == "reference":
-                print(f"warning: {run_dir}: no eval returns (--num-eval-envs 0?); scoring its training games",
-                      file=sys.stderr)
+                print(
+                    f"warning: {run_dir}: no eval returns (--num-eval-envs 0?); scoring its training games",
+                    file=sys.stderr,
+                )
             tag = TRAIN_TAG
     else:
         tag = EVAL_TAG if returns == "eval" else TRAIN_TAG
@@ -528,10 +600,16 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
             # the window. The window of the same width that ends at the last game ended (in the attempt
             # before the resume) scores the policy a little earlier on several games, not on one.
             window, fallback = steps >= steps.max() - FINAL_FRACTION * last, True
-            why = f" (resumed at {', '.join(f'{r:,}' for r in resumed_at)}: the games in flight were lost)" if resumed_at else ""
-            print(f"warning: {run_dir}: no episode ended in the last 10% of steps{why}; scoring the "
-                  f"{int(window.sum())} that ended in the 10% of steps up to its last one, at step {int(steps.max()):,}",
-                  file=sys.stderr)
+            why = (
+                f" (resumed at {', '.join(f'{r:,}' for r in resumed_at)}: the games in flight were lost)"
+                if resumed_at
+                else ""
+            )
+            print(
+                f"warning: {run_dir}: no episode ended in the last 10% of steps{why}; scoring the "
+                f"{int(window.sum())} that ended in the 10% of steps up to its last one, at step {int(steps.max()):,}",
+                file=sys.stderr,
+            )
         final, games = float(values[window].mean()), int(window.sum())
     return {
         "resumed_at": resumed_at,
@@ -550,8 +628,8 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
 
 
 def final_evaluation_score(run_dir: Path, args: dict, acc, tags) -> tuple[float, int]:
-    """--returns final: the mean of the run's final evaluation games and their number (--save-model's), from its eval.json,
-    else from its logged eval/final_episodic_return. ValueError (the run is skipped) without either, and for
+    """--returns final: the mean of the run's final evaluation games and their number (--save-model's), from its
+    eval.json, else from its logged eval/final_episodic_return. ValueError (the run is skipped) without either, and for
     the folder of an --eval-model evaluation (another run's model; its training run holds the scores)."""
     if args.get("eval_model"):
         raise ValueError(f"{run_dir}: an --eval-model evaluation, not a training run")
@@ -607,12 +685,14 @@ def read_runs(root: Path, returns: str = "reference") -> list[dict]:
 
 
 def returns_line(runs: list[dict]) -> str:
-    """Which returns were scored, per agent: e.g. `scored: dqn_hadamax_nature: charts/episodic_return (training games)`."""
+    """Which returns were scored, per agent: `scored: dqn_hadamax_nature: charts/episodic_return (training games)`"""
     by_agent = defaultdict(set)
     for r in runs:
         by_agent[r["label"]].add(r["tag"])
-    return "scored: " + "; ".join(f"{agent}: " + ", ".join(f"{t} ({TAG_NAMES[t]})" for t in sorted(tags))
-                                  for agent, tags in sorted(by_agent.items()))
+    return "scored: " + "; ".join(
+        f"{agent}: " + ", ".join(f"{t} ({TAG_NAMES[t]})" for t in sorted(tags))
+        for agent, tags in sorted(by_agent.items())
+    )
 
 
 def seed_order(run: dict) -> tuple:
@@ -631,10 +711,13 @@ def runs_to_scores(runs: list[dict], key: str = "final") -> dict[str, dict[str, 
 
 # ---------------------------------------------------------------- plots
 
+
 def _pyplot():
     import matplotlib
+
     matplotlib.use("Agg")  # files only, no display needed
     import matplotlib.pyplot as plt
+
     return plt
 
 
@@ -647,8 +730,12 @@ def plot_profile(z: dict[str, dict[str, float]], path: Path) -> None:
     for agent, games in z.items():
         if games:
             ax.plot(taus, score_profile(games.values(), taus), label=f"{agent} ({len(games)} games)")
-    ax.set(xlabel="human-normalized score tau", ylabel="fraction of games with score > tau",
-           title="Score profile", ylim=(0, 1.02))
+    ax.set(
+        xlabel="human-normalized score tau",
+        ylabel="fraction of games with score > tau",
+        title="Score profile",
+        ylim=(0, 1.02),
+    )
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -678,8 +765,9 @@ def plot_intervals(summary: dict[str, dict], intervals: dict[str, dict], path: P
     plt = _pyplot()
     metrics = [m for m in INTERVAL_METRICS if any(not math.isnan(s[m]) for s in summary.values())]
     agents = list(summary)
-    fig, axes = plt.subplots(1, len(metrics), figsize=(2.8 * len(metrics) + 1.5, 0.45 * len(agents) + 1.4),
-                             squeeze=False, sharey=True)
+    fig, axes = plt.subplots(
+        1, len(metrics), figsize=(2.8 * len(metrics) + 1.5, 0.45 * len(agents) + 1.4), squeeze=False, sharey=True
+    )
     for ax, m in zip(axes[0], metrics):
         for row, agent in enumerate(agents):
             point, ci = summary[agent][m], intervals[agent][m]
@@ -706,16 +794,24 @@ def plot_improvement_probability(est: dict, path: Path) -> None:
         ax.hlines(0, *est["ci"], color="C0", lw=8, alpha=0.5, label="95% interval")
     ax.plot([est["probability"]], [0], "|", color="black", ms=18, mew=2)
     ax.axvline(0.5, ls="--", lw=0.8, color="gray")
-    ax.set(xlim=(0, 1), yticks=[0], yticklabels=[f"P({est['a']} > {est['b']})"],
-           xlabel=f"probability of improvement ({est['num_games']} games)")
+    ax.set(
+        xlim=(0, 1),
+        yticks=[0],
+        yticklabels=[f"P({est['a']} > {est['b']})"],
+        xlabel=f"probability of improvement ({est['num_games']} games)",
+    )
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
-def seed_interval(curves: np.ndarray, resamples: int = RESAMPLES, rng: np.random.Generator | None = None,
-                  confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray]:
+def seed_interval(
+    curves: np.ndarray,
+    resamples: int = RESAMPLES,
+    rng: np.random.Generator | None = None,
+    confidence: float = CONFIDENCE,
+) -> tuple[np.ndarray, np.ndarray]:
     """curves = (seeds, bins) -> the 95% percentile bootstrap interval of the mean over seeds at each bin
     (the seeds resampled with replacement, the same draw for every bin)."""
     rng = np.random.default_rng(BOOTSTRAP_SEED) if rng is None else rng
@@ -735,8 +831,14 @@ def _binned(steps, values, edges) -> np.ndarray:
     return np.interp(centers, centers[ok], sums[ok] / counts[ok])
 
 
-def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False, resamples: int = RESAMPLES,
-                seed: int = BOOTSTRAP_SEED) -> None:
+def plot_curves(
+    runs: list[dict],
+    path: Path,
+    bins: int = 40,
+    raw: bool = False,
+    resamples: int = RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> None:
     """One panel per game, one line per agent: mean over seeds, band = its 95% bootstrap interval over
     seeds at each bin (seed_interval, from default_rng(seed); none with one seed).
 
@@ -755,7 +857,7 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False,
     ncols = min(5, len(games))
     nrows = math.ceil(len(games) / ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(max(6, 4 * ncols), 3 * nrows + 0.5), squeeze=False)
-    for ax in axes.flat[len(games):]:
+    for ax in axes.flat[len(games) :]:
         ax.axis("off")
     for ax, game in zip(axes.flat, games):
         known = game in RANDOM_HUMAN
@@ -766,7 +868,9 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False,
             if known and not raw:
                 curves = normalize(game, curves)
             x = (edges[1:] + edges[:-1]) / 2
-            line, = ax.plot(x, curves.mean(0), label=f"{label} ({len(agent_runs)} seed{'' if len(agent_runs) == 1 else 's'})")
+            (line,) = ax.plot(
+                x, curves.mean(0), label=f"{label} ({len(agent_runs)} seed{'' if len(agent_runs) == 1 else 's'})"
+            )
             if len(curves) > 1:
                 ax.fill_between(x, *seed_interval(curves, resamples, rng), color=line.get_color(), alpha=0.2)
         for i, step in enumerate(sorted({s for r in runs_of_game for s in r["resumed_at"]})):
@@ -774,8 +878,11 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False,
         if known and raw:
             for score, name, color in zip(RANDOM_HUMAN[game], ("random", "human"), ("gray", "black")):
                 ax.axhline(score, ls="--", lw=0.8, color=color, label=f"{name} {score:g}")
-        ax.set(title=game, xlabel="agent steps",
-               ylabel="human-normalized return" if known and not raw else "episodic return")
+        ax.set(
+            title=game,
+            xlabel="agent steps",
+            ylabel="human-normalized return" if known and not raw else "episodic return",
+        )
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
         ax.grid(alpha=0.3)
     # The first panel's legend serves every panel that has as many seeds of each agent as it has.
@@ -792,23 +899,46 @@ def plot_curves(runs: list[dict], path: Path, bins: int = 40, raw: bool = False,
 
 # ---------------------------------------------------------------- CLI
 
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("source", type=Path, help="scores CSV (game x agent) or a folder of TensorBoard runs")
     p.add_argument("--out", type=Path, help="write summary.json and PNG plots into this folder")
-    p.add_argument("--compare", nargs=2, metavar=("A", "B"),
-                   help="agents for the per-game improvement plot (default: the first two)")
+    p.add_argument(
+        "--compare",
+        nargs=2,
+        metavar=("A", "B"),
+        help="agents for the per-game improvement plot (default: the first two)",
+    )
     p.add_argument("--csv-out", type=Path, help="write the per-game table (mean over seeds) as CSV")
-    p.add_argument("--returns", choices=["reference", "training", "eval", "final"], default="reference",
-                   help="which returns of a run are scored (default: those its script's reference reports)")
-    p.add_argument("--raw", action="store_true",
-                   help="learning curves in game scores, with each game's random and human scores drawn")
-    p.add_argument("--resamples", type=int, default=RESAMPLES,
-                   help=f"stratified bootstrap resamples for the 95%% intervals (default {RESAMPLES})")
-    p.add_argument("--bootstrap-seed", type=int, default=BOOTSTRAP_SEED,
-                   help=f"seed of the bootstrap's random draws (default {BOOTSTRAP_SEED}: the same report each time)")
-    p.add_argument("--csv-runs-out", type=Path,
-                   help="write the per-run table (one row per game and seed: game,seed,agents...) as CSV")
+    p.add_argument(
+        "--returns",
+        choices=["reference", "training", "eval", "final"],
+        default="reference",
+        help="which returns of a run are scored (default: those its script's reference reports)",
+    )
+    p.add_argument(
+        "--raw",
+        action="store_true",
+        help="learning curves in game scores, with each game's random and human scores drawn",
+    )
+    p.add_argument(
+        "--resamples",
+        type=int,
+        default=RESAMPLES,
+        help=f"stratified bootstrap resamples for the 95%% intervals (default {RESAMPLES})",
+    )
+    p.add_argument(
+        "--bootstrap-seed",
+        type=int,
+        default=BOOTSTRAP_SEED,
+        help=f"seed of the bootstrap's random draws (default {BOOTSTRAP_SEED}: the same report each time)",
+    )
+    p.add_argument(
+        "--csv-runs-out",
+        type=Path,
+        help="write the per-run table (one row per game and seed: game,seed,agents...) as CSV",
+    )
     args = p.parse_args(argv)
     if args.resamples < 1:
         p.error("--resamples must be 1 or more")
@@ -841,28 +971,52 @@ def main(argv=None) -> None:
         args.out.mkdir(parents=True, exist_ok=True)
         # strict JSON has no NaN: undefined metrics (e.g. Atari-10 without its games) become null
         strict = {a: {k: None if v != v else v for k, v in s.items()} for a, s in summary.items()}
-        payload = {"summary": strict, "intervals": intervals,
-                   "bootstrap": {"confidence": CONFIDENCE, "method": "percentile", "resamples": args.resamples,
-                                 "seed": args.bootstrap_seed,
-                                 "resampling": "stratified: the runs of each game, with replacement"},
-                   "probability_of_improvement": poi, "normalized": z, "raw_mean": per_game_means(scores),
-                   "per_game": {a: {g: {"mean": float(np.mean(runs)), "ci": game_intervals[a][g], "runs": len(runs)}
-                                    for g, runs in games.items()} for a, games in scores.items()},
-                   "runs": [{"agent": r["label"], "game": r["game"], "seed": r["seed"], "score": r["final"],
-                             "games": r["games"], "fallback": r["fallback"], "resumed_at": r["resumed_at"],
-                             "path": r["path"]} for r in sorted(runs, key=lambda r: (r["label"], r["game"], seed_order(r)))]}
+        payload = {
+            "summary": strict,
+            "intervals": intervals,
+            "bootstrap": {
+                "confidence": CONFIDENCE,
+                "method": "percentile",
+                "resamples": args.resamples,
+                "seed": args.bootstrap_seed,
+                "resampling": "stratified: the runs of each game, with replacement",
+            },
+            "probability_of_improvement": poi,
+            "normalized": z,
+            "raw_mean": per_game_means(scores),
+            "per_game": {
+                a: {
+                    g: {"mean": float(np.mean(runs)), "ci": game_intervals[a][g], "runs": len(runs)}
+                    for g, runs in games.items()
+                }
+                for a, games in scores.items()
+            },
+            "runs": [
+                {
+                    "agent": r["label"],
+                    "game": r["game"],
+                    "seed": r["seed"],
+                    "score": r["final"],
+                    "games": r["games"],
+                    "fallback": r["fallback"],
+                    "resumed_at": r["resumed_at"],
+                    "path": r["path"],
+                }
+                for r in sorted(runs, key=lambda r: (r["label"], r["game"], seed_order(r)))
+            ],
+        }
         (args.out / "summary.json").write_text(json.dumps(payload, indent=2) + "\n")
         if any(z.values()):
             plot_profile(z, args.out / "score_profile.png")
-            plot_intervals({a: s for a, s in summary.items() if s["num_games"]}, intervals,
-                           args.out / "intervals.png")
+            plot_intervals({a: s for a, s in summary.items() if s["num_games"]}, intervals, args.out / "intervals.png")
         if len(pair) == 2:
             plot_improvement(z, *pair, args.out / f"improvement_{pair[0]}_vs_{pair[1]}.png")
             if poi["probability"] is not None:
                 plot_improvement_probability(poi, args.out / f"probability_of_improvement_{pair[0]}_vs_{pair[1]}.png")
         if runs:
-            plot_curves(runs, args.out / "learning_curves.png", raw=args.raw, resamples=args.resamples,
-                        seed=args.bootstrap_seed)
+            plot_curves(
+                runs, args.out / "learning_curves.png", raw=args.raw, resamples=args.resamples, seed=args.bootstrap_seed
+            )
         print(f"\nwrote {args.out}/")
 
 

@@ -45,6 +45,7 @@ are trained again. A run that reaches --timeout-min is requeued the same way by 
 USR2 signal it asks Slurm for, 90 s before the limit), up to 3 times. The sweep folder must be on a
 file system that the nodes share.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -68,8 +69,11 @@ import atari_report  # noqa: E402
 REPO = TOOLS.parent
 MAX_REQUEUES = 3  # a run killed again and again (say by the OOM killer) is reported failed after this many restarts
 REQUEUE_WAIT_S = 300  # longer than any KillWait or preemption GraceTime we know of
-PRESETS = {"atari10": list(atari_report.ATARI10), "atari3": list(atari_report.ATARI3),
-           "atari57": list(atari_report.RANDOM_HUMAN)}
+PRESETS = {
+    "atari10": list(atari_report.ATARI10),
+    "atari3": list(atari_report.ATARI3),
+    "atari57": list(atari_report.RANDOM_HUMAN),
+}
 
 
 def env_ids(games: str, env_id_format: str) -> list[str]:
@@ -90,9 +94,17 @@ def run_specs(args, extra: list[str]) -> list[dict]:
             for encoder in args.encoders:
                 for seed in args.seeds:
                     run_id = f"{path.stem}__{env_id.replace('/', '_')}__{encoder}__{seed}__{digest}"
-                    specs.append({"run_id": run_id, "script": str(path.resolve()), "env_id": env_id,
-                                  "encoder": encoder, "seed": seed, "extra": extra,
-                                  "run_dir": str(sweep_dir / run_id)})
+                    specs.append(
+                        {
+                            "run_id": run_id,
+                            "script": str(path.resolve()),
+                            "env_id": env_id,
+                            "encoder": encoder,
+                            "seed": seed,
+                            "extra": extra,
+                            "run_dir": str(sweep_dir / run_id),
+                        }
+                    )
     return specs
 
 
@@ -119,8 +131,9 @@ def archived_step(archive: Path) -> int:
 def pack_run(run_dir: Path, archive: Path) -> None:
     """run_dir's log, checkpoint and TensorBoard files (no final model) into archive, written atomically."""
     (checkpoint,) = run_dir.glob("runs/*/checkpoint.pt")
-    rest = sorted(p for p in run_dir.rglob("*") if p.is_file() and p.suffix not in (".pt", ".tmp")
-                  and p.name != "log.txt")
+    rest = sorted(
+        p for p in run_dir.rglob("*") if p.is_file() and p.suffix not in (".pt", ".tmp") and p.name != "log.txt"
+    )
     archive.parent.mkdir(parents=True, exist_ok=True)
     tmp = archive.with_name(archive.name + ".tmp")
     # preset 0: 53 MB of PQN-Hadamax checkpoint -> 42.6 MiB in 8 s on a 2-core EPYC; preset 1 gains nothing
@@ -139,12 +152,24 @@ def restore_run(archive: Path, run_dir: Path) -> None:
     shutil.rmtree(run_dir, ignore_errors=True)
     tmp.rename(run_dir)
     with open(run_dir / "log.txt", "a") as log:
-        log.write(f"sweep.py: restored from {archive} (checkpoint at step {checkpoint_step((run_dir / 'log.txt').read_text())})\n")
+        log.write(
+            f"sweep.py: restored from {archive} "
+            f"(checkpoint at step {checkpoint_step((run_dir / 'log.txt').read_text())})\n"
+        )
 
 
 def command(spec: dict) -> list[str]:
-    return [sys.executable, spec["script"], "--env-id", spec["env_id"], "--seed", str(spec["seed"]),
-            "--encoder", spec["encoder"], *spec["extra"]]
+    return [
+        sys.executable,
+        spec["script"],
+        "--env-id",
+        spec["env_id"],
+        "--seed",
+        str(spec["seed"]),
+        "--encoder",
+        spec["encoder"],
+        *spec["extra"],
+    ]
 
 
 def last_line(path: Path) -> str:
@@ -175,6 +200,7 @@ def machine(cpuinfo: str = "/proc/cpuinfo") -> dict:
                     numbers.setdefault(key, value.strip())
     except OSError:  # not Linux: the name alone
         import platform
+
         name = platform.processor() or platform.machine()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     model = f"family {numbers['cpu family']} model {numbers['model']}" if len(numbers) == 2 else None
@@ -222,30 +248,44 @@ def run_one(spec: dict) -> dict:
     if checkpoints:
         cmd = [sys.executable, spec["script"], "--resume", str(checkpoints[0].relative_to(run_dir))]
     else:
-        shutil.rmtree(run_dir / "runs", ignore_errors=True)  # leftovers of an attempt killed before its first checkpoint
+        shutil.rmtree(
+            run_dir / "runs", ignore_errors=True
+        )  # leftovers of an attempt killed before its first checkpoint
         cmd = command(spec)
     start, load_start, host, jiffies_start = time.time(), os.getloadavg(), machine(), cpu_jiffies()
     with open(run_dir / "log.txt", "a") as log:  # appended: the log of a resumed run keeps its earlier attempts
-        log.write(f"sweep.py: {'resuming from ' + str(checkpoints[0]) if checkpoints else 'starting'} on "
-                  f"{describe(host)}\n")
+        log.write(
+            f"sweep.py: {'resuming from ' + str(checkpoints[0]) if checkpoints else 'starting'} on {describe(host)}\n"
+        )
         log.flush()
         rc = subprocess.run(cmd, cwd=run_dir, stdout=log, stderr=subprocess.STDOUT).returncode
     if os.environ.get("SUBMITIT_EXECUTOR") == "slurm" and -rc in (signal.SIGKILL, signal.SIGTERM, signal.SIGUSR2):
         requeue_and_wait(spec, -rc)
     if rc != 0:
-        raise RuntimeError(f"{spec['run_id']} exited with {rc}: {last_line(run_dir / 'log.txt')} (log: {run_dir / 'log.txt'})")
+        raise RuntimeError(
+            f"{spec['run_id']} exited with {rc}: {last_line(run_dir / 'log.txt')} (log: {run_dir / 'log.txt'})"
+        )
     tb_runs = sorted({p.parent for p in (run_dir / "runs").glob("*/events.out.tfevents.*")})
     if len(tb_runs) != 1:
         raise RuntimeError(f"{spec['run_id']}: {len(tb_runs)} TensorBoard runs in {run_dir / 'runs'}, expected one")
     run = atari_report.read_run(tb_runs[0])
     attempts = attempt_spans(tb_runs[0])
-    result = {**spec, "tb_run": str(tb_runs[0]), "label": run["label"], "game": run["game"],
-              "score_tag": run["tag"], "final_score": run["final"],
-              "wall_s": round(sum(a["wall_s"] for a in attempts), 1), "attempts": attempts,
-              "last_attempt_wall_s": round(time.time() - start, 1), "machine": host,  # the last attempt's; log.txt has each
-              # the load at the last attempt's start and end: what the run ran beside
-              "load_avg_start": [round(x, 2) for x in load_start], "load_avg_end": [round(x, 2) for x in os.getloadavg()],
-              "steal_share": steal_share(jiffies_start, cpu_jiffies())}  # of the machine's CPU time, last attempt
+    result = {
+        **spec,
+        "tb_run": str(tb_runs[0]),
+        "label": run["label"],
+        "game": run["game"],
+        "score_tag": run["tag"],
+        "final_score": run["final"],
+        "wall_s": round(sum(a["wall_s"] for a in attempts), 1),
+        "attempts": attempts,
+        "last_attempt_wall_s": round(time.time() - start, 1),
+        "machine": host,  # the last attempt's; log.txt has each
+        # the load at the last attempt's start and end: what the run ran beside
+        "load_avg_start": [round(x, 2) for x in load_start],
+        "load_avg_end": [round(x, 2) for x in os.getloadavg()],
+        "steal_share": steal_share(jiffies_start, cpu_jiffies()),
+    }  # of the machine's CPU time, last attempt
     tmp = marker.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=2) + "\n")
     tmp.replace(marker)  # atomic: a marker is either complete or absent
@@ -269,6 +309,7 @@ def attempt_spans(tb_run: Path) -> list[dict]:
         times = [e.wall_time for e in EventFileLoader(str(f)).Load()]
         if times:
             spans.append((min(times), max(times)))
+
     def utc(t: float) -> str:
         return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))
 
@@ -302,16 +343,24 @@ def requeue_and_wait(spec: dict, signum: int) -> None:
     restarts = int(os.environ.get("SLURM_RESTART_COUNT", 0))
     log = Path(spec["run_dir"]) / "log.txt"
     with open(log, "a") as f:
-        f.write(f"sweep.py: the run was killed by signal {signum} (Slurm job {os.environ.get('SLURM_JOB_ID')}, "
-                f"{restarts} restarts so far)\n")
+        f.write(
+            f"sweep.py: the run was killed by signal {signum} (Slurm job {os.environ.get('SLURM_JOB_ID')}, "
+            f"{restarts} restarts so far)\n"
+        )
         f.flush()
         if signum == signal.SIGKILL and restarts < MAX_REQUEUES:
-            subprocess.run(["scontrol", "requeue", "Incomplete", os.environ["SLURM_JOB_ID"]], stdout=f,
-                           stderr=subprocess.STDOUT, timeout=60)
+            subprocess.run(
+                ["scontrol", "requeue", "Incomplete", os.environ["SLURM_JOB_ID"]],
+                stdout=f,
+                stderr=subprocess.STDOUT,
+                timeout=60,
+            )
     time.sleep(REQUEUE_WAIT_S)  # Slurm kills this job well before (KillWait after its SIGTERM)
     with open(log, "a") as f:
-        f.write(f"sweep.py: Slurm did not stop the job within {REQUEUE_WAIT_S} s "
-                f"({restarts} restarts, at most {MAX_REQUEUES} asked for after a SIGKILL)\n")
+        f.write(
+            f"sweep.py: Slurm did not stop the job within {REQUEUE_WAIT_S} s "
+            f"({restarts} restarts, at most {MAX_REQUEUES} asked for after a SIGKILL)\n"
+        )
 
 
 def resubmission(spec: dict):
@@ -343,14 +392,20 @@ def launch(args, todo: list[dict]) -> list[str]:
     # Jobs unpickle run_one in a fresh interpreter, which must be able to import atari_report;
     # the environment is inherited by LocalExecutor's processes and by sbatch (--export=ALL).
     os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(TOOLS), os.environ.get("PYTHONPATH")]))
-    executor = submitit.AutoExecutor(folder=args.root / args.name / "submitit",
-                                     cluster="local" if args.launcher == "submitit-local" else "slurm")
-    executor.update_parameters(name=f"sweep_{args.name}", timeout_min=args.timeout_min,
-                               cpus_per_task=args.cpus_per_task, gpus_per_node=args.gpus_per_node,
-                               mem_gb=args.mem_gb, slurm_array_parallelism=args.slurm_array_parallelism,
-                               # requeueable even where the cluster's default is not (JobRequeue=0)
-                               slurm_additional_parameters={"requeue": True},
-                               **({"slurm_partition": args.slurm_partition} if args.slurm_partition else {}))
+    executor = submitit.AutoExecutor(
+        folder=args.root / args.name / "submitit", cluster="local" if args.launcher == "submitit-local" else "slurm"
+    )
+    executor.update_parameters(
+        name=f"sweep_{args.name}",
+        timeout_min=args.timeout_min,
+        cpus_per_task=args.cpus_per_task,
+        gpus_per_node=args.gpus_per_node,
+        mem_gb=args.mem_gb,
+        slurm_array_parallelism=args.slurm_array_parallelism,
+        # requeueable even where the cluster's default is not (JobRequeue=0)
+        slurm_additional_parameters={"requeue": True},
+        **({"slurm_partition": args.slurm_partition} if args.slurm_partition else {}),
+    )
     jobs = executor.map_array(run_one, todo)
     print(f"submitted {len(jobs)} jobs: {jobs[0].job_id if jobs else ''} ...", flush=True)
     errors = []
@@ -386,20 +441,26 @@ def unfit_request(args, sinfo: str) -> str | None:
             nodes.append((int(cpus.rstrip("+")), int(mem_mb.rstrip("+")), gpus))
     where = f"partition {args.slurm_partition}" if args.slurm_partition else "the default partition"
     if not nodes:
-        return f"{where} has no nodes (sinfo lists: {', '.join(sorted({ln.split('|')[0] for ln in sinfo.splitlines()}))})"
+        return (
+            f"{where} has no nodes (sinfo lists: {', '.join(sorted({ln.split('|')[0] for ln in sinfo.splitlines()}))})"
+        )
     if any(c >= args.cpus_per_task and m >= args.mem_gb * 1024 and g >= args.gpus_per_node for c, m, g in nodes):
         return None
     c, m, g = max(nodes)
-    return (f"no node of {where} has --cpus-per-task {args.cpus_per_task}, --mem-gb {args.mem_gb} and "
-            f"--gpus-per-node {args.gpus_per_node} for one run (its largest: {c} CPUs, {m // 1024} GB, {g} GPUs); "
-            f"ask for what a node has")
+    return (
+        f"no node of {where} has --cpus-per-task {args.cpus_per_task}, --mem-gb {args.mem_gb} and "
+        f"--gpus-per-node {args.gpus_per_node} for one run (its largest: {c} CPUs, {m // 1024} GB, {g} GPUs); "
+        f"ask for what a node has"
+    )
 
 
 def check_cluster(args) -> None:
     """Exits with one line where sbatch would fail or leave the jobs pending for ever."""
     if not shutil.which("sbatch") or not shutil.which("sinfo"):
-        raise SystemExit("error: --launcher submitit needs Slurm's sbatch and sinfo on the PATH "
-                         "(tools/slurm_local.sh starts a one-node cluster on this machine).")
+        raise SystemExit(
+            "error: --launcher submitit needs Slurm's sbatch and sinfo on the PATH "
+            "(tools/slurm_local.sh starts a one-node cluster on this machine)."
+        )
     sinfo = subprocess.run(["sinfo", "-h", "-N", "-o", "%P|%c|%m|%G"], capture_output=True, text=True)
     if sinfo.returncode != 0:
         raise SystemExit(f"error: sinfo failed, is the cluster up? {(sinfo.stderr.strip().splitlines() or [''])[-1]}")
@@ -409,7 +470,7 @@ def check_cluster(args) -> None:
 
 
 def sweep(argv: list[str]) -> int:
-    argv, extra = (argv[:argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    argv, extra = (argv[: argv.index("--")], argv[argv.index("--") + 1 :]) if "--" in argv else (argv, [])
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--name", required=True, help="the sweep's name: its folder is ROOT/NAME")
     p.add_argument("--root", type=Path, default=Path("sweeps"))
@@ -421,10 +482,18 @@ def sweep(argv: list[str]) -> int:
     p.add_argument("--launcher", choices=["local", "submitit", "submitit-local"], default="local")
     p.add_argument("--workers", type=int, default=1, help="parallel runs for --launcher local")
     p.add_argument("--dry-run", action="store_true", help="print the commands of unfinished runs and stop")
-    p.add_argument("--results", type=Path, help="copy each finished run's TensorBoard files (no checkpoints or "
-                   "models), done.json and log.txt to RESULTS/{run_id}/ as soon as it ends, e.g. to commit them")
-    p.add_argument("--carry", type=Path, help="resume runs from the archives that `sweep.py carry` left in CARRY "
-                   "where they are further on than the sweep folder's, and delete a run's archive once it is done")
+    p.add_argument(
+        "--results",
+        type=Path,
+        help="copy each finished run's TensorBoard files (no checkpoints or "
+        "models), done.json and log.txt to RESULTS/{run_id}/ as soon as it ends, e.g. to commit them",
+    )
+    p.add_argument(
+        "--carry",
+        type=Path,
+        help="resume runs from the archives that `sweep.py carry` left in CARRY "
+        "where they are further on than the sweep folder's, and delete a run's archive once it is done",
+    )
     g = p.add_argument_group("submitit")
     g.add_argument("--timeout-min", type=int, default=24 * 60, help="time limit of one run's job")
     g.add_argument("--cpus-per-task", type=int, default=8, help="CPUs of one run")
@@ -440,14 +509,19 @@ def sweep(argv: list[str]) -> int:
             s["results_dir"] = str(args.results.resolve())
     # A run is done when its sweep folder or its --results copy holds done.json: the copy, committed,
     # outlives a sweep folder lost with its machine, and a run is never trained twice for that.
-    todo = [s for s in specs if not (Path(s["run_dir"]) / "done.json").exists()
-            and not (args.results and (args.results / s["run_id"] / "done.json").exists())]
+    todo = [
+        s
+        for s in specs
+        if not (Path(s["run_dir"]) / "done.json").exists()
+        and not (args.results and (args.results / s["run_id"] / "done.json").exists())
+    ]
     for s in specs:
         if args.results and s not in todo and (Path(s["run_dir"]) / "done.json").exists():
             # runs finished before --results was given
             save_results(json.loads((Path(s["run_dir"]) / "done.json").read_text()) | {"results_dir": s["results_dir"]})
-    print(f"sweep {args.name}: {len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to run",
-          flush=True)
+    print(
+        f"sweep {args.name}: {len(specs)} runs, {len(specs) - len(todo)} already done, {len(todo)} to run", flush=True
+    )
     for s in specs if args.carry else []:
         s["carry_dir"] = str(args.carry.resolve())
         archive = args.carry / f"{s['run_id']}.tar.xz"
@@ -457,7 +531,10 @@ def sweep(argv: list[str]) -> int:
             step, here = archived_step(archive), local_checkpoint_step(Path(s["run_dir"]))
             if step > here:
                 restore_run(archive, Path(s["run_dir"]))
-                print(f"{s['run_id']}: restored from {archive} at step {step:,} (the sweep folder's: {here:,})", flush=True)
+                print(
+                    f"{s['run_id']}: restored from {archive} at step {step:,} (the sweep folder's: {here:,})",
+                    flush=True,
+                )
     if args.dry_run:
         for s in todo:
             print(f"(cd {s['run_dir']} && {' '.join(command(s))})")
@@ -474,9 +551,13 @@ def collect(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="sweep.py collect", description="Scores of a sweep's finished runs.")
     p.add_argument("sweep_dir", type=Path)
     p.add_argument("--csv-out", type=Path, help="per-game table for atari_report.py (mean over seeds)")
-    p.add_argument("--returns", choices=["reference", "training", "eval", "final"], default="reference",
-                   help="which returns score a run, as in atari_report.py (default: done.json's final_score, "
-                        "those its script's reference reports; final: the --save-model evaluation)")
+    p.add_argument(
+        "--returns",
+        choices=["reference", "training", "eval", "final"],
+        default="reference",
+        help="which returns score a run, as in atari_report.py (default: done.json's final_score, "
+        "those its script's reference reports; final: the --save-model evaluation)",
+    )
     args = p.parse_args(argv)
     scores: dict[str, dict[str, list[float]]] = {}
     markers = sorted(args.sweep_dir.glob("*/done.json"))
@@ -487,7 +568,9 @@ def collect(argv: list[str]) -> int:
         else:  # the run's TensorBoard folder: where the sweep left it, else beside a --results copy of done.json
             tb_run = Path(done["tb_run"])
             try:
-                score = atari_report.read_run(tb_run if tb_run.exists() else m.parent / tb_run.name, args.returns)["final"]
+                score = atari_report.read_run(tb_run if tb_run.exists() else m.parent / tb_run.name, args.returns)[
+                    "final"
+                ]
             except (ValueError, FileNotFoundError) as e:
                 raise SystemExit(f"error: {done['run_id']}: {e}") from None
         scores.setdefault(done["label"], {}).setdefault(done["game"], []).append(score)
@@ -500,9 +583,12 @@ def collect(argv: list[str]) -> int:
 
 
 def carry(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="sweep.py carry", description="Pack a sweep's unfinished runs, each from its "
-                                "last checkpoint, into CARRY_DIR/{run_id}.tar.xz for a sweep --carry CARRY_DIR "
-                                "on another machine; deletes the archives of runs that are done.")
+    p = argparse.ArgumentParser(
+        prog="sweep.py carry",
+        description="Pack a sweep's unfinished runs, each from its "
+        "last checkpoint, into CARRY_DIR/{run_id}.tar.xz for a sweep --carry CARRY_DIR "
+        "on another machine; deletes the archives of runs that are done.",
+    )
     p.add_argument("sweep_dir", type=Path)
     p.add_argument("carry_dir", type=Path)
     args = p.parse_args(argv)
