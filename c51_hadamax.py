@@ -16,7 +16,7 @@ steps), and the projection of the target distribution onto the support is vector
 # Map of this file, top to bottom:
 #   Args                 the flags; `--help` prints each one's line
 #   C51                  QNetwork, make_network, project_distribution, linear_schedule, steps_due,
-#                        make_optimizer (the update is in main)
+#                        spawn_streams, make_optimizer (the update is in main)
 #   the Hadamax encoder  variance_scaling_, same_padding, pad_same, ChannelLayerNorm, HadamaxBlock, Hadamax
 #   main()               the training loop
 #   machinery            the replay memory (ReplayBuffer), environments (VecEnv), the baseline encoders and
@@ -239,6 +239,13 @@ def steps_due(global_step: int, learning_starts: int, every: int) -> int:
     return max(0, global_step - learning_starts) // every
 
 
+def spawn_streams(seed: int) -> tuple[np.random.SeedSequence, np.random.Generator]:
+    """The replay memory's sampling seed and the generator of the actions: independent streams of one seed, so
+    that neither draws from the other's sequence (one seed for both would give both the same PCG64 stream)."""
+    replay_seed, action_seed = np.random.SeedSequence(seed).spawn(2)
+    return replay_seed, np.random.default_rng(action_seed)
+
+
 def make_optimizer(q_network: nn.Module, learning_rate: float, eps: float = 1e-8) -> torch.optim.Optimizer:
     """Adam with the fused update: the same rule as the default per-tensor loop in one pass over each
     tensor's memory (about 3x faster on the CPU); it differs from that loop only by rounding."""
@@ -402,7 +409,8 @@ def main():
     obs_dtype = np.uint8 if envs.is_atari else np.float32
     # The replay memory first: it checks that it fits, and its large arrays are mapped lazily before
     # tune_malloc stops glibc from using mmap.
-    rb = ReplayBuffer(obs_shape, obs_dtype, args.num_envs, args.buffer_size, envs.num_actions, args.seed)
+    replay_seed, rng = spawn_streams(args.seed)
+    rb = ReplayBuffer(obs_shape, obs_dtype, args.num_envs, args.buffer_size, envs.num_actions, replay_seed)
     tune_malloc()
     q_network = make_network(obs_shape, envs.num_actions, args).to(device, memory_format=torch.channels_last)
     target_network = make_network(obs_shape, envs.num_actions, args).to(device, memory_format=torch.channels_last)
@@ -429,7 +437,6 @@ def main():
 
     n = args.num_envs
     use_bf16 = args.precision == "bf16"
-    rng = np.random.default_rng(args.seed)
     # --track-representation samples its batches with a generator of its own, so that turning it on
     # draws nothing from the streams training uses (the replay memory's, rng, numpy's, torch's).
     representation_rng = np.random.default_rng([args.seed, 1])
@@ -639,7 +646,15 @@ class ReplayBuffer:
     # The arrays and ring positions a checkpoint keeps (with the sampling generator's state).
     STATE = ("frames", "actions", "rewards", "terminated", "valid", "age", "head", "pending")
 
-    def __init__(self, obs_shape, obs_dtype, num_envs: int, buffer_size: int, num_actions: int, seed: int = 0):
+    def __init__(
+        self,
+        obs_shape,
+        obs_dtype,
+        num_envs: int,
+        buffer_size: int,
+        num_actions: int,
+        seed: int | np.random.SeedSequence = 0,
+    ):
         self.stacked = len(obs_shape) == 3  # (stack, H, W) images; anything else is stored whole
         self.stack = obs_shape[0] if self.stacked else 1
         frame_shape = tuple(obs_shape[1:]) if self.stacked else tuple(obs_shape)
@@ -1293,7 +1308,8 @@ def save_atomically(obj, path: str):
 def load_checkpoint(path: str, script: str, flag: str = "--resume") -> dict:
     """A checkpoint or saved model written by `script`; a missing, corrupt or foreign file exits with one line."""
     try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+        # --eval-model maps the file (mmap): of a DQN-family checkpoint it reads the weights, not the replay memory.
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False, mmap=flag == "--eval-model")
     except FileNotFoundError:
         raise SystemExit(f"error: {flag} {path}: no such file.")
     except Exception as e:
@@ -1355,6 +1371,11 @@ def load_saved_model(cli, argv: list[str], script: str):
         given, trained = getattr(args, name), getattr(run, name)
         if name == "env_id" and given.removeprefix("ALE/") != trained.removeprefix("ALE/"):
             raise SystemExit(f"error: --eval-model {path} holds a model of {trained}, not of {given}.")
+        if name == "compile" and given != trained:
+            raise SystemExit(
+                f"error: --eval-model {path} plays its network as its run's final evaluation did (that run had "
+                f"--compile {trained}: fused Hadamax blocks on the CPU, if True); drop --compile."
+            )
         if name != "env_id" and given != trained:
             raise SystemExit(
                 f"error: --eval-model {path} was trained with --{name.replace('_', '-')} {trained}; an "
@@ -1394,10 +1415,15 @@ def evaluate_saved_model(args, saved: dict, device: torch.device, precision_note
             f"({str(e).splitlines()[0]})"
         )
     q_network.to(device, memory_format=torch.channels_last)
+    # The final evaluation of a run with --compile on the CPU played fused blocks (fuse_hadamax_blocks swaps them
+    # in place; on a GPU it played the eager network): so does this one, to score the very same games.
+    compile_note = ""
+    if args.compile and device.type == "cpu":
+        compile_note = ", --compile: " + (fuse_hadamax_blocks(q_network)[1] or "nothing to fuse").removesuffix("; ")
     what = f"checkpoint at step {saved['global_step']:,}" if "global_step" in saved else "final model"
     print(
         f"{run_name}: evaluating the {what} of a {args.total_timesteps:,}-step run ({args.eval_model}), "
-        f"{args.encoder} encoder, on {device}, {precision_note}"
+        f"{args.encoder} encoder, on {device}, {precision_note}{compile_note}"
     )
     writer = open_run_logs(args, run_name)
     final_evaluation(q_network, args, run_name, writer, device, RELAUNCH)
@@ -1543,7 +1569,7 @@ def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, f
     layer's) output and of the penultimate features, and the fraction of penultimate units whose
     variance over the batch is below 1e-4 (dead units)."""
     captured = []
-    hooked = [m for m in encoder.modules() if isinstance(m, HadamaxBlock)]
+    hooked = [m for m in encoder.modules() if isinstance(m, (HadamaxBlock, FusedHadamaxBlock))]  # fused: --compile
     if isinstance(encoder, NatureEncoder):
         hooked = [m for m in encoder.convs if isinstance(m, nn.ReLU)]
     hooks = [m.register_forward_hook(lambda module, inputs, output: captured.append(output)) for m in hooked]

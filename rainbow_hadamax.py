@@ -264,7 +264,9 @@ class NoisyLinear(nn.Module):
             noise = self.training
         if not noise:
             return F.linear(x, self.weight_mu, self.bias_mu)
-        if not torch.compiler.is_compiling() and torch.is_inference_mode_enabled():  # compiled graphs fuse the sum
+        # Without gradients (acting, the targets, evaluation) the noisy weights are reused until they change;
+        # compiled graphs fuse the sum instead.
+        if not torch.compiler.is_compiling() and not torch.is_grad_enabled():
             return F.linear(x, *self.acting_weight())
         return F.linear(x, *self.noisy_weight())
 
@@ -1041,18 +1043,20 @@ class PrioritizedReplay:
     )
 
     def state(self) -> dict:
+        """What a checkpoint keeps: the arrays as tensors sharing their memory (torch.save writes them without a
+        copy, and --eval-model maps them instead of reading them), the tree and the sampler's state."""
         self.flush()
-        return {name: getattr(self, name) for name in self.STATE} | {
-            "tree_sum": self.tree.sum,
-            "tree_min": self.tree.min,
+        return {name: torch.from_numpy(getattr(self, name)) for name in self.STATE} | {
+            "tree_sum": torch.from_numpy(self.tree.sum),
+            "tree_min": torch.from_numpy(self.tree.min),
             "max_priority": self.max_priority,
             "rng": self.rng.bit_generator.state,
         }
 
     def load_state(self, state: dict):
-        for name in self.STATE:
-            getattr(self, name)[...] = state[name]
-        self.tree.sum[...], self.tree.min[...] = state["tree_sum"], state["tree_min"]
+        for name in self.STATE:  # numpy arrays in checkpoints written before 2026-12-24, tensors since
+            getattr(self, name)[...] = np.asarray(state[name])
+        self.tree.sum[...], self.tree.min[...] = np.asarray(state["tree_sum"]), np.asarray(state["tree_min"])
         self.max_priority = state["max_priority"]
         self.rng.bit_generator.state = state["rng"]
 
@@ -1719,7 +1723,8 @@ def save_atomically(obj, path: str):
 def load_checkpoint(path: str, script: str, flag: str = "--resume") -> dict:
     """A checkpoint or saved model written by `script`; a missing, corrupt or foreign file exits with one line."""
     try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+        # --eval-model maps the file (mmap): of a DQN-family checkpoint it reads the weights, not the replay memory.
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False, mmap=flag == "--eval-model")
     except FileNotFoundError:
         raise SystemExit(f"error: {flag} {path}: no such file.")
     except Exception as e:
@@ -1749,10 +1754,15 @@ def evaluate_saved_model(args, saved: dict, device: torch.device, precision_note
             f"({str(e).splitlines()[0]})"
         )
     q_network.to(device, memory_format=torch.channels_last)
+    # The final evaluation of a run with --compile on the CPU played fused blocks (fuse_hadamax_blocks swaps them
+    # in place; on a GPU it played the eager network): so does this one, to score the very same games.
+    compile_note = ""
+    if args.compile and device.type == "cpu":
+        compile_note = ", --compile: " + (fuse_hadamax_blocks(q_network)[1] or "nothing to fuse").removesuffix("; ")
     what = f"checkpoint at step {saved['global_step']:,}" if "global_step" in saved else "final model"
     print(
         f"{run_name}: evaluating the {what} of a {args.total_timesteps:,}-step run ({args.eval_model}), "
-        f"{args.encoder} encoder, on {device}, {precision_note}"
+        f"{args.encoder} encoder, on {device}, {precision_note}{compile_note}"
     )
     writer = open_run_logs(args, run_name)
     final_evaluation(
@@ -1811,6 +1821,11 @@ def load_saved_model(cli, argv: list[str], script: str):
         given, trained = getattr(args, name), getattr(run, name)
         if name == "env_id" and given.removeprefix("ALE/") != trained.removeprefix("ALE/"):
             raise SystemExit(f"error: --eval-model {path} holds a model of {trained}, not of {given}.")
+        if name == "compile" and given != trained:
+            raise SystemExit(
+                f"error: --eval-model {path} plays its network as its run's final evaluation did (that run had "
+                f"--compile {trained}: fused Hadamax blocks on the CPU, if True); drop --compile."
+            )
         if name != "env_id" and given != trained:
             raise SystemExit(
                 f"error: --eval-model {path} was trained with --{name.replace('_', '-')} {trained}; an "
@@ -1973,7 +1988,7 @@ def representation_metrics(encoder: nn.Module, obs: torch.Tensor) -> dict[str, f
     layer's) output and of the penultimate features, and the fraction of penultimate units whose
     variance over the batch is below 1e-4 (dead units)."""
     captured = []
-    hooked = [m for m in encoder.modules() if isinstance(m, HadamaxBlock)]
+    hooked = [m for m in encoder.modules() if isinstance(m, (HadamaxBlock, FusedHadamaxBlock))]  # fused: --compile
     if isinstance(encoder, NatureEncoder):
         hooked = [m for m in encoder.convs if isinstance(m, nn.ReLU)]
     hooks = [m.register_forward_hook(lambda module, inputs, output: captured.append(output)) for m in hooked]

@@ -254,9 +254,10 @@ def test_the_noise_benchmark_runs_and_writes_its_table(tmp_path):
 
 
 def test_acting_reuses_the_noisy_weights_until_mu_sigma_or_the_noise_change():
-    """The acting pass (inference mode) keeps its noisy weights between env steps. The reference is the same
-    pass under no_grad, which builds them afresh: the two must agree bit for bit after every way the main
-    loop (or a resume) changes mu, sigma or the noise, and the kept weights must be reused when nothing changed."""
+    """The acting pass (no_grad, as the loop acts; inference mode, as the evaluation plays) keeps its noisy weights
+    between env steps. The reference is the same pass with gradients on, which builds them afresh: they must agree
+    bit for bit after every way the main loop (or a resume) changes mu, sigma or the noise, and the kept weights
+    must be reused when nothing changed."""
     torch.manual_seed(4)
     make = lambda: rb.RainbowNetwork(rb.MLPEncoder(4), num_actions=3, n_atoms=11, v_min=-5, v_max=5)
     net, target = make(), make()
@@ -265,11 +266,12 @@ def test_acting_reuses_the_noisy_weights_until_mu_sigma_or_the_noise_change():
     x = torch.randn(5, 4)
 
     def acting(network, x=x):
-        with torch.inference_mode():
-            kept = network.act(x, 3)
         with torch.no_grad():
-            fresh = network.act(x, 3)
-        assert torch.equal(kept, fresh)
+            kept = network.act(x, 3)
+        with torch.inference_mode():
+            evaluated = network.act(x, 3)
+        fresh = network.act(x, 3).detach()
+        assert torch.equal(kept, fresh) and torch.equal(evaluated, fresh)
         return kept
 
     def gradient_step():

@@ -55,7 +55,7 @@ SHARED = [
 # Shared by all but Rainbow, whose evaluation plays with the noise off (and its MLP on one thread).
 SHARED_BUT_RAINBOW = ["evaluate_saved_model"]
 # The uniform replay memory of DQN and C51.
-SHARED_DQN_C51 = ["available_memory", "ReplayBuffer", "linear_schedule", "steps_due"]
+SHARED_DQN_C51 = ["available_memory", "ReplayBuffer", "linear_schedule", "steps_due", "spawn_streams"]
 SHARED_ARGS = [
     "exp_name",
     "seed",
