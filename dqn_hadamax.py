@@ -203,7 +203,7 @@ def spawn_streams(seed: int) -> tuple[np.random.SeedSequence, np.random.Generato
 
 def make_optimizer(q_network: nn.Module, learning_rate: float, eps: float = 1e-8) -> torch.optim.Optimizer:
     """Adam with the fused update: the same rule as the default per-tensor loop in one pass over each
-    tensor's memory (about 3x faster on the CPU); it differs from that loop only by rounding."""
+    tensor's memory instead of several; it differs from that loop only by rounding."""
     return torch.optim.Adam(q_network.parameters(), lr=learning_rate, eps=eps, fused=True)
 
 
@@ -1173,7 +1173,6 @@ def set_precision(precision: str, device: torch.device, deterministic: bool) -> 
     else:
         float32 = "fp32 (no TF32 on the CPU)"
         if precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            # Measured on an AVX2-only AMD EPYC: Nature-PQN made 66 agent steps/s in bf16, 213 in fp32.
             print(
                 "warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
                 "emulates bf16, and a run is several times slower than in fp32 here",
@@ -1540,7 +1539,7 @@ def compile_networks(q_network: nn.Module, target_network: nn.Module, device: to
     """The (acting, training, target) networks under --compile, sharing the eager networks' parameters, and
     what --compile did. On a GPU all three are compiled with CUDA graphs ("reduce-overhead"). On the CPU the
     Hadamax blocks of both networks are fused (fuse_hadamax_blocks); with another encoder only the no-grad
-    passes are compiled, since Inductor's backward of a whole network ran slower than eager there. Acting
+    passes are compiled, since Inductor's backward of a whole network is slower than eager (docs/speed.md). Acting
     batches vary (only exploiting envs need the network), so their shapes are left dynamic."""
     if device.type == "cuda":
         acting, target = (

@@ -1026,7 +1026,6 @@ def set_precision(precision: str, device: torch.device, deterministic: bool) -> 
     else:
         float32 = "fp32 (no TF32 on the CPU)"
         if precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            # Measured on an AVX2-only AMD EPYC: Nature-PQN made 66 agent steps/s in bf16, 213 in fp32.
             print(
                 "warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
                 "emulates bf16, and a run is several times slower than in fp32 here",
@@ -1348,7 +1347,7 @@ def compile_networks(q_network: nn.Module, device: torch.device) -> tuple[nn.Mod
     compiled with CUDA graphs ("reduce-overhead") does both: acting runs under no_grad (not inference_mode,
     see act()), so its graph and the training one are two entries of the same cache. On the CPU the Hadamax
     blocks are fused for both (fuse_hadamax_blocks); with another encoder only acting is compiled, since
-    Inductor's backward of a whole network ran slower than the eager one there (benchmarks/speed.py)."""
+    Inductor's backward of a whole network is slower than the eager one there (docs/speed.md)."""
     if device.type == "cuda":
         compiled = torch.compile(q_network, mode="reduce-overhead", dynamic=False)
         return compiled, compiled, "--compile: compiled with CUDA graphs"

@@ -57,10 +57,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, fields
 from typing import Literal
 
-# After each parallel region torch's OpenMP threads spin before they sleep (libgomp's default: 300,000 spins),
-# and on a 2-core CPU that spinning takes the core the target network's noise is drawn on (reset_noise);
-# 10,000 spins leave the parallel ops as fast (benchmarks/rainbow_noise.md). It takes effect only if this
-# script is imported before torch, and a value already set is kept.
+# torch's OpenMP threads spin after each parallel region before they sleep, and on a few cores that spinning takes
+# the core that draws the target network's noise (reset_noise; docs/speed.md). Read only if set before torch loads.
 os.environ.setdefault("GOMP_SPINCOUNT", "10000")
 
 import gymnasium as gym
@@ -192,8 +190,8 @@ class NoisyLinear(nn.Module):
     sigma_b = sigma0 / sqrt(in). The noise is used in training mode (or with noise=True); without it the
     layer is the plain linear layer of the mean weights. `reset_noise` draws new noise.
 
-    The acting pass (inference mode) reuses its noisy weight and bias until mu, sigma or the noise change:
-    it runs at every env step, they change only at a gradient step, a noise reset or a load, and at batch 1
+    Passes without gradients (acting, targets) reuse the noisy weight and bias until mu, sigma or the noise change:
+    acting runs at every env step, they change only at a gradient step, a noise reset or a load, and at batch 1
     building the weight costs more than using it. A change shows as a new version (every in-place op bumps
     it; make_optimizer's hook does for fused Adam, which does not) or storage (a move) of those tensors.
     """
@@ -423,7 +421,7 @@ def reset_noise(
     """New noise for both networks before a gradient step: the online network's from torch's global generator,
     the target network's from target_generator on the worker thread, at the same time. torch's CPU normal_ is
     serial (one mt19937 per generator), and the draw, a unit normal for every noisy weight of both networks
-    (6.7M with the Nature CNN), took a third of a gradient step on one core."""
+    (6.7M with the Nature CNN), is a large share of a gradient step (docs/speed.md)."""
     drawing = worker.submit(target_network.reset_noise, target_generator)
     q_network.reset_noise()
     drawing.result()
@@ -468,7 +466,7 @@ def double_q_target(
 
 def make_optimizer(q_network: nn.Module, learning_rate: float, eps: float = 1e-8) -> torch.optim.Optimizer:
     """Adam with the fused update: the same rule as the default per-tensor loop in one pass over each
-    tensor's memory (about 3x faster on the CPU); it differs from that loop only by rounding. The fused
+    tensor's memory instead of several; it differs from that loop only by rounding. The fused
     update does not bump the parameters' version counters (torch 2.13), so a hook does: the acting pass's
     noisy weights (NoisyLinear.acting_weight) see the step by them."""
     params = list(q_network.parameters())
@@ -1645,7 +1643,6 @@ def set_precision(precision: str, device: torch.device, deterministic: bool) -> 
     else:
         float32 = "fp32 (no TF32 on the CPU)"
         if precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            # Measured on an AVX2-only AMD EPYC: Nature-PQN made 66 agent steps/s in bf16, 213 in fp32.
             print(
                 "warning: --precision bf16 on a CPU without bf16 instructions (AVX512-BF16 or AMX): oneDNN "
                 "emulates bf16, and a run is several times slower than in fp32 here",
@@ -2016,7 +2013,8 @@ def compile_networks(q_network: RainbowNetwork, target_network: RainbowNetwork, 
     """The (acting, training, target, online next-Q) passes under --compile, sharing the eager networks'
     parameters, and what --compile did. On a GPU all four are compiled with CUDA graphs ("reduce-overhead").
     On the CPU the Hadamax blocks of both networks are fused (fuse_hadamax_blocks); with another encoder
-    only the no-grad passes are compiled, since Inductor's backward of a whole network ran slower than eager."""
+    only the no-grad passes are compiled, since Inductor's backward of a whole network is slower than eager
+    (docs/speed.md)."""
     if device.type == "cuda":
         mode = "reduce-overhead"
         return (

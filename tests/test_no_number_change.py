@@ -21,141 +21,58 @@ import torch
 
 from conftest import ROOT, kill_after_first_checkpoint, read_run, run_script
 
-# 1e28098: main before the readability work of issue 42 (algorithm first, ruff, main() without repetition).
+# 00d46b6: the review defects of issue 42 changed numbers on purpose (DQN and C51 draw replay sampling and actions
+# from two spawned streams; with --compile the representation metrics measure all three blocks, which adds tags
+# in all four). Up to 4bbc387 the readability work of issue 42 gave 1e28098's numbers in every case here.
 REFERENCE = {
-    "pqn_hadamax.py": "1e28098843cf89e25854ead9ef169c9a6e329126",
-    "dqn_hadamax.py": "1e28098843cf89e25854ead9ef169c9a6e329126",
-    "c51_hadamax.py": "1e28098843cf89e25854ead9ef169c9a6e329126",
-    "rainbow_hadamax.py": "1e28098843cf89e25854ead9ef169c9a6e329126",
+    "pqn_hadamax.py": "00d46b6e3cffdc2fb8899ed3fb1a3823df8d2ed8",
+    "dqn_hadamax.py": "00d46b6e3cffdc2fb8899ed3fb1a3823df8d2ed8",
+    "c51_hadamax.py": "00d46b6e3cffdc2fb8899ed3fb1a3823df8d2ed8",
+    "rainbow_hadamax.py": "00d46b6e3cffdc2fb8899ed3fb1a3823df8d2ed8",
 }
+# Files written before issue 42 (1e28098) must still load: Rainbow's replay memory was numpy arrays then.
+WROTE_FILES = "1e28098843cf89e25854ead9ef169c9a6e329126"
 
-COMMON = ["--no-cuda", "--torch-deterministic", "--seed", "3", "--save-model", "--eval-episodes", "2"]
+COMMON = "--no-cuda --torch-deterministic --seed 3 --save-model --eval-episodes 2".split()
 CARTPOLE = {
-    "pqn_hadamax.py": [
-        "--num-envs",
-        "4",
-        "--num-steps",
-        "16",
-        "--num-minibatches",
-        "4",
-        "--total-timesteps",
-        "1280",
-        "--checkpoint-every",
-        "320",
-        "--exploration-fraction",
-        "0.5",
-    ],
-    "dqn_hadamax.py": [
-        "--num-envs",
-        "2",
-        "--num-eval-envs",
-        "1",
-        "--total-timesteps",
-        "1200",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "1000",
-        "--batch-size",
-        "16",
-        "--target-network-frequency",
-        "100",
-        "--checkpoint-every",
-        "400",
-        "--exploration-fraction",
-        "0.2",
-    ],
-    "c51_hadamax.py": [
-        "--num-envs",
-        "2",
-        "--num-eval-envs",
-        "1",
-        "--total-timesteps",
-        "1200",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "1000",
-        "--batch-size",
-        "16",
-        "--n-atoms",
-        "11",
-        "--target-network-frequency",
-        "100",
-        "--checkpoint-every",
-        "400",
-        "--exploration-fraction",
-        "0.2",
-    ],
-    "rainbow_hadamax.py": [
-        "--num-envs",
-        "2",
-        "--num-eval-envs",
-        "1",
-        "--total-timesteps",
-        "1200",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "1000",
-        "--batch-size",
-        "16",
-        "--n-atoms",
-        "11",
-        "--v-min",
-        "0",
-        "--v-max",
-        "100",
-        "--target-network-frequency",
-        "100",
-        "--checkpoint-every",
-        "400",
-    ],
+    "pqn_hadamax.py": (
+        "--num-envs 4 --num-steps 16 --num-minibatches 4 --total-timesteps 1280 --checkpoint-every 320"
+        " --exploration-fraction 0.5"
+    ).split(),
+    "dqn_hadamax.py": (
+        "--num-envs 2 --num-eval-envs 1 --total-timesteps 1200 --learning-starts 200 --buffer-size 1000"
+        " --batch-size 16 --target-network-frequency 100 --checkpoint-every 400 --exploration-fraction 0.2"
+    ).split(),
+    "c51_hadamax.py": (
+        "--num-envs 2 --num-eval-envs 1 --total-timesteps 1200 --learning-starts 200 --buffer-size 1000"
+        " --batch-size 16 --n-atoms 11 --target-network-frequency 100 --checkpoint-every 400"
+        " --exploration-fraction 0.2"
+    ).split(),
+    "rainbow_hadamax.py": (
+        "--num-envs 2 --num-eval-envs 1 --total-timesteps 1200 --learning-starts 200 --buffer-size 1000"
+        " --batch-size 16 --n-atoms 11 --v-min 0 --v-max 100 --target-network-frequency 100"
+        " --checkpoint-every 400"
+    ).split(),
 }
-REPLAY_ATARI = [
-    "--num-envs",
-    "2",
-    "--num-eval-envs",
-    "1",
-    "--total-timesteps",
-    "96",
-    "--learning-starts",
-    "32",
-    "--buffer-size",
-    "1000",
-    "--batch-size",
-    "4",
-    "--target-network-frequency",
-    "16",
-    "--track-representation",
-    "--representation-every",
-    "48",
-]
+REPLAY_ATARI = (
+    "--num-envs 2 --num-eval-envs 1 --total-timesteps 96 --learning-starts 32 --buffer-size 1000"
+    " --batch-size 4 --target-network-frequency 16 --track-representation --representation-every 48"
+).split()
 ATARI = {
-    "pqn_hadamax.py": [
-        "--num-envs",
-        "4",
-        "--num-eval-envs",
-        "1",
-        "--num-steps",
-        "8",
-        "--num-minibatches",
-        "2",
-        "--total-timesteps",
-        "96",
-        "--track-representation",
-        "--representation-every",
-        "32",
-    ],
+    "pqn_hadamax.py": (
+        "--num-envs 4 --num-eval-envs 1 --num-steps 8 --num-minibatches 2 --total-timesteps 96"
+        " --track-representation --representation-every 32"
+    ).split(),
     "dqn_hadamax.py": REPLAY_ATARI,
     "c51_hadamax.py": REPLAY_ATARI,
     "rainbow_hadamax.py": REPLAY_ATARI,
 }
 
 
-def reference_copy(script: str, folder: pathlib.Path) -> pathlib.Path:
-    """folder/script as it was at REFERENCE[script] (same file name: the scripts write it into their files)."""
-    commit = REFERENCE[script]
+def reference_copy(script: str, folder: pathlib.Path, commit: str | None = None) -> pathlib.Path:
+    """folder/script as it was at commit, REFERENCE[script] by default (same file name: the scripts write it into
+    their files)."""
+    commit = commit or REFERENCE[script]
     proc = subprocess.run(["git", "-C", str(ROOT), "show", f"{commit}:{script}"], capture_output=True, text=True)
     if proc.returncode != 0:
         pytest.fail(
@@ -227,7 +144,7 @@ def test_files_the_reference_wrote_still_load(tmp_path, script):
     resumes (in the current script) to the weights and curves of its uninterrupted run."""
     flags = ["--env-id", "CartPole-v1", *CARTPOLE[script], *COMMON]
     whole, killed, evaluated = tmp_path / "whole", tmp_path / "killed", tmp_path / "evaluated"
-    old_script = reference_copy(script, tmp_path / "old")
+    old_script = reference_copy(script, tmp_path / "old", WROTE_FILES)
     for folder in (whole, killed, evaluated):
         folder.mkdir()
         (folder / script).write_bytes(old_script.read_bytes())
