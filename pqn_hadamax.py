@@ -91,6 +91,12 @@ class Args:
     """the number of parallel training environments"""
     num_eval_envs: int = 8
     """extra envs played at --eval-epsilon beside training, purejaxql's TEST_ENVS (eval/episodic_return)"""
+    repeat_action_probability: float = 0.0
+    """sticky actions: the chance an Atari env repeats its last action (0: the paper's; ALE v5's is 0.25)"""
+    full_action_space: bool = False
+    """if toggled, Atari games take all 18 actions, not their minimal set (the paper's)"""
+    env_threads: int = 0
+    """threads of ale-py's vector env (0: one per CPU this process may use, at most one per env)"""
 
     # Encoder
     encoder: Literal["hadamax", "nature", "impala"] = "hadamax"
@@ -403,6 +409,7 @@ def main():
         checkpoint = load_checkpoint(args.resume, os.path.basename(__file__))
         args = Args(**(checkpoint["args"] | {"resume": args.resume}))
     check_args(args)
+    print(set_threads(args), flush=True)
     tune_malloc()
     device = pick_device(args.cuda)
     precision_note = set_precision(args.precision, device, args.torch_deterministic)
@@ -424,7 +431,7 @@ def main():
     # Training and greedy eval envs share one vector (the eval ones are the last num_eval_envs).
     if atari_rom(args.env_id):  # ale-py builds its envs one at a time, each loading the ROM
         print(f"building {args.num_envs + args.num_eval_envs} {args.env_id} envs ...", flush=True)
-    envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed, relaunch=RELAUNCH)
+    envs = VecEnv(args.env_id, args.num_envs + args.num_eval_envs, args.seed, relaunch=RELAUNCH, **env_options(args))
     obs_shape = envs.single_observation_space.shape
     q_network = make_network(obs_shape, envs.num_actions, args).to(device, memory_format=torch.channels_last)
     optimizer = make_optimizer(q_network, args.learning_rate)
@@ -440,7 +447,10 @@ def main():
         f"{run_name}: {args.encoder} encoder, {num_params:,} parameters, {envs.num_actions} actions, "
         f"{num_updates} updates on {device}, {precision_note}" + (f", {compile_note}" if compile_note else "")
     )
-    writer = open_run_logs(args, run_name, checkpoint["global_step"] if checkpoint else None)
+    # --track: a resumed run continues its W&B run (the id in its checkpoint); os.urandom draws from no seeded stream
+    wandb_id = checkpoint.get("wandb_id") if checkpoint else None
+    wandb_id = wandb_id or os.urandom(8).hex()
+    writer = open_run_logs(args, run_name, checkpoint["global_step"] if checkpoint else None, wandb_id)
 
     n = args.num_envs
     obs_dtype = torch.uint8 if envs.is_atari else torch.float32
@@ -540,6 +550,7 @@ def main():
                     "script": os.path.basename(__file__),
                     "args": asdict(args),
                     "run_name": run_name,
+                    "wandb_id": wandb_id,
                     "global_step": global_step,
                     "update": update,
                     "model": q_network.state_dict(),
@@ -606,6 +617,35 @@ def check_env_id(env_id: str) -> str | None:
     raise SystemExit(f"error: unknown env id {env_id!r}.{hint}")
 
 
+# ale-py 0.11.0's vector env has no autoreset_mode (and ignores seed 0), 0.12.0 was withdrawn (no ROMs in
+# its wheels), and before 0.12.1 partial resets can hang; 0.12.1 is the release these scripts are tested with.
+ALE_PY_TESTED = ((0, 12, 1), (0, 13))
+
+
+def check_ale_py(version: str):
+    """Refuses, in one line, an ale-py older than the tested release; a newer one gets a warning."""
+    numbers = tuple(int(part) for part in re.findall(r"\d+", version)[:3])
+    low, high = ALE_PY_TESTED
+    if numbers < low:
+        raise SystemExit(
+            f"error: ale-py {version} is older than {'.'.join(map(str, low))}, the release these scripts are tested "
+            "with (0.11.0 lacks autoreset_mode, 0.12.0 has no ROMs): pip install -r requirements.txt"
+        )
+    if numbers >= high:
+        print(
+            f"warning: ale-py {version} is newer than the 0.12 releases these scripts are tested with", file=sys.stderr
+        )
+
+
+def env_options(args) -> dict:
+    """The flags of a run's args that VecEnv takes: sticky actions, the action set, ale-py's threads."""
+    return dict(
+        repeat_action_probability=args.repeat_action_probability,
+        full_action_space=args.full_action_space,
+        num_threads=args.env_threads,
+    )
+
+
 class VecEnv:
     """Vectorised envs with one interface over ale-py's AtariVectorEnv and gymnasium's vector envs.
 
@@ -627,21 +667,34 @@ class VecEnv:
         seed: int,
         life_loss: bool = True,
         relaunch: Literal["envpool", "cleanrl"] = "envpool",
+        repeat_action_probability: float = 0.0,
+        full_action_space: bool = False,
+        num_threads: int = 0,
     ):
         rom = check_env_id(env_id)
         self.is_atari = rom is not None
         self.seed = seed
         self.relaunch_actions = np.zeros(0, dtype=np.int64)
         self.relaunch = relaunch
+        self.settings = ATARI_SETTINGS | dict(
+            repeat_action_probability=repeat_action_probability, full_action_space=full_action_space
+        )
         if self.is_atari:
+            import ale_py
             from ale_py import Action, ALEInterface, LoggerMode
             from ale_py.vector_env import AtariVectorEnv
 
+            check_ale_py(ale_py.__version__)
             ALEInterface.setLoggerMode(LoggerMode.Error)
             self.envs = AtariVectorEnv(
-                rom, num_envs, life_loss_info=life_loss, autoreset_mode="SameStep", **ATARI_SETTINGS
+                rom,
+                num_envs,
+                life_loss_info=life_loss,
+                autoreset_mode="SameStep",
+                num_threads=min(num_threads or usable_cpus(), num_envs),  # ale-py's 0 means one per core of the node
+                **self.settings,
             )
-            minimal_actions = list(self.envs.ale.get_action_set())  # full_action_space=False: the minimal set
+            minimal_actions = list(self.envs.ale.get_action_set())  # the game's action set (all 18 if full)
             # envpool's Reset after a life loss (atari_env.h:168-199) acts 1-30 NOOP frames, or 0-29 and one FIRE
             # frame, in one step; one 4-frame step of NOOP or FIRE is the nearest a frameskip-4 vector env
             # can play. CleanRL's EpisodicLifeEnv.reset steps NOOP once; FireResetEnv.reset then steps FIRE, 2.
@@ -906,11 +959,12 @@ def check_args(args: Args):
         raise SystemExit("error: --gamma and --q-lambda must lie in [0, 1].")
 
 
-def open_run_logs(args, run_name: str, resumed_step: int | None = None) -> SummaryWriter:
+def open_run_logs(args, run_name: str, resumed_step: int | None = None, wandb_id: str | None = None) -> SummaryWriter:
     """The run's logs: a W&B run with --track, TensorBoard's writer on runs/{run_name}, and for a new run its
     hyperparameters and runs/{run_name}/args.json. A resumed run keeps its folder and drops the events the killed
     run logged after its checkpoint's step (purge_step): those up to it were flushed before the checkpoint was
-    written, so the curves go on without a gap or a repeat."""
+    written, so the curves go on without a gap or a repeat. With the checkpoint's wandb_id it continues the same
+    W&B run. Every start (new or resumed) adds its provenance() to runs/{run_name}/provenance.jsonl."""
     if args.track:
         import wandb
 
@@ -921,13 +975,19 @@ def open_run_logs(args, run_name: str, resumed_step: int | None = None) -> Summa
             config=vars(args),
             name=run_name,
             save_code=True,
+            id=wandb_id,
+            resume="allow",  # a new id starts a run; a resumed run's id continues it (a Slurm requeue too)
         )
     writer = SummaryWriter(f"runs/{run_name}", purge_step=None if resumed_step is None else resumed_step + 1)
+    origin = provenance()
     if resumed_step is None:
         table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
         with open(f"runs/{run_name}/args.json", "w") as f:
-            json.dump(asdict(args) | {"script": os.path.basename(__file__)}, f, indent=2)
+            json.dump(asdict(args) | {"script": os.path.basename(__file__), "provenance": origin}, f, indent=2)
+    with open(f"runs/{run_name}/provenance.jsonl", "a") as f:
+        start = {"step": resumed_step or 0, "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        f.write(json.dumps(start | origin) + "\n")
     return writer
 
 
@@ -952,6 +1012,65 @@ def print_progress(global_step: int, total_timesteps: int, sps: int, recent_retu
     )
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on: its affinity mask (a Slurm job's allocation, taskset), not the node's."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity masks (macOS, Windows)
+        return os.cpu_count() or 1
+
+
+def set_threads(args) -> str:
+    """Caps torch's threads at the CPUs this process may use (OMP_NUM_THREADS, when set, decides instead) and says
+    so. libgomp already sizes torch's intra-op pool by the affinity mask; its inter-op pool, like ale-py's envs
+    with num_threads=0, would take one thread per core of the node (std::thread::hardware_concurrency)."""
+    cpus = usable_cpus()
+    if "OMP_NUM_THREADS" not in os.environ and torch.get_num_threads() > cpus:
+        torch.set_num_threads(cpus)
+    try:
+        torch.set_num_interop_threads(min(torch.get_num_interop_threads(), cpus))
+    except RuntimeError:  # set already, or parallel work has started (a second run in one process)
+        pass
+    plural = lambda n, what: f"{n} {what}{'s' * (n != 1)}"  # noqa: E731
+    line = f"{plural(cpus, 'CPU')} for this process: {plural(torch.get_num_threads(), 'torch thread')}"
+    if atari_rom(args.env_id):  # the same count VecEnv gives ale-py
+        line += f", {plural(min(args.env_threads or cpus, args.num_envs + args.num_eval_envs), 'env thread')}"
+    return line
+
+
+def provenance() -> dict:
+    """What a result is traced to: the git commit of this script's folder and whether tracked files had changes
+    ("not a git checkout" where there is none), this file's hash (for a copied script), and the versions of the
+    packages that make its numbers."""
+    import hashlib
+    import importlib.metadata
+    import subprocess
+
+    folder = os.path.dirname(os.path.abspath(__file__))
+    git = {"commit": "not a git checkout", "dirty": None}
+    try:
+        head = subprocess.run(["git", "-C", folder, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=20)
+        if head.returncode == 0:
+            status = subprocess.run(
+                ["git", "-C", folder, "status", "--porcelain", "--untracked-files=no"],
+                capture_output=True,
+                text=True,
+                timeout=20,
+            )
+            git = {"commit": head.stdout.strip(), "dirty": status.stdout.strip() != ""}
+    except (OSError, subprocess.SubprocessError):
+        pass
+    versions = {"python": sys.version.split()[0]}
+    for name in ("torch", "ale-py", "gymnasium", "numpy", "tyro"):
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    with open(os.path.abspath(__file__), "rb") as f:
+        script_sha256 = hashlib.sha256(f.read()).hexdigest()
+    return {"git_commit": git["commit"], "git_dirty": git["dirty"], "script_sha256": script_sha256} | versions
+
+
 def check_shared_args(args) -> None:
     """Refuse, in one line, flags that every script shares and that cannot work together."""
     # The ablation switches shape Hadamax alone: refused with another encoder instead of being ignored.
@@ -971,6 +1090,22 @@ def check_shared_args(args) -> None:
         )
     if not 0.0 <= args.eval_epsilon <= 1.0:
         raise SystemExit(f"error: --eval-epsilon must lie in [0, 1], got {args.eval_epsilon}.")
+    if not 0.0 <= args.repeat_action_probability <= 1.0:
+        raise SystemExit(
+            f"error: --repeat-action-probability must lie in [0, 1], got {args.repeat_action_probability}."
+        )
+    if (args.repeat_action_probability or args.full_action_space) and atari_rom(args.env_id) is None:
+        raise SystemExit(
+            f"error: --repeat-action-probability and --full-action-space set ale-py's Atari envs; {args.env_id} "
+            "is not an Atari game."
+        )
+    if args.env_threads < 0:
+        raise SystemExit(f"error: --env-threads must be 0 (one per CPU) or more, got {args.env_threads}.")
+    if args.capture_video and args.repeat_action_probability:
+        raise SystemExit(
+            "error: --capture-video replays the scored game in a second emulator, which cannot repeat the sticky "
+            "actions' random draws; record with --repeat-action-probability 0."
+        )
     if args.capture_video and not (args.save_model or args.eval_model):
         raise SystemExit(
             "error: --capture-video records the final evaluation, which --save-model runs; add --save-model "
@@ -1146,6 +1281,7 @@ EVAL_FLAGS = (
     "eval_epsilon",
     "eval_model",
     "precision",
+    "env_threads",
 )
 
 
@@ -1199,9 +1335,12 @@ class GameRecorder:
 
         ALEInterface.setLoggerMode(LoggerMode.Error)
         self.ale = ALEInterface()
-        self.ale.setFloat("repeat_action_probability", ATARI_SETTINGS["repeat_action_probability"])
+        self.ale.setFloat("repeat_action_probability", envs.settings["repeat_action_probability"])
         self.ale.loadROM(roms.get_rom_path(rom))
         self.minimal_actions = list(self.ale.getMinimalActionSet())
+        self.actions = (
+            list(self.ale.getLegalActionSet()) if envs.settings["full_action_space"] else self.minimal_actions
+        )
         self.ale.reset_game()
         reset_frames = int(envs.episode_frame[0])
         if ATARI_SETTINGS["use_fire_reset"] and Action.FIRE in self.minimal_actions:
@@ -1218,7 +1357,7 @@ class GameRecorder:
             return
         played = 0.0
         for _ in range(ATARI_SETTINGS["frameskip"]):
-            played += self.ale.act(self.minimal_actions[action])
+            played += self.ale.act(self.actions[action])
             if self.ale.game_over():
                 break
         if played != reward or self.ale.game_over() != game_over or (not game_over and self.ale.lives() != lives):
@@ -1239,6 +1378,7 @@ def evaluate(
     relaunch: str,
     bf16: bool = False,
     record: bool = False,
+    options: dict | None = None,
 ) -> tuple[list[float], list[np.ndarray]]:
     """Whole-game scores of epsilon-greedy play on `q_values` (a batch of observations -> Q-values), and
     with `record` the RGB frames of the first game of env 0 (Atari only).
@@ -1250,7 +1390,7 @@ def evaluate(
     num_envs = min(episodes, 8)
     quota = np.full(num_envs, episodes // num_envs)
     quota[: episodes % num_envs] += 1
-    envs = VecEnv(env_id, num_envs, seed, life_loss=False, relaunch=relaunch)
+    envs = VecEnv(env_id, num_envs, seed, life_loss=False, relaunch=relaunch, **(options or {}))
     obs = envs.reset()
     recorder = GameRecorder(envs, atari_rom(env_id)) if record and envs.is_atari else None
     rng = np.random.default_rng(seed)
@@ -1284,6 +1424,7 @@ def final_evaluation(q_values, args, run_name: str, writer, device: torch.device
         relaunch,
         args.precision == "bf16",
         record=args.capture_video,
+        options=env_options(args),
     )
     for i, score in enumerate(scores):
         writer.add_scalar("eval/final_episodic_return", score, i)

@@ -392,6 +392,13 @@ SHARED_BAD_INPUT = [
     ),
     (["--capture-video"], "records the final evaluation, which --save-model runs; add --save-model"),
     (["--eval-epsilon", "1.5"], "--eval-epsilon must lie in [0, 1]"),
+    (["--repeat-action-probability", "1.5"], "--repeat-action-probability must lie in [0, 1]"),
+    (["--env-id", "CartPole-v1", "--full-action-space"], "set ale-py's Atari envs; CartPole-v1 is not an Atari"),
+    (["--env-threads", "-1"], "--env-threads must be 0 (one per CPU) or more"),
+    (
+        ["--save-model", "--capture-video", "--repeat-action-probability", "0.25"],
+        "cannot repeat the sticky actions' random draws",
+    ),
 ]
 
 

@@ -51,6 +51,12 @@ SHARED = [
     "format_duration",
     "print_progress",
     "save_model",
+    "usable_cpus",
+    "set_threads",
+    "provenance",
+    "ALE_PY_TESTED",
+    "check_ale_py",
+    "env_options",
 ]
 # Shared by all but Rainbow, whose evaluation plays with the noise off (and its MLP on one thread).
 SHARED_BUT_RAINBOW = ["evaluate_saved_model"]
@@ -79,6 +85,9 @@ SHARED_ARGS = [
     "resume",
     "track_representation",
     "representation_every",
+    "repeat_action_probability",
+    "full_action_space",
+    "env_threads",
 ]
 
 

@@ -6,6 +6,7 @@ with charts/episodic_return), so they run in seconds and do not depend on the ag
 """
 
 import csv
+import importlib.metadata
 import json
 import logging
 import math
@@ -916,7 +917,39 @@ def test_sweep_with_pqn_hadamax_on_cartpole(tmp_path, monkeypatch):
     done = [json.loads(m.read_text()) for m in sorted((tmp_path / "sweeps" / "cp").glob("*/done.json"))]
     assert [d["seed"] for d in done] == [1, 2]
     assert all(d["label"] == "pqn_hadamax_hadamax" and d["score_tag"] == ar.EVAL_TAG for d in done)
+    # each done.json carries its run's provenance: one start each, this checkout's commit and torch
+    torch_version = importlib.metadata.version("torch")
+    assert all(len(d["provenance"]) == 1 and d["provenance"][0]["torch"] == torch_version for d in done)
     sweep(tmp_path, "collect", tmp_path / "sweeps" / "cp", "--csv-out", tmp_path / "cp.csv")
     scores = ar.read_scores_csv(tmp_path / "cp.csv")
     assert scores["pqn_hadamax_hadamax"]["CartPole"][0] == pytest.approx(np.mean([d["final_score"] for d in done]))
     assert scores["pqn_hadamax_hadamax"]["CartPole"][0] >= 8  # a CartPole game lasts at least 8 steps
+
+
+def test_the_report_names_the_runs_of_each_commit_when_they_differ(tmp_path, capsys):
+    """Runs whose provenance (provenance.jsonl, else args.json) names more than one commit, or a tree with changes,
+    are listed by commit; one clean commit, or runs that recorded none, give no line."""
+    root = tmp_path / "runs"
+    root.mkdir()
+    for seed in (1, 2, 3):
+        write_fake_tb_run(root, "Pong-v5", seed, "hadamax", [(900, 1.0), (1000, 3.0)])
+    a, b, c = sorted(root.iterdir())
+    assert ar.commits_line(ar.read_runs(root)) is None  # none recorded
+    start = {"git_commit": "a" * 40, "git_dirty": False}
+    for run in (a, b, c):
+        (run / "provenance.jsonl").write_text(json.dumps(start | {"step": 0}) + "\n")
+    assert ar.commits_line(ar.read_runs(root)) is None  # one clean commit
+    with open(c / "provenance.jsonl", "a") as f:  # resumed on other code, with changes
+        f.write(json.dumps({"git_commit": "b" * 40, "git_dirty": True, "step": 500}) + "\n")
+    (b / "provenance.jsonl").unlink()  # args.json's record instead
+    args = json.loads((b / "args.json").read_text())
+    (b / "args.json").write_text(json.dumps(args | {"provenance": {"git_commit": "not a git checkout"}}))
+    runs = {Path(r["path"]).name: r for r in ar.read_runs(root)}
+    assert runs[c.name]["commits"] == ["a" * 12, "b" * 12 + "+dirty"]
+    line = ar.commits_line(list(runs.values()))
+    assert line == (
+        f"warning: the runs come from 3 versions of the code: {'a' * 12}: {a.name}, {c.name}; "
+        f"{'b' * 12}+dirty: {c.name}; not a git checkout: {b.name}"
+    )
+    ar.main([str(root)])
+    assert line in capsys.readouterr().out

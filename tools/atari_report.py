@@ -612,6 +612,7 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
             )
         final, games = float(values[window].mean()), int(window.sum())
     return {
+        "commits": run_commits(run_dir, args),
         "resumed_at": resumed_at,
         "games": games,  # how many games the score averages
         "fallback": fallback,  # scored on its last game, before the window
@@ -625,6 +626,38 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
         "steps": steps,
         "values": values,
     }
+
+
+def run_commits(run_dir: Path, args: dict) -> list[str]:
+    """The commits a run's starts ran, in order and once each (its provenance.jsonl: a line a start, new or resumed;
+    else args.json's provenance), 12 digits each, `+dirty` where tracked files had changes; [] for a run written
+    before the scripts recorded them."""
+    record = Path(run_dir) / "provenance.jsonl"
+    starts = [json.loads(line) for line in record.read_text().splitlines() if line.strip()] if record.exists() else []
+    starts = starts or ([args["provenance"]] if "provenance" in args else [])
+    commits = []
+    for start in starts:
+        commit = start.get("git_commit", "unknown")
+        commit = (commit if commit == "not a git checkout" else commit[:12]) + (
+            "+dirty" if start.get("git_dirty") else ""
+        )
+        if commit not in commits:
+            commits.append(commit)
+    return commits
+
+
+def commits_line(runs: list[dict]) -> str | None:
+    """A warning that names which runs ran which commit, when they ran more than one (a run resumed on other code
+    counts under each) or a tree with changes; None when all ran one clean commit or none recorded its own."""
+    by_commit = defaultdict(list)
+    for r in runs:
+        for commit in r.get("commits") or ["not recorded"]:
+            by_commit[commit].append(Path(r["path"]).name)
+    if len(by_commit) == 1 and not next(iter(by_commit)).endswith("+dirty"):
+        return None
+    return f"warning: the runs come from {len(by_commit)} versions of the code: " + "; ".join(
+        f"{commit}: {', '.join(sorted(names))}" for commit, names in sorted(by_commit.items())
+    )
 
 
 def final_evaluation_score(run_dir: Path, args: dict, acc, tags) -> tuple[float, int]:
@@ -949,6 +982,8 @@ def main(argv=None) -> None:
             raise SystemExit(f"no run under {args.source} could be scored (--returns {args.returns})")
         scores = runs_to_scores(runs)
         print(returns_line(runs) + "\n")
+        if warning := commits_line(runs):
+            print(warning + "\n")
     else:
         runs, scores = [], read_scores_csv(args.source)
     summary = aggregate(scores)

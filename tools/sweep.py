@@ -284,8 +284,10 @@ def run_one(spec: dict) -> dict:
         # the load at the last attempt's start and end: what the run ran beside
         "load_avg_start": [round(x, 2) for x in load_start],
         "load_avg_end": [round(x, 2) for x in os.getloadavg()],
-        "steal_share": steal_share(jiffies_start, cpu_jiffies()),
-    }  # of the machine's CPU time, last attempt
+        "steal_share": steal_share(jiffies_start, cpu_jiffies()),  # of the machine's CPU time, last attempt
+        # the code and packages of each start (new or resumed), as the script recorded them
+        "provenance": provenance_of(tb_runs[0]),
+    }
     tmp = marker.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=2) + "\n")
     tmp.replace(marker)  # atomic: a marker is either complete or absent
@@ -294,6 +296,13 @@ def run_one(spec: dict) -> dict:
     if spec.get("carry_dir"):
         (Path(spec["carry_dir"]) / f"{spec['run_id']}.tar.xz").unlink(missing_ok=True)  # nothing left to carry
     return result
+
+
+def provenance_of(tb_run: Path) -> list[dict]:
+    """The lines of a run's provenance.jsonl (git commit, dirty flag, package versions of each start), [] where
+    the script wrote none (a script from before 2026-12-24, or another program)."""
+    record = Path(tb_run) / "provenance.jsonl"
+    return [json.loads(line) for line in record.read_text().splitlines() if line.strip()] if record.exists() else []
 
 
 def attempt_spans(tb_run: Path) -> list[dict]:
