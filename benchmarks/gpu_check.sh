@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# benchmarks/gpu_check.sh OUTDIR — the first GPU figures of this repo, in under 8 minutes on an H100.
+# benchmarks/gpu_check.sh OUTDIR — the first GPU figures of this repo, in under 10 minutes on an H100.
 #
 #     bash benchmarks/gpu_check.sh OUTDIR                  # the check (refuses when no GPU is visible)
 #     bash benchmarks/gpu_check.sh --install-only OUTDIR   # only step 1: install the wheels, log to OUTDIR
@@ -14,6 +14,10 @@
 #      may not write into the interpreter's environment, with `--target OUTDIR/site --no-deps` instead,
 #      and PYTHONPATH=OUTDIR/site for every later step (skipped when they import and no folder is there);
 #   2. writes the card, driver and versions to OUTDIR/gpu.txt;
+#  3a. runs `benchmarks/compile_check.py --device cuda`: DQN, C51 and Rainbow each run a short Breakout run
+#      eagerly and with --compile (CUDA graphs), the riskiest code on a GPU first; a row passes when both end,
+#      the losses are finite and the first agrees within TF32's tolerance: OUTDIR/compile.md, compile.json,
+#      compile.log, the runs under OUTDIR/compile;
 #   3. runs `benchmarks/speed.py --quick --device cuda` for Hadamax-PQN (tf32 and bf16 with --compile, the
 #      riskiest, first; then tf32, tf32 with cuDNN autotuned, bf16) and Nature-PQN tf32, each row under
 #      its own limit (ROWS and ROW_S below) and started only if it can end within the step:
@@ -23,7 +27,7 @@
 #      7,400 agent steps/s): OUTDIR/pong.log and the TensorBoard run under OUTDIR/pong/runs;
 #   5. writes OUTDIR/summary.txt: each step's wall time and exit status, the table and Pong's last
 #      progress line.
-# Every step runs under `timeout`, sized so that the whole check ends within 470 s (8 minutes less a
+# Every step runs under `timeout`, sized so that the whole check ends within 570 s (10 minutes less a
 # margin). Each step's wall time is printed as it ends. The dry run prints the same arithmetic with
 # DRY_SETUP_S seconds counted for steps 0-2 (10-30 s on a GPU machine; the check itself uses the time
 # actually left), so that it shows which rows fit the budget.
@@ -60,7 +64,7 @@
 #
 # Environment: PYTHON (the interpreter; default python, else python3), GPU_CHECK_WHEELS (the wheels
 # folder), PIP_EXTRA (more pip install flags, e.g. --user or --break-system-packages);
-# GPU_CHECK_DRY_RUN=1 (the plan above); GPU_CHECK_BUDGET_S and GPU_CHECK_PONG_S (470 and 120: the whole
+# GPU_CHECK_DRY_RUN=1 (the plan above); GPU_CHECK_BUDGET_S and GPU_CHECK_PONG_S (570 and 120: the whole
 # check's and the Pong run's seconds), e.g. to see in a dry run what a longer or shorter check fits.
 
 set -uo pipefail
@@ -73,7 +77,7 @@ PACKAGES="gymnasium, ale-py, tyro and tensorboard"
 IMPORTS="import gymnasium, ale_py, tyro, tensorboard; from ale_py.vector_env import AtariVectorEnv; \
 from torch.utils.tensorboard import SummaryWriter; \
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator"
-BUDGET_S=${GPU_CHECK_BUDGET_S:-470}  # the whole check, under 8 minutes
+BUDGET_S=${GPU_CHECK_BUDGET_S:-570}  # the whole check, under 10 minutes
 DRY_RUN=${GPU_CHECK_DRY_RUN:-0}
 DRY_SETUP_S=40            # what a dry run counts for steps 0-2 (10-30 s on a GPU machine)
 INSTALL_S=60              # each pip try of step 1 (a wheel install takes 5-20 s)
@@ -89,6 +93,10 @@ GRACE_S=10                # `timeout -k`: from SIGTERM (speed.py then writes its
 ROWS=(pqn:hadamax:tf32+compile pqn:hadamax:bf16+compile pqn:hadamax:tf32 pqn:hadamax:tf32+autotune pqn:hadamax:bf16
       pqn:nature:tf32)
 ROW_S=(105 85 50 45 45 40)
+# Step 3a's rows (benchmarks/compile_check.py --row-timeout): an eager and a compiled run of each script, the
+# compiled one with Inductor's compilation and the recording of its CUDA graphs (acting, training, target).
+COMPILE_SCRIPTS=(dqn c51 rainbow)
+COMPILE_ROW_S=(70 70 80)
 START=$SECONDS
 
 die() { echo "error: $*" >&2; exit 2; }
@@ -180,6 +188,20 @@ EOF
     grep -E '^(python|GPU:)' "$OUT/gpu.txt" | tee -a "$SUMMARY"
 fi
 
+# 3a. --compile against eager in the DQN family: CUDA graphs read after a later replay fail here, not in a run.
+compile_s=0
+for s in "${COMPILE_ROW_S[@]}"; do compile_s=$((compile_s + s)); done
+compile_s=$((compile_s + 5))
+if [ "$DRY_RUN" = 1 ]; then
+    for i in "${!COMPILE_SCRIPTS[@]}"; do
+        echo "    compile ${COMPILE_SCRIPTS[$i]}: limit ${COMPILE_ROW_S[$i]} s"
+    done
+fi
+step "3a compile_check.py (${COMPILE_SCRIPTS[*]})" "$compile_s" "${OUT:-.}/compile.log" \
+    "$PY" "$ROOT/benchmarks/compile_check.py" --device cuda --scripts "${COMPILE_SCRIPTS[@]}" \
+    --row-timeout "${COMPILE_ROW_S[@]}" --out "${OUT:-.}/compile" --markdown "${OUT:-.}/compile.md" \
+    --json "${OUT:-.}/compile.json"
+
 # 3. The speed table. TF32 rows where the scripts have --precision tf32, fp32 (plain) ones before that.
 if ! grep -Eq 'precision: Literal\[[^]]*"tf32"' "$ROOT/pqn_hadamax.py"; then
     ROWS=("${ROWS[@]//tf32/fp32}"); echo "note: pqn_hadamax.py has no --precision tf32 yet: the rows use fp32"
@@ -218,6 +240,8 @@ sps="$(echo "$last" | sed -nE 's/.*SPS +([0-9,]+).*/\1/p' | tr -d ,)"
     echo "total: $((SECONDS - START)) s"
     echo
     cat "$OUT/speed.md" 2>/dev/null || echo "no speed table (see speed.log)"
+    echo
+    cat "$OUT/compile.md" 2>/dev/null || echo "no --compile table (see compile.log)"
 } >> "$SUMMARY"
 echo
 cat "$SUMMARY"

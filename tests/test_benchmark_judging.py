@@ -578,7 +578,14 @@ def dry_run(tmp_path, **env):
 
 def test_gpu_check_dry_run_plans_the_compile_rows_first_within_the_budget(tmp_path):
     out, rows, budget, speed_budget, end = dry_run(tmp_path)
-    assert budget == 470 and end <= budget
+    assert budget == 570 and end <= budget < 600  # the whole check within 10 minutes
+    # the DQN family's --compile against eager comes first of all (benchmarks/compile_check.py)
+    assert re.findall(r"^    compile (\w+): limit (\d+) s$", out, re.M) == [
+        ("dqn", "70"),
+        ("c51", "70"),
+        ("rainbow", "80"),
+    ]
+    assert out.index("3a compile_check.py (dqn c51 rainbow): limit 225 s") < out.index("speed.py plan")
     assert [r[0] for r in rows] == [
         "pqn:hadamax:tf32+compile",
         "pqn:hadamax:bf16+compile",
@@ -588,15 +595,15 @@ def test_gpu_check_dry_run_plans_the_compile_rows_first_within_the_budget(tmp_pa
         "pqn:nature:tf32",
     ]
     fits = [r[3] == ", fits" for r in rows]
-    assert fits == [True, True, True, False, False, False]  # the last three run only if the others end early
+    assert fits == [True, False, False, False, False, False]  # the others run only if those before end early
     assert all(int(r[2]) + speed.PEAK_S <= speed_budget for r, f in zip(rows, fits) if f)
     # steps 0-2 counted, then the speed step (its budget 5 s inside its limit), then Pong and its grace
     (speed_limit, speed_end), (pong_limit, pong_end) = re.findall(
         r"^[34] .*: limit (\d+) s, ends by (\d+) s$", out, re.M
     )
     assert int(speed_limit) == speed_budget + 5 and int(pong_end) + 10 == end
-    _, rows, budget, _, end = dry_run(tmp_path, GPU_CHECK_BUDGET_S="600")
-    assert all(r[3] == ", fits" for r in rows) and end <= budget == 600
+    _, rows, budget, _, end = dry_run(tmp_path, GPU_CHECK_BUDGET_S="900")
+    assert all(r[3] == ", fits" for r in rows) and end <= budget == 900
 
 
 def test_gpu_wheels_are_what_the_gpu_image_lacks():

@@ -270,3 +270,82 @@ def test_sticky_actions_and_the_action_set_reach_args_json_and_the_final_evaluat
     q = lambda obs: torch.zeros(obs.shape[0], 18)
     module.evaluate(q, "Breakout-v5", 1, 0, torch.device("cpu"), 0.0, module.RELAUNCH, options=module.env_options(args))
     assert made[-1]["repeat_action_probability"] == 0.25 and made[-1]["full_action_space"] is True
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# CUDA graphs, simulated on the CPU
+
+# Each script's main() with --compile on "a GPU": compile_networks takes its CUDA branch (the device it is given
+# says "cuda"), and torch.compile returns a stand-in for a CUDA-graph module that, at every call of any compiled
+# pass, overwrites (with NaN) what every earlier call returned, as a new CUDA-graph generation may reuse their
+# memory. A script that read a compiled output after a later call would then train on NaN and differ from
+# its eager run.
+CUDA_GRAPH_STAND_IN = """
+import sys, types, torch
+sys.path.insert(0, {root!r})
+import {module} as m
+
+returned = []
+
+
+class OverwrittenLikeCudaGraphs:
+    def __init__(self, fn):
+        self.fn = fn
+
+    def __getattr__(self, name):  # .parameters() and the like, as an OptimizedModule gives them
+        return getattr(self.fn, name)
+
+    def __call__(self, *args, **kwargs):
+        with torch.no_grad():
+            for output in returned:
+                output.fill_(float("nan"))
+        returned.clear()
+        output = self.fn(*args, **kwargs)
+        returned.append(output)
+        return output
+
+
+torch.compile = lambda fn, **options: OverwrittenLikeCudaGraphs(fn)
+cuda_branch = m.compile_networks
+on_a_gpu = types.SimpleNamespace(type="cuda")
+m.compile_networks = lambda *networks_and_device: cuda_branch(*networks_and_device[:-1], on_a_gpu)
+sys.argv = [{script!r}, *{flags!r}]
+m.main()
+"""
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_no_compiled_output_is_read_after_a_later_compiled_call(tmp_path, script):
+    from conftest import read_run
+
+    flags = ["--env-id", "CartPole-v1", "--no-cuda", "--seed", "3", *TINY[script].split()]
+    eager, graphs = tmp_path / "eager", tmp_path / "graphs"
+    eager.mkdir(), graphs.mkdir()
+    run_script(script, *flags, cwd=eager)
+    code = CUDA_GRAPH_STAND_IN.format(root=str(ROOT), module=script[:-3], script=script, flags=flags + ["--compile"])
+    proc = subprocess.run([sys.executable, "-c", code], cwd=graphs, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "--compile: compiled with CUDA graphs" in proc.stdout
+    (_, expected), (_, seen) = read_run(eager), read_run(graphs)
+    expected.pop("charts/SPS"), seen.pop("charts/SPS")
+    assert any(tag.startswith("losses/") for tag in seen) and seen == expected
+
+
+@pytest.mark.slow
+def test_the_gpu_check_s_compile_rows_run_and_judge_here(tmp_path):
+    """benchmarks/compile_check.py (gpu_check.sh's step 3a) on the CPU, where --compile compiles DQN's no-grad
+    passes on CartPole: both runs end, the first losses agree, and the table and JSON say so."""
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "compile_check.py"), "--device", "cpu", "--precision", "fp32"]
+        + ["--env-id", "CartPole-v1", "--scripts", "dqn", "--row-timeout", "400", "--out", str(tmp_path / "runs")]
+        + ["--markdown", str(tmp_path / "compile.md"), "--json", str(tmp_path / "compile.json")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (row,) = json.loads((tmp_path / "compile.json").read_text())
+    assert row["verdict"] == "ok" and row["eager_exit"] == row["compile_exit"] == 0
+    assert len(row["eager_losses"]) == len(row["compile_losses"]) >= 5 and row["relative_differences"][0] <= 1e-3
+    table = (tmp_path / "compile.md").read_text()
+    assert "| dqn_hadamax.py | fp32 |" in table and table.rstrip().endswith("| ok |")
