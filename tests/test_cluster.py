@@ -349,3 +349,47 @@ def test_the_gpu_check_s_compile_rows_run_and_judge_here(tmp_path):
     assert len(row["eager_losses"]) == len(row["compile_losses"]) >= 5 and row["relative_differences"][0] <= 1e-3
     table = (tmp_path / "compile.md").read_text()
     assert "| dqn_hadamax.py | fp32 |" in table and table.rstrip().endswith("| ok |")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# tools/slurm_local.sh: the daemons it stops are the ones it started
+
+
+def slurm_local(run_dir, *args):
+    env = os.environ | {"SLURM_LOCAL_RUN": str(run_dir)}
+    cmd = ["bash", str(ROOT / "tools" / "slurm_local.sh"), *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=env)
+
+
+def test_slurm_local_leaves_alone_a_process_that_reuses_a_daemon_s_pid(tmp_path):
+    """A pid file outliving its daemons (a reboot, a restarted container) names pids that other processes, even
+    of the same name, now hold: status must not call them ours and stop must not kill them. Only a process
+    whose pid, name, start time and boot all match the file is stopped."""
+    impostor = tmp_path / "slurmd"  # a process named like the daemon: a copy of sleep
+    impostor.write_bytes(open("/bin/sleep", "rb").read())
+    impostor.chmod(0o755)
+    proc = subprocess.Popen([str(impostor), "300"])
+    try:
+        fields = open(f"/proc/{proc.pid}/stat").read().rsplit(")", 1)[1].split()
+        start, boot = fields[19], open("/proc/sys/kernel/random/boot_id").read().strip()
+        assert open(f"/proc/{proc.pid}/comm").read().strip() == "slurmd"
+        pids = tmp_path / "pids"
+        for stale in (
+            f"slurmd {proc.pid}",  # the old format: pid and name alone
+            f"slurmd {proc.pid} {int(start) - 1} {boot}",  # the pid of an earlier process
+            f"slurmd {proc.pid} {start} 00000000-0000-0000-0000-000000000000",  # of an earlier boot
+        ):
+            pids.write_text(stale + "\n")
+            status = slurm_local(tmp_path, "status")
+            assert status.returncode == 1 and status.stdout.strip() == "slurm_local: not running", stale
+            stop = slurm_local(tmp_path, "stop")
+            assert stop.returncode == 0 and proc.poll() is None, stale + stop.stdout + stop.stderr
+            assert f"slurmd ({proc.pid}) is no longer the daemon this script started; left alone" in stop.stdout
+            assert not pids.exists()
+        pids.write_text(f"slurmd {proc.pid} {start} {boot}\n")  # the process itself: it is stopped
+        assert slurm_local(tmp_path, "status").stdout.startswith(f"slurm_local: running (slurmd {proc.pid})")
+        stop = slurm_local(tmp_path, "stop")
+        assert stop.returncode == 0 and f"stopped slurmd ({proc.pid})" in stop.stdout, stop.stdout + stop.stderr
+        assert proc.wait(timeout=10) == -15
+    finally:
+        proc.kill()

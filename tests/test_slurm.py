@@ -22,7 +22,7 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 SWEEP = REPO / "tools" / "sweep.py"
 SLURM_LOCAL = REPO / "tools" / "slurm_local.sh"
-SLURM_LOCAL_PIDS = Path(os.environ.get("SLURM_LOCAL_DIR", "/var/tmp/slurm_local")) / "pids"
+SLURM_LOCAL_PIDS = Path(os.environ.get("SLURM_LOCAL_RUN", "/run/slurm_local")) / "pids"
 
 
 def _cluster_absent() -> str | None:
@@ -253,6 +253,88 @@ def test_a_preempted_or_killed_run_continues_from_its_checkpoint_with_the_same_c
     )
 
 
+def start_sweep(cwd, name, env=()):
+    """One PQN CartPole run of FLAGS through Slurm, in the background."""
+    cmd = [SWEEP, "--name", name, "--scripts", "pqn_hadamax.py", "--games", "CartPole-v1", *RESOURCES, "--", *FLAGS]
+    return subprocess.Popen(
+        [sys.executable, *map(str, cmd)],
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=os.environ | {"OMP_NUM_THREADS": "1", **dict(env)},
+    )
+
+
+@pytest.mark.slow
+def test_a_rerun_while_its_jobs_are_queued_or_running_submits_no_duplicates(tmp_path):
+    """The same sweep started again while its first submission's job runs: nothing is submitted, the rerun waits
+    for that job and reports its run, and the run is trained once, by one job."""
+    first = start_sweep(tmp_path, "dup")
+    try:
+        record = wait_for(
+            lambda: next((tmp_path / "sweeps" / "dup").glob("pqn_hadamax__*/slurm_job.json"), None),
+            "job record",
+            60,
+            first,
+        )
+        job_id = json.loads(record.read_text())["job_id"]
+        state = subprocess.run(["squeue", "-h", "-r", "-j", job_id, "-o", "%T"], capture_output=True, text=True)
+        assert state.stdout.strip() in ("PENDING", "RUNNING", "CONFIGURING"), state.stdout + state.stderr
+        rerun = start_sweep(tmp_path, "dup")
+        again, _ = rerun.communicate(timeout=240)
+        out, _ = first.communicate(timeout=240)
+    finally:
+        for proc in (first, locals().get("rerun")):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+    assert first.returncode == 0 and out.count("submitted 1 jobs") == 1, out
+    assert rerun.returncode == 0, again
+    assert "submitted 1 jobs" not in again
+    assert (
+        f"1 runs have jobs pending or running from an earlier submission; not submitted again, waited for: {job_id}"
+        in again
+    )
+    assert re.search(r"^done pqn_hadamax__CartPole-v1__hadamax__1__\w+: [\d.]+$", again, re.M), again
+    run_dir = record.parent
+    assert (run_dir / "log.txt").read_text().count("sweep.py: starting") == 1
+    assert json.loads(record.read_text())["job_id"] == job_id
+    jobs = {p.name.split("_")[0] for p in (tmp_path / "sweeps" / "dup" / "submitit").glob("*_result.pkl")}
+    assert jobs == {job_id.split("_")[0]}
+
+
+@pytest.mark.slow
+def test_a_run_killed_past_its_requeue_limit_is_reported_at_once(tmp_path):
+    """Its training process SIGKILLed with no requeue left (SWEEP_MAX_REQUEUES=0): the job is not requeued and
+    the sweep reports the run failed, with the reason, without the 300 s wait for a Slurm that will not come."""
+    proc = start_sweep(tmp_path, "limit", env={"SWEEP_MAX_REQUEUES": "0"})
+    try:
+        run_dir = wait_for(
+            lambda: next((tmp_path / "sweeps" / "limit").glob("pqn_hadamax__*"), None), "run folder", 60, proc
+        ).resolve()
+        log = run_dir / "log.txt"
+        wait_for(lambda: log.exists() and checkpoint_steps(log.read_text()), "first checkpoint", 90, proc)
+        pid = training_process(run_dir)
+        assert pid, f"no training process runs in {run_dir}"
+        os.kill(pid, signal.SIGKILL)
+        killed = time.time()
+        out, _ = proc.communicate(timeout=200)
+        waited = time.time() - killed
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, out
+    assert waited < 60, f"the sweep reported the failure {waited:.0f} s after the kill"
+    (failed,) = [line for line in out.splitlines() if line.startswith("FAILED")]
+    assert re.fullmatch(
+        r"FAILED pqn_hadamax__CartPole-v1__hadamax__1__\w+ \(job \d+(_0)?\) exited with -9: sweep\.py: not requeued: "
+        r"killed by SIGKILL after 0 restarts, the most sweep\.py asks for \(SWEEP_MAX_REQUEUES=0\) \(log: \S+\)",
+        failed,
+    ), failed
+    assert "resuming from" not in log.read_text() and not (run_dir / "done.json").exists()
+    print(f"SIGKILL past the requeue limit reported {waited:.1f} s after the kill")
+
+
 def test_a_failing_run_is_reported_by_its_log_and_the_others_finish(tmp_path):
     # CartPole has no images: the impala encoder is refused by the script in one line
     result = sweep(
@@ -316,6 +398,11 @@ def test_a_request_no_node_can_hold_is_refused_before_submitting(tmp_path):
 )
 def test_slurm_local_stops_its_daemons_by_pid_and_starts_again():
     pids = [int(line.split()[1]) for line in SLURM_LOCAL_PIDS.read_text().splitlines()]
+    boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    for line in SLURM_LOCAL_PIDS.read_text().splitlines():  # each daemon by its name, pid, start time and boot
+        name, pid, start, its_boot = line.split()
+        assert Path(f"/proc/{pid}/comm").read_text().strip() == name and its_boot == boot
+        assert Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19] == start
     stop = subprocess.run([str(SLURM_LOCAL), "stop"], capture_output=True, text=True, timeout=60)
     assert stop.returncode == 0 and all(not Path(f"/proc/{pid}").exists() for pid in pids), stop.stdout + stop.stderr
     start = subprocess.run([str(SLURM_LOCAL), "start"], capture_output=True, text=True, timeout=120)

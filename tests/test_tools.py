@@ -498,6 +498,23 @@ def test_sweep_local_resume_and_collect(tmp_path, fake_script):
     }
 
 
+def test_a_run_that_another_process_trains_is_refused_in_one_line(tmp_path, fake_script):
+    """Two sweeps (or two jobs) on one run folder would train into one TensorBoard run: the second refuses."""
+    import fcntl
+
+    script, calls, _ = fake_script
+    grid = ["--name", "s", "--scripts", script, "--games", "Pong", "--", "--total-timesteps", 50]
+    (run_dir,) = [Path(line.split()[1]) for line in sweep(tmp_path, "--dry-run", *grid).stdout.splitlines()[1:]]
+    run_dir.mkdir(parents=True)
+    with open(run_dir / "train.lock", "w") as held:  # as a sweep training this run holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        refused = sweep(tmp_path, *grid, check=False)
+    assert refused.returncode == 1 and not calls.exists()
+    (line,) = refused.stderr.splitlines()
+    assert line == f"FAILED {run_dir.name}: another process trains this run now ({run_dir / 'train.lock'})"
+    assert "1 to run" in sweep(tmp_path, *grid).stdout and len(calls.read_text().splitlines()) == 1
+
+
 def test_sweep_resumes_a_run_from_its_checkpoint(tmp_path, fake_script):
     script, calls, _ = fake_script
     grid = ["--name", "r", "--scripts", script, "--games", "CartPole-v1", "--seeds", 2, "--", "--total-timesteps", 70]
@@ -561,7 +578,9 @@ def test_carry_packs_a_run_at_its_checkpoint_and_a_sweep_on_another_machine_resu
     # the log first (read for the step without unpacking the rest), then the checkpoint before the events
     assert names[:2] == ["log.txt", str(tb / "checkpoint.pt")] and str(tb / "fake_agent.pt") not in names
     assert sorted(names) == sorted(
-        str(p.relative_to(run_dir)) for p in run_dir.rglob("*") if p.is_file() and p.name != "fake_agent.pt"
+        str(p.relative_to(run_dir))
+        for p in run_dir.rglob("*")
+        if p.is_file() and p.name not in ("fake_agent.pt", "train.lock")  # the model and the lock stay behind
     )
     assert sw.archived_step(archive) == 2000
     mtime = archive.stat().st_mtime_ns

@@ -11,23 +11,40 @@
 # `start` writes /etc/slurm/slurm.conf for this host (its name, CPUs and memory from `slurmd -C`)
 # unless a slurm.conf that this script did not write is already there: then it stops, so a real
 # configuration is never overwritten. An existing munge key and a munged that already answers are
-# used as they are. Running `start` on a running cluster does nothing. Daemon logs and the pid file
-# are in $SLURM_LOCAL_DIR (default /var/tmp/slurm_local). There is no accounting database, so `sacct`
+# used as they are. Running `start` on a running cluster does nothing. Daemon logs are in
+# $SLURM_LOCAL_DIR (default /var/tmp/slurm_local, kept across reboots); the pid file is in
+# $SLURM_LOCAL_RUN (default /run/slurm_local, emptied at boot), and a daemon counts as ours only where
+# its pid, its command name, its start time and the boot all match the file, so a reused pid (after a
+# reboot, or in a restarted container) is never stopped or taken for ours. There is no accounting database, so `sacct`
 # does not work here (sweep.py does not need it; a job killed with scancel is then not noticed by a
 # waiting sweep: interrupt it and rerun).
 set -euo pipefail
 
 DIR=${SLURM_LOCAL_DIR:-/var/tmp/slurm_local}
+RUN=${SLURM_LOCAL_RUN:-/run/slurm_local}
 CONF=/etc/slurm/slurm.conf
 MARK="# written by tools/slurm_local.sh"
-PIDS=$DIR/pids
+PIDS=$RUN/pids
 
 die() { echo "slurm_local.sh: $*" >&2; exit 1; }
 
-# a pid of ours is still that daemon (not a reused pid) when its command name matches
-ours() { [[ $(cat "/proc/$2/comm" 2>/dev/null) == "$1" ]]; }
+boot_id() { cat /proc/sys/kernel/random/boot_id; }
 
-alive() { [[ -s $PIDS ]] && while read -r name pid; do ours "$name" "$pid" || return 1; done <"$PIDS"; }
+# a process's start time, in clock ticks after boot (field 22 of /proc/PID/stat; the name before it,
+# in parentheses, may hold spaces)
+started() { local stat; stat=$(cat "/proc/$1/stat" 2>/dev/null) || return 1; set -- ${stat##*) }; echo "${20}"; }
+
+# a pid file line "NAME PID START BOOT": still that daemon when the name, the start time and the boot match
+ours() {
+  [[ $# -eq 4 && $4 == "$(boot_id)" && $(cat "/proc/$2/comm" 2>/dev/null) == "$1" && $(started "$2") == "$3" ]]
+}
+
+# records a daemon started in the background (its pid $2) in the pid file
+record() { echo "$1 $2 $(started "$2") $(boot_id)" >>"$PIDS"; }
+
+listing() { awk '{printf "%s%s %s", (NR > 1 ? ", " : ""), $1, $2}' "$PIDS"; }
+
+alive() { [[ -s $PIDS ]] && while read -r line; do ours $line || return 1; done <"$PIDS"; }
 
 node_idle() { sinfo -h -N -o %t 2>/dev/null | grep -qx idle; }
 
@@ -70,7 +87,7 @@ start() {
   for cmd in munged slurmctld slurmd sinfo; do
     command -v "$cmd" >/dev/null || die "$cmd not found: apt-get install -y slurm-wlm munge"
   done
-  if alive && sinfo -h >/dev/null 2>&1; then echo "slurm_local: already running ($(tr '\n' ' ' <"$PIDS"))"; return; fi
+  if alive && sinfo -h >/dev/null 2>&1; then echo "slurm_local: already running ($(listing))"; return; fi
   [[ -f $PIDS ]] && stop  # a half-started or half-dead cluster of ours: start it afresh
   if pgrep -x slurmctld >/dev/null || pgrep -x slurmd >/dev/null; then
     die "a slurmctld or slurmd that this script did not start is running (systemd's? sudo systemctl stop slurmctld slurmd)"
@@ -78,7 +95,7 @@ start() {
   if [[ -f $CONF ]] && ! grep -qF "$MARK" "$CONF"; then
     die "$CONF was not written by this script; not touching it (a cluster is configured here already)"
   fi
-  mkdir -p "$DIR" /var/spool/slurmctld /var/spool/slurmd
+  mkdir -p "$DIR" "$RUN" /var/spool/slurmctld /var/spool/slurmd
   write_conf
   : >"$PIDS"
   if ! munge -n 2>/dev/null | unmunge >/dev/null 2>&1; then
@@ -90,40 +107,43 @@ start() {
     chmod 400 /etc/munge/munge.key
     # -F: in the foreground, so that $! is munged's own pid
     setsid setpriv --reuid=munge --regid=munge --init-groups munged -F >>"$DIR/munged.log" 2>&1 </dev/null &
-    echo "munged $!" >>"$PIDS"
+    record munged $!
     for _ in $(seq 50); do munge -n 2>/dev/null | unmunge >/dev/null 2>&1 && break; sleep 0.1; done
     munge -n | unmunge >/dev/null || die "munged does not answer, see $DIR/munged.log"
   fi
   # -D: in the foreground (pids as above); -i: ignore the state of a previous run of this cluster
   setsid slurmctld -D -i >>"$DIR/slurmctld.out" 2>&1 </dev/null &
-  echo "slurmctld $!" >>"$PIDS"
+  record slurmctld $!
   setsid slurmd -D >>"$DIR/slurmd.out" 2>&1 </dev/null &
-  echo "slurmd $!" >>"$PIDS"
+  record slurmd $!
   for _ in $(seq 120); do node_idle && break; alive || break; sleep 0.5; done
   if ! node_idle; then
     tail -n 3 "$DIR"/slurmctld.log "$DIR"/slurmd.log >&2 || true
     stop
     die "the node did not come up idle within 60 s (logs in $DIR)"
   fi
-  echo "slurm_local: running ($(tr '\n' ' ' <"$PIDS")); partition local: $(sinfo -h -o '%D node, %c CPUs, %m MB')"
+  echo "slurm_local: running ($(listing)); partition local: $(sinfo -h -o '%D node, %c CPUs, %m MB')"
 }
 
 stop() {
   [[ -f $PIDS ]] || { echo "slurm_local: not started by this script, nothing to stop"; return; }
   # slurmd first, munged last: the daemons still running need munge to say goodbye
-  tac "$PIDS" | while read -r name pid; do
-    if ours "$name" "$pid"; then
-      kill "$pid"
-      for _ in $(seq 50); do ours "$name" "$pid" || break; sleep 0.1; done
-      ours "$name" "$pid" && kill -9 "$pid"
-      echo "slurm_local: stopped $name ($pid)"
+  tac "$PIDS" | while read -r line; do
+    set -- $line
+    if ours "$@"; then
+      kill "$2"
+      for _ in $(seq 50); do ours "$@" || break; sleep 0.1; done
+      ours "$@" && kill -9 "$2"
+      echo "slurm_local: stopped $1 ($2)"
+    else
+      echo "slurm_local: $1 ($2) is no longer the daemon this script started; left alone"
     fi
   done
   rm -f "$PIDS"
 }
 
 status() {
-  if alive; then echo "slurm_local: running ($(tr '\n' ' ' <"$PIDS"))"; sinfo; else echo "slurm_local: not running"; return 1; fi
+  if alive; then echo "slurm_local: running ($(listing))"; sinfo; else echo "slurm_local: not running"; return 1; fi
 }
 
 case ${1:-} in

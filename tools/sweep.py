@@ -39,16 +39,24 @@ checkpoint written during the packing can be newer than the event files packed w
 
 On Slurm, a run whose job is requeued (preemption, `scontrol requeue`, a node failure) or whose
 training process is killed (SIGKILL, the OOM killer: the job then requeues itself, at most
-MAX_REQUEUES times) continues from its last checkpoint when Slurm runs the job again, into the same
+MAX_REQUEUES times, 3 unless SWEEP_MAX_REQUEUES says otherwise, and is reported failed at once after
+that) continues from its last checkpoint when Slurm runs the job again, into the same
 TensorBoard run, so its curves are those of an uninterrupted run; the steps since that checkpoint
 are trained again. A run that reaches --timeout-min is requeued the same way by submitit (on the
 USR2 signal it asks Slurm for, 90 s before the limit), up to 3 times. The sweep folder must be on a
 file system that the nodes share.
+
+Rerunning a sweep while jobs of an earlier submission are pending or running submits nothing for their
+runs: each run's folder keeps the id of the job last submitted for it (`slurm_job.json`), and a run whose
+job `squeue` still lists is waited for instead of submitted again. Whatever the launcher, a run trains in
+one process at a time: its folder's `train.lock` is held while it trains, and a second process refuses
+the run in one line.
 """
 
 from __future__ import annotations
 
 import argparse
+import fcntl
 import hashlib
 import json
 import os
@@ -67,7 +75,8 @@ sys.path.insert(0, str(TOOLS))
 import atari_report  # noqa: E402
 
 REPO = TOOLS.parent
-MAX_REQUEUES = 3  # a run killed again and again (say by the OOM killer) is reported failed after this many restarts
+# a run killed again and again (say by the OOM killer) is reported failed after this many restarts
+MAX_REQUEUES = int(os.environ.get("SWEEP_MAX_REQUEUES", 3))
 REQUEUE_WAIT_S = 300  # longer than any KillWait or preemption GraceTime we know of
 PRESETS = {
     "atari10": list(atari_report.ATARI10),
@@ -132,7 +141,9 @@ def pack_run(run_dir: Path, archive: Path) -> None:
     """run_dir's log, checkpoint and TensorBoard files (no final model) into archive, written atomically."""
     (checkpoint,) = run_dir.glob("runs/*/checkpoint.pt")
     rest = sorted(
-        p for p in run_dir.rglob("*") if p.is_file() and p.suffix not in (".pt", ".tmp") and p.name != "log.txt"
+        p
+        for p in run_dir.rglob("*")
+        if p.is_file() and p.suffix not in (".pt", ".tmp", ".lock") and p.name not in ("log.txt", "slurm_job.json")
     )
     archive.parent.mkdir(parents=True, exist_ok=True)
     tmp = archive.with_name(archive.name + ".tmp")
@@ -242,6 +253,15 @@ def run_one(spec: dict) -> dict:
     if marker.exists():  # a resubmitted job whose run finished meanwhile
         return json.loads(marker.read_text())
     run_dir.mkdir(parents=True, exist_ok=True)
+    lock = open(run_dir / "train.lock", "w")  # held until this process ends: Slurm's kill releases it
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise RuntimeError(
+            f"{spec['run_id']}: another process trains this run now ({run_dir / 'train.lock'})"
+        ) from None
+    if marker.exists():  # finished while this process waited for its turn
+        return json.loads(marker.read_text())
     checkpoints = sorted((run_dir / "runs").glob("*/checkpoint.pt"))
     if len(checkpoints) > 1:
         raise RuntimeError(f"{spec['run_id']}: {len(checkpoints)} checkpoints in {run_dir / 'runs'}, expected one")
@@ -348,7 +368,8 @@ def requeue_and_wait(spec: dict, signum: int) -> None:
     job, see run_one.checkpoint). Reporting a failure then would count a run that Slurm is about to run
     again as failed, so this waits to be stopped. A run killed alone with SIGKILL (the OOM killer, a
     person) asks Slurm to requeue its job first; `Incomplete` requeues only a job still running, never
-    one that Slurm is stopping already or that was cancelled."""
+    one that Slurm is stopping already or that was cancelled. A SIGKILL after MAX_REQUEUES restarts, or
+    one whose requeue Slurm refuses, is nobody's to retry: it returns at once, and the run is failed."""
     restarts = int(os.environ.get("SLURM_RESTART_COUNT", 0))
     log = Path(spec["run_dir"]) / "log.txt"
     with open(log, "a") as f:
@@ -357,13 +378,22 @@ def requeue_and_wait(spec: dict, signum: int) -> None:
             f"{restarts} restarts so far)\n"
         )
         f.flush()
-        if signum == signal.SIGKILL and restarts < MAX_REQUEUES:
-            subprocess.run(
+        if signum == signal.SIGKILL:
+            if restarts >= MAX_REQUEUES:
+                f.write(
+                    f"sweep.py: not requeued: killed by SIGKILL after {restarts} restarts, the most sweep.py asks "
+                    f"for (SWEEP_MAX_REQUEUES={MAX_REQUEUES})\n"
+                )
+                return
+            requeue = subprocess.run(
                 ["scontrol", "requeue", "Incomplete", os.environ["SLURM_JOB_ID"]],
                 stdout=f,
                 stderr=subprocess.STDOUT,
                 timeout=60,
             )
+            if requeue.returncode != 0:
+                f.write(f"sweep.py: not requeued: scontrol requeue exited with {requeue.returncode}\n")
+                return
     time.sleep(REQUEUE_WAIT_S)  # Slurm kills this job well before (KillWait after its SIGTERM)
     with open(log, "a") as f:
         f.write(
@@ -415,16 +445,54 @@ def launch(args, todo: list[dict]) -> list[str]:
         slurm_additional_parameters={"requeue": True},
         **({"slurm_partition": args.slurm_partition} if args.slurm_partition else {}),
     )
-    jobs = executor.map_array(run_one, todo)
-    print(f"submitted {len(jobs)} jobs: {jobs[0].job_id if jobs else ''} ...", flush=True)
+    queued = queued_jobs(todo) if args.launcher == "submitit" else {}
+    if queued:
+        print(
+            f"{len(queued)} runs have jobs pending or running from an earlier submission; not submitted again, "
+            f"waited for: {', '.join(queued.values())}",
+            flush=True,
+        )
+    fresh = [s for s in todo if s["run_id"] not in queued]
+    jobs = executor.map_array(run_one, fresh) if fresh else []
+    if fresh:
+        print(f"submitted {len(jobs)} jobs: {jobs[0].job_id} ...", flush=True)
+    for s, job in zip(fresh, jobs):
+        record = Path(s["run_dir"]) / "slurm_job.json"
+        record.parent.mkdir(parents=True, exist_ok=True)
+        record.write_text(json.dumps({"job_id": job.job_id}) + "\n")
+    waiting = dict(zip((s["run_id"] for s in fresh), jobs))
+    for s in todo:
+        if s["run_id"] in queued:
+            waiting[s["run_id"]] = submitit.SlurmJob(folder=executor.folder, job_id=queued[s["run_id"]])
     errors = []
-    for s, job in zip(todo, jobs):
+    for s in todo:
+        job = waiting[s["run_id"]]
         try:
             print(f"done {s['run_id']}: {job.result()['final_score']:.2f}", flush=True)
         except Exception as e:  # submitit re-raises the job's error as its whole traceback: report one line
             errors.append(job_error(s, job.job_id, str(e)))
             print(f"failed {s['run_id']}", flush=True)
     return errors
+
+
+def queued_jobs(todo: list[dict]) -> dict[str, str]:
+    """{run_id: job_id} of the runs whose last submitted job (slurm_job.json) Slurm still lists: pending,
+    running, requeued or ending. Submitting them again would train two jobs into one run folder."""
+    recorded = {}
+    for s in todo:
+        record = Path(s["run_dir"]) / "slurm_job.json"
+        if record.exists():
+            recorded[s["run_id"]] = json.loads(record.read_text())["job_id"]
+    if not recorded:
+        return {}
+    # -r: one line per array task ("123_4"), pending ones too; squeue lists the jobs that have not ended
+    squeue = subprocess.run(["squeue", "-h", "-r", "-o", "%i"], capture_output=True, text=True, timeout=60)
+    if squeue.returncode != 0:
+        raise SystemExit(
+            f"error: squeue failed, so the jobs of an earlier submission are unknown: {squeue.stderr.strip()}"
+        )
+    listed = set(squeue.stdout.split())
+    return {run_id: job_id for run_id, job_id in recorded.items() if job_id in listed}
 
 
 def job_error(spec: dict, job_id: str, error: str) -> str:
