@@ -148,11 +148,13 @@ def test_a_reloaded_model_and_checkpoint_replay_the_runs_final_evaluation(tmp_pa
     assert len(runs) == 2 and all(f"__{script[:-3]}-eval__3__" in name for name in runs)
     for name, (scores, logged, tags) in runs.items():
         assert scores == logged == trained[0]
-        # An evaluation trains nothing: no checkpoint, no model file, no training curves in its folder.
+        # An evaluation trains nothing: no checkpoint, no model file, no training curves in its folder (its
+        # provenance.jsonl names the code that played, as a training run's does).
         assert tags == ["eval/final_episodic_return"]
         assert sorted(p.name for p in (tmp_path / "runs" / name).iterdir() if not p.name.startswith("events")) == [
             "args.json",
             "eval.json",
+            "provenance.jsonl",
         ]
 
 
