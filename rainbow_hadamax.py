@@ -196,10 +196,11 @@ class NoisyLinear(nn.Module):
     sigma_b = sigma0 / sqrt(in). The noise is used in training mode (or with noise=True); without it the
     layer is the plain linear layer of the mean weights. `reset_noise` draws new noise.
 
-    Passes without gradients (acting, targets) reuse the noisy weight and bias until mu, sigma or the noise change:
-    acting runs at every env step, they change only at a gradient step, a noise reset or a load, and at batch 1
-    building the weight costs more than using it. A change shows as a new version (every in-place op bumps
-    it; make_optimizer's hook does for fused Adam, which does not) or storage (a move) of those tensors.
+    Every pass reuses the noisy weight and bias until mu, sigma or the noise change: acting runs at every env
+    step, they change only at a gradient step, a noise reset or a load, and at batch 1 building the weight costs
+    more than using it; a gradient step's online passes (the next observations', then the training pass) share
+    one build. A change shows as a new version (every in-place op bumps it; make_optimizer's hook does for
+    fused Adam, which does not) or storage (a move) of those tensors.
     """
 
     def __init__(
@@ -247,7 +248,7 @@ class NoisyLinear(nn.Module):
         )
 
     def acting_weight(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """noisy_weight(), built again only when a tensor it is made of changed."""
+        """noisy_weight() without gradients, built again only when a tensor it is made of changed."""
         key = [
             (t.data_ptr(), t._version)
             for t in (
@@ -260,7 +261,8 @@ class NoisyLinear(nn.Module):
             )
         ]
         if key != self.acting_key:
-            self.acting_key, self.acting_weights = key, self.noisy_weight()
+            with torch.no_grad():
+                self.acting_key, self.acting_weights = key, self.noisy_weight()
         return self.acting_weights
 
     def forward(self, x: torch.Tensor, noise: bool | None = None) -> torch.Tensor:
@@ -268,11 +270,31 @@ class NoisyLinear(nn.Module):
             noise = self.training
         if not noise:
             return F.linear(x, self.weight_mu, self.bias_mu)
-        # Without gradients (acting, the targets, evaluation) the noisy weights are reused until they change;
-        # compiled graphs fuse the sum instead.
-        if not torch.compiler.is_compiling() and not torch.is_grad_enabled():
-            return F.linear(x, *self.acting_weight())
-        return F.linear(x, *self.noisy_weight())
+        if torch.compiler.is_compiling():  # compiled graphs fuse the sum into their kernels
+            return F.linear(x, *self.noisy_weight())
+        # The noisy weights are built once for all the passes between two changes: acting, the targets and,
+        # in a gradient step, the online pass on the next observations and the training pass, whose
+        # gradients NoisySum gives as autograd gives those of the sum.
+        weight, bias = self.acting_weight()
+        if torch.is_grad_enabled():
+            weight = NoisySum.apply(self.weight_mu, self.weight_sigma, self.weight_epsilon, weight)
+            bias = NoisySum.apply(self.bias_mu, self.bias_sigma, self.bias_epsilon, bias)
+        return F.linear(x, weight, bias)
+
+
+class NoisySum(torch.autograd.Function):
+    """mu + sigma * epsilon, already computed (`built`), with the gradients autograd gives the sum: the
+    incoming gradient for mu, times epsilon for sigma, bit for bit."""
+
+    @staticmethod
+    def forward(ctx, mu, sigma, epsilon, built):
+        ctx.save_for_backward(epsilon)
+        return built.view_as(built)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (epsilon,) = ctx.saved_tensors
+        return grad, grad * epsilon, None, None
 
 
 class NoisyStream(nn.Module):

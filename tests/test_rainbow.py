@@ -1,5 +1,6 @@
 """rainbow_hadamax.py: each Rainbow component against an independent reference, then whole runs."""
 
+import copy
 import math
 import re
 import shutil
@@ -253,11 +254,26 @@ def test_the_noise_benchmark_runs_and_writes_its_table(tmp_path):
     assert all(re.search(r"\*\*\d+\.\d+x\*\*", row) for row in rows)
 
 
+def test_the_learner_benchmark_runs_against_an_earlier_revision_and_writes_its_table(tmp_path):
+    """benchmarks/rainbow_learner.py, which measures the shared noisy-weight build against the script before it
+    and Rainbow's learner against DQN's (two cycles each, the Nature CNN)."""
+    out = tmp_path / "learner.md"
+    cmd = [sys.executable, ROOT / "benchmarks" / "rainbow_learner.py", "--steps", "2", "--compare-with", "HEAD"]
+    subprocess.run([*cmd, "--out", out], check=True, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    text = out.read_text()
+    header = next(line for line in text.splitlines() if line.startswith("| section |"))
+    assert header.count("ms | share") == 3 and "Rainbow at HEAD ms" in header and "DQN ms" in header
+    rows = {line.split(" | ")[0][2:]: line for line in text.splitlines() if line.startswith("| ")}
+    for section in ("noise draw", "target pass (next obs)", "online q-values (next obs)", "backward", "Adam step"):
+        assert re.search(r"\| \d+\.\d \| \d+% \|", rows[section]), section
+    assert re.search(r"Rainbow's learner against its own at HEAD: \d+\.\d\dx faster", text)
+
+
 def test_acting_reuses_the_noisy_weights_until_mu_sigma_or_the_noise_change():
     """The acting pass (no_grad, as the loop acts; inference mode, as the evaluation plays) keeps its noisy weights
-    between env steps. The reference is the same pass with gradients on, which builds them afresh: they must agree
-    bit for bit after every way the main loop (or a resume) changes mu, sigma or the noise, and the kept weights
-    must be reused when nothing changed."""
+    between env steps. The reference is the same pass of a copy of the network, which builds them afresh: they
+    must agree bit for bit after every way the main loop (or a resume) changes mu, sigma or the noise, and the
+    kept weights must be reused when nothing changed."""
     torch.manual_seed(4)
     make = lambda: rb.RainbowNetwork(rb.MLPEncoder(4), num_actions=3, n_atoms=11, v_min=-5, v_max=5)
     net, target = make(), make()
@@ -270,7 +286,7 @@ def test_acting_reuses_the_noisy_weights_until_mu_sigma_or_the_noise_change():
             kept = network.act(x, 3)
         with torch.inference_mode():
             evaluated = network.act(x, 3)
-        fresh = network.act(x, 3).detach()
+        fresh = copy.deepcopy(network).act(x, 3)  # new tensors: their noisy weights built afresh
         assert torch.equal(kept, fresh) and torch.equal(evaluated, fresh)
         return kept
 
@@ -307,6 +323,41 @@ def test_acting_reuses_the_noisy_weights_until_mu_sigma_or_the_noise_change():
     with torch.inference_mode():  # a conversion gives the tensors new storage
         kept = layer(h, noise=True)
     assert kept.dtype == torch.float64 and torch.equal(kept, noisy_linear_by_hand(layer, h, True))
+
+
+def test_a_gradient_step_builds_the_online_noisy_weights_once_with_the_sum_s_gradients():
+    """The loop's gradient step: the online q-values of the next observations (no_grad), then the training pass.
+    Both use one build of each layer's noisy weights (NoisySum), and the losses, the gradients of mu and sigma
+    and the Adam step equal bit for bit those of the reference, which builds mu + sigma * eps in each pass and
+    leaves the gradients to autograd."""
+    torch.manual_seed(2)
+    net = rb.RainbowNetwork(rb.MLPEncoder(4), num_actions=3, n_atoms=11, v_min=-5, v_max=5)
+    reference = copy.deepcopy(net)
+    for layer in [m for m in reference.modules() if isinstance(m, rb.NoisyLinear)]:
+        layer.forward = (lambda m: lambda x, noise=None: F.linear(x, *m.noisy_weight()))(layer)
+    layers = [m for m in net.modules() if isinstance(m, rb.NoisyLinear)]
+    builds = []
+    for layer in layers:
+        layer.noisy_weight = (lambda f: lambda: builds.append(1) or f())(layer.noisy_weight)
+    optimizers = [rb.make_optimizer(n, 1e-2) for n in (net, reference)]
+    obs, next_obs, actions = torch.randn(8, 4), torch.randn(8, 4), torch.randint(0, 3, (8,))
+    for step in range(3):
+        losses = []
+        for network, optimizer in zip((net, reference), optimizers):
+            torch.manual_seed(step)
+            network.reset_noise()
+            with torch.no_grad():
+                next_q = network.q_values(next_obs)
+            log_probs = network(obs)[torch.arange(8), actions]
+            loss = -(log_probs * F.softmax(next_q[:, :1].expand(-1, 11), 1)).sum(1).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append((loss.detach(), [p.grad.clone() for p in network.parameters()]))
+        (loss, grads), (ref_loss, ref_grads) = losses
+        assert torch.equal(loss, ref_loss) and all(torch.equal(g, r) for g, r in zip(grads, ref_grads)), step
+        assert all(torch.equal(p, r) for p, r in zip(net.parameters(), reference.parameters())), step
+        assert len(builds) == (step + 1) * len(layers)  # one build a layer a step, for both online passes
 
 
 # --------------------------------------------------------------------------------------------------
