@@ -397,3 +397,52 @@ def test_the_readme_atari3_table_is_the_report_of_the_committed_runs():
         poi = ar.improvement_estimate(scores, *agents)
         expected["P(Hadamax > Nature)"] += [cell(poi["probability"], poi["ci"], 2), ""]
     assert table == expected
+
+
+def test_ablations_are_agents_of_their_own_and_several_pairs_are_compared(tmp_path):
+    """Issue 44's report: the Hadamax ablations of one script are labelled by their switches, and repeated
+    --compare pairs each get P(A > B) with its interval (by hand: Mann-Whitney over the 3 x 3 runs of the one
+    game), a plot each and one plot of all."""
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    finals = {
+        "nature": ([1000.0, 2000.0, 6000.0], {"encoder": "nature"}),
+        "hadamax": ([7000.0, 8000.0, 9000.0], {}),
+        "hadamax-no-maxpool": ([3000.0, 4000.0, 5000.0], {"maxpool": False}),
+        "hadamax-no-hadamard": ([5500.0, 6500.0, 7500.0], {"hadamard": False}),
+        "hadamax-relu": ([6000.0, 8500.0, 9500.0], {"activation": "relu"}),
+    }
+    for name, (scores, switches) in finals.items():
+        encoder, extra = switches.get("encoder", "hadamax"), {k: v for k, v in switches.items() if k != "encoder"}
+        for seed, score in enumerate(scores, 1):
+            write_fake_tb_run(runs, "Phoenix-v5", seed, encoder, [(1000, score)], **extra)
+    found = {r["label"] for r in ar.read_runs(runs)}
+    assert found == {f"pqn_hadamax_{name}" for name in finals}
+    pairs = [("hadamax-no-maxpool", "nature"), ("hadamax", "hadamax-no-maxpool"), ("hadamax", "hadamax-relu")]
+    cmd = [sys.executable, TOOLS / "atari_report.py", runs, "--out", tmp_path / "report", "--resamples", "200"]
+    for a, b in pairs:
+        cmd += ["--compare", f"pqn_hadamax_{a}", f"pqn_hadamax_{b}"]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+
+    def by_hand(a, b):
+        x, y = finals[a][0], finals[b][0]
+        return sum((i > j) + 0.5 * (i == j) for i in x for j in y) / (len(x) * len(y))
+
+    assert [by_hand(*pair) for pair in pairs] == [6 / 9, 1.0, 4 / 9]
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    listed = summary["probabilities_of_improvement"]
+    assert [(e["a"], e["b"]) for e in listed] == [(f"pqn_hadamax_{a}", f"pqn_hadamax_{b}") for a, b in pairs]
+    for est, pair in zip(listed, pairs):
+        assert est["probability"] == pytest.approx(by_hand(*pair)) and est["num_games"] == 1
+        assert est["ci"][0] <= est["probability"] <= est["ci"][1]
+        line = f"P(pqn_hadamax_{pair[0]} > pqn_hadamax_{pair[1]}) = {by_hand(*pair):.2f} ["
+        assert line in out, line
+    assert summary["probability_of_improvement"] == listed[0]
+    for a, b in pairs:
+        assert is_png(tmp_path / "report" / f"probability_of_improvement_pqn_hadamax_{a}_vs_pqn_hadamax_{b}.png")
+    assert is_png(tmp_path / "report" / "probabilities_of_improvement.png")
+    assert is_png(tmp_path / "report" / "learning_curves.png")
+    bad = subprocess.run([*cmd[:3], "--compare", "pqn_hadamax_hadamax", "nobody"], capture_output=True, text=True)
+    assert bad.returncode == 1 and bad.stderr.splitlines()[-1].startswith(
+        "--compare pqn_hadamax_hadamax nobody: agents"
+    )

@@ -153,7 +153,9 @@ def test_cli_on_paper_csv_writes_plots_and_json(tmp_path):
     assert ar.read_scores_csv(tmp_path / "t.csv") == ar.read_scores_csv(TOOLS / "paper_200M_scores.csv")
 
 
-def write_fake_tb_run(root: Path, env_id, seed, encoder, points, eval_points=None, total=1000, script="pqn_hadamax.py"):
+def write_fake_tb_run(
+    root: Path, env_id, seed, encoder, points, eval_points=None, total=1000, script="pqn_hadamax.py", **switches
+):
     """A run folder as the training scripts write it, through torch's SummaryWriter."""
     from torch.utils.tensorboard import SummaryWriter
 
@@ -173,6 +175,7 @@ def write_fake_tb_run(root: Path, env_id, seed, encoder, points, eval_points=Non
         "encoder": encoder,
         "total_timesteps": total,
         "script": script,
+        **switches,  # ablation switches (maxpool, hadamard, activation, depth) as args.json holds them
     }
     (root / name / "args.json").write_text(json.dumps(args))
 

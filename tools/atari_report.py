@@ -42,7 +42,8 @@ them): each of median, mean, IQM, Atari-10 and Atari-3 is printed with its 95% i
 - An agent with one run per game (a CSV of means, like the paper's table) has none: every resample is
   the data itself, so the interval would be the point; it is reported as n/a (no brackets, null in
   summary.json). Games with one run among games with several simply contribute no spread.
-- Probability of improvement P(A > B), A, B from --compare, else the first two agents: for each game m
+- Probability of improvement P(A > B), A, B from --compare, else the first two agents (--compare may be
+  repeated: each pair gets its line and its plots, and probabilities_of_improvement.png shows all): for each game m
   both have (with random/human scores), P(A_m > B_m) = the mean over all N x K pairs (i, j) of their
   runs of [a_i > b_j] + 0.5 [a_i == b_j] (Mann-Whitney U / NK); P(A > B) is the mean over those games.
   Its interval: the same percentile bootstrap, A's and B's runs resampled independently within each game.
@@ -53,9 +54,12 @@ Plots and files written by --out DIR:
   at most 8), one line per agent.
 - intervals.png: one panel per metric (those some agent has), one row per agent: the point estimate (|)
   and its 95% interval (bar).
-- probability_of_improvement_A_vs_B.png: P(A > B) and its interval on [0, 1], 0.5 dashed.
+- probability_of_improvement_A_vs_B.png: P(A > B) and its interval on [0, 1], 0.5 dashed; with several
+  --compare pairs, probabilities_of_improvement.png: every pair's, one row each, in their order.
 - improvement_A_vs_B.png: per-game improvement of A over B, 100 * (Z_A - Z_B) / |Z_B| percent
   (|Z_B| floored at 0.01), sorted, on a symlog axis; A, B from --compare, else the first two agents.
+- Agents of a runs folder are `{exp_name}_{encoder}`, Hadamax with the ablation switches that differ from
+  its defaults appended (`pqn_hadamax_hadamax-no-maxpool`, `-no-hadamard`, `-relu`, `-depth5`).
 - learning_curves.png (runs folders only): one panel per game, every agent on it, return (Z when the
   game has random/human scores, raw otherwise) against agent steps, the mean over seeds; band = the 95%
   bootstrap interval of that mean over seeds at each step bin (seeds resampled with replacement,
@@ -567,7 +571,7 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
     parts = run_dir.name.split("__")  # {env}__{exp_name}__{seed}__{time}, the fallback without args.json
     env_id = args.get("env_id", parts[0])
     exp_name = args.get("exp_name", parts[1] if len(parts) > 1 else run_dir.name)
-    encoder = args.get("encoder")
+    encoder = encoder_label(args)
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})  # 0 = keep every point
     acc.Reload()
     tags = acc.Tags()["scalars"]
@@ -626,6 +630,22 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
         "steps": steps,
         "values": values,
     }
+
+
+def encoder_label(args: dict) -> str | None:
+    """A run's encoder as its label names it: Hadamax with each ablation switch that differs from the default
+    appended (`hadamax-no-maxpool`, `hadamax-no-hadamard`, `hadamax-relu`, `hadamax-depth5`), so that the
+    ablations of one script are agents of their own; other encoders by their name."""
+    encoder = args.get("encoder")
+    if encoder != "hadamax":
+        return encoder
+    switches = [
+        "no-maxpool" if args.get("maxpool") is False else "",
+        "no-hadamard" if args.get("hadamard") is False else "",
+        "relu" if args.get("activation") == "relu" else "",
+        f"depth{args['depth']}" if args.get("depth", 3) != 3 else "",
+    ]
+    return "-".join([encoder, *filter(None, switches)])
 
 
 def run_commits(run_dir: Path, args: dict) -> list[str]:
@@ -819,19 +839,23 @@ def plot_intervals(summary: dict[str, dict], intervals: dict[str, dict], path: P
     plt.close(fig)
 
 
-def plot_improvement_probability(est: dict, path: Path) -> None:
-    """P(A > B) with its 95% interval on [0, 1], 0.5 (no difference) dashed."""
+def plot_improvement_probabilities(ests: list[dict], path: Path) -> None:
+    """P(A > B) of each pair, top to bottom in order, with its 95% interval on [0, 1], 0.5 (no difference)
+    dashed."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5, 1.6))
-    if est["ci"]:
-        ax.hlines(0, *est["ci"], color="C0", lw=8, alpha=0.5, label="95% interval")
-    ax.plot([est["probability"]], [0], "|", color="black", ms=18, mew=2)
+    fig, ax = plt.subplots(figsize=(6, 1.0 + 0.6 * len(ests)))
+    for row, est in enumerate(ests):
+        if est["ci"]:
+            ax.hlines(row, *est["ci"], color="C0", lw=8, alpha=0.5)
+        ax.plot([est["probability"]], [row], "|", color="black", ms=18, mew=2)
     ax.axvline(0.5, ls="--", lw=0.8, color="gray")
+    games = sorted({est["num_games"] for est in ests})
     ax.set(
         xlim=(0, 1),
-        yticks=[0],
-        yticklabels=[f"P({est['a']} > {est['b']})"],
-        xlabel=f"probability of improvement ({est['num_games']} games)",
+        ylim=(len(ests) - 0.5, -0.5),
+        yticks=range(len(ests)),
+        yticklabels=[f"P({est['a']} > {est['b']})" for est in ests],
+        xlabel=f"probability of improvement ({', '.join(map(str, games))} games; bars: 95% intervals)",
     )
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
@@ -940,8 +964,10 @@ def main(argv=None) -> None:
     p.add_argument(
         "--compare",
         nargs=2,
+        action="append",
         metavar=("A", "B"),
-        help="agents for the per-game improvement plot (default: the first two)",
+        help="agents for P(A > B) and the per-game improvement plot (default: the first two); repeat it for "
+        "more pairs, each with its line, its plots and one plot of all",
     )
     p.add_argument("--csv-out", type=Path, help="write the per-game table (mean over seeds) as CSV")
     p.add_argument(
@@ -989,14 +1015,16 @@ def main(argv=None) -> None:
     summary = aggregate(scores)
     intervals = interval_estimates(scores, args.resamples, args.bootstrap_seed)
     z = normalized(scores)
-    pair = args.compare or [a for a in z if z[a]][:2]
-    if args.compare and not all(z.get(a) for a in pair):
-        raise SystemExit(f"--compare: agents with normalized scores are {[a for a in z if z[a]]}")
-    poi = improvement_estimate(scores, *pair, args.resamples, args.bootstrap_seed) if len(pair) == 2 else None
+    pairs = args.compare or [[a for a in z if z[a]][:2]]
+    for pair in args.compare or []:
+        if not all(z.get(a) for a in pair):
+            raise SystemExit(f"--compare {' '.join(pair)}: agents with normalized scores are {[a for a in z if z[a]]}")
+    pairs = [pair for pair in pairs if len(pair) == 2]
+    pois = [improvement_estimate(scores, *pair, args.resamples, args.bootstrap_seed) for pair in pairs]
     game_intervals = per_game_intervals(scores, args.resamples, args.bootstrap_seed)
     print(report_text(scores, summary, intervals, game_intervals))
     print("\n" + intervals_note(summary, intervals, args.resamples, args.bootstrap_seed))
-    if poi:
+    for poi in pois:
         print(improvement_line(poi))
     if args.csv_out:
         write_scores_csv(scores, args.csv_out)
@@ -1016,7 +1044,8 @@ def main(argv=None) -> None:
                 "seed": args.bootstrap_seed,
                 "resampling": "stratified: the runs of each game, with replacement",
             },
-            "probability_of_improvement": poi,
+            "probability_of_improvement": pois[0] if pois else None,  # the first pair's
+            "probabilities_of_improvement": pois,  # every pair's, in the order of --compare
             "normalized": z,
             "raw_mean": per_game_means(scores),
             "per_game": {
@@ -1044,10 +1073,14 @@ def main(argv=None) -> None:
         if any(z.values()):
             plot_profile(z, args.out / "score_profile.png")
             plot_intervals({a: s for a, s in summary.items() if s["num_games"]}, intervals, args.out / "intervals.png")
-        if len(pair) == 2:
-            plot_improvement(z, *pair, args.out / f"improvement_{pair[0]}_vs_{pair[1]}.png")
+        for (a, b), poi in zip(pairs, pois):
+            plot_improvement(z, a, b, args.out / f"improvement_{a}_vs_{b}.png")
             if poi["probability"] is not None:
-                plot_improvement_probability(poi, args.out / f"probability_of_improvement_{pair[0]}_vs_{pair[1]}.png")
+                plot_improvement_probabilities([poi], args.out / f"probability_of_improvement_{a}_vs_{b}.png")
+        if len([poi for poi in pois if poi["probability"] is not None]) > 1:
+            plot_improvement_probabilities(
+                [poi for poi in pois if poi["probability"] is not None], args.out / "probabilities_of_improvement.png"
+            )
         if runs:
             plot_curves(
                 runs, args.out / "learning_curves.png", raw=args.raw, resamples=args.resamples, seed=args.bootstrap_seed
