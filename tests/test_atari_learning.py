@@ -45,18 +45,7 @@ def test_nature_pqn_learns_breakout_in_500k_steps(request, tmp_path):
         request,
         tmp_path,
         "pqn_hadamax.py",
-        [
-            "--env-id",
-            "Breakout-v5",
-            "--encoder",
-            "nature",
-            "--precision",
-            "bf16",
-            "--total-timesteps",
-            "500000",
-            "--exp-name",
-            "pqn_500k",
-        ],
+        ("--env-id Breakout-v5 --encoder nature --precision bf16 --total-timesteps 500000 --exp-name pqn_500k").split(),
         hours=1,
     )
     # measured (seed 1): 6.4 over the last 100 training games, 9.9 over the 10 greedy games of the final
@@ -73,18 +62,7 @@ def test_nature_pqn_learns_pong_in_2m_steps(request, tmp_path):
         request,
         tmp_path,
         "pqn_hadamax.py",
-        [
-            "--env-id",
-            "Pong-v5",
-            "--encoder",
-            "nature",
-            "--precision",
-            "bf16",
-            "--total-timesteps",
-            "2000000",
-            "--exp-name",
-            "pqn_2M",
-        ],
+        ("--env-id Pong-v5 --encoder nature --precision bf16 --total-timesteps 2000000 --exp-name pqn_2M").split(),
         hours=2,
     )
     # measured (seed 1): 14.8 over the last 100 training games, 18.8 over the 10 greedy games of the final
@@ -116,20 +94,10 @@ def test_nature_dqn_learns_breakout_in_300k_steps(request, tmp_path):
         request,
         tmp_path,
         "dqn_hadamax.py",
-        [
-            "--env-id",
-            "Breakout-v5",
-            "--encoder",
-            "nature",
-            "--total-timesteps",
-            "300000",
-            "--learning-starts",
-            "20000",
-            "--exploration-fraction",
-            "0.2",
-            "--exp-name",
-            "dqn_300k",
-        ],
+        (
+            "--env-id Breakout-v5 --encoder nature --total-timesteps 300000 --learning-starts"
+            " 20000 --exploration-fraction 0.2 --exp-name dqn_300k"
+        ).split(),
         hours=2,
     )
     # measured (seed 1): 20.0 over the last 100 training games, 26.2 over the 10 games of the final

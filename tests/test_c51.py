@@ -151,23 +151,10 @@ def test_help_documents_cleanrls_flags(tmp_path):
 
 
 TRAIN_TAGS = {"charts/SPS", "charts/epsilon", "losses/loss", "losses/q_values"}
-TINY_ATARI = [
-    "--no-cuda",
-    "--num-envs",
-    "2",
-    "--num-eval-envs",
-    "1",
-    "--total-timesteps",
-    "64",
-    "--learning-starts",
-    "32",
-    "--buffer-size",
-    "1000",
-    "--batch-size",
-    "4",
-    "--target-network-frequency",
-    "16",
-]
+TINY_ATARI = (
+    "--no-cuda --num-envs 2 --num-eval-envs 1 --total-timesteps 64 --learning-starts"
+    " 32 --buffer-size 1000 --batch-size 4 --target-network-frequency 16"
+).split()
 
 
 def test_atari_smoke_run_logs_the_tags(tmp_path):
@@ -198,42 +185,13 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
 # The DQN test's setting (tests/test_dqn.py) with the support on [0, 100], the discounted returns of
 # CartPole's +1 rewards, instead of a reward scale. Seeds 1 and 2: 500 and 250 (last 20 training games; at 60k
 # 499 and 473, at 30k 218 and 175).
-CARTPOLE_FLAGS = [
-    "--env-id",
-    "CartPole-v1",
-    "--num-envs",
-    "4",
-    "--total-timesteps",
-    "40000",
-    "--buffer-size",
-    "60000",
-    "--learning-starts",
-    "1000",
-    "--train-frequency",
-    "2",
-    "--target-network-frequency",
-    "256",
-    "--batch-size",
-    "64",
-    "--learning-rate",
-    "1e-3",
-    "--anneal-lr",
-    "--exploration-fraction",
-    "0.16",
-    "--end-e",
-    "0.01",
-    "--v-min",
-    "0",
-    "--v-max",
-    "100",
-    "--seed",
-    "1",
-    "--no-cuda",
-    "--num-eval-envs",
-    "4",
-    "--eval-epsilon",
-    "0",
-]  # greedy eval envs beside training
+CARTPOLE_FLAGS = (
+    "--env-id CartPole-v1 --num-envs 4 --total-timesteps 40000 --buffer-size 60000"
+    " --learning-starts 1000 --train-frequency 2 --target-network-frequency 256"
+    " --batch-size 64 --learning-rate 1e-3 --anneal-lr --exploration-fraction 0.16"
+    " --end-e 0.01 --v-min 0 --v-max 100 --seed 1 --no-cuda --num-eval-envs 4"
+    " --eval-epsilon 0"
+).split()  # greedy eval envs beside training
 
 
 @pytest.mark.slow

@@ -51,23 +51,11 @@ def test_linear_schedule():
     assert dqn.linear_schedule(1.0, 0.01, 0, 0) == 0.01
 
 
-TINY_CARTPOLE = [
-    "--env-id",
-    "CartPole-v1",
-    "--no-cuda",
-    "--total-timesteps",
-    "2000",
-    "--learning-starts",
-    "1000",
-    "--buffer-size",
-    "2000",
-    "--batch-size",
-    "16",
-    "--target-network-frequency",
-    "100",
-    "--num-eval-envs",
-    "1",
-]
+TINY_CARTPOLE = (
+    "--env-id CartPole-v1 --no-cuda --total-timesteps 2000 --learning-starts 1000"
+    " --buffer-size 2000 --batch-size 16 --target-network-frequency 100"
+    " --num-eval-envs 1"
+).split()
 
 
 def test_several_envs_give_the_same_number_of_updates(tmp_path):
@@ -101,48 +89,20 @@ def test_help_documents_cleanrls_flags(tmp_path):
     proc = run_script("dqn_hadamax.py", "--help", cwd=tmp_path, timeout=120)
     for field in dqn.Args.__dataclass_fields__:
         assert f"--{field.replace('_', '-')}" in proc.stdout
-    for flag in [
-        "--env-id",
-        "--seed",
-        "--total-timesteps",
-        "--learning-rate",
-        "--num-envs",
-        "--buffer-size",
-        "--gamma",
-        "--tau",
-        "--target-network-frequency",
-        "--batch-size",
-        "--start-e",
-        "--end-e",
-        "--exploration-fraction",
-        "--learning-starts",
-        "--train-frequency",
-        "--encoder",
-        "--hadamard",
-        "--maxpool",
-        "--activation",
-    ]:
+    for flag in (
+        "--env-id --seed --total-timesteps --learning-rate --num-envs --buffer-size"
+        " --gamma --tau --target-network-frequency --batch-size --start-e --end-e"
+        " --exploration-fraction --learning-starts --train-frequency --encoder --hadamard"
+        " --maxpool --activation"
+    ).split():
         assert flag in proc.stdout
 
 
 TRAIN_TAGS = {"charts/SPS", "charts/epsilon", "losses/td_loss", "losses/q_values"}
-TINY_ATARI = [
-    "--no-cuda",
-    "--num-envs",
-    "2",
-    "--num-eval-envs",
-    "1",
-    "--total-timesteps",
-    "64",
-    "--learning-starts",
-    "32",
-    "--buffer-size",
-    "1000",
-    "--batch-size",
-    "4",
-    "--target-network-frequency",
-    "16",
-]
+TINY_ATARI = (
+    "--no-cuda --num-envs 2 --num-eval-envs 1 --total-timesteps 64 --learning-starts"
+    " 32 --buffer-size 1000 --batch-size 4 --target-network-frequency 16"
+).split()
 
 
 def test_atari_smoke_run_logs_the_tags(tmp_path):
@@ -205,40 +165,13 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
 # rather than 100; one gradient step per 2 agent steps, a hard target copy every 256 (128 gradient steps)
 # and a learning rate annealed to 0, which settles the policy (without it DQN kept swinging between ~150
 # and 500 here, seed after seed). Seeds 1 and 2: 482 and 476 (last 20 training games; at 30k: 480 and 336).
-CARTPOLE_FLAGS = [
-    "--env-id",
-    "CartPole-v1",
-    "--num-envs",
-    "4",
-    "--total-timesteps",
-    "40000",
-    "--buffer-size",
-    "60000",
-    "--learning-starts",
-    "1000",
-    "--train-frequency",
-    "2",
-    "--target-network-frequency",
-    "256",
-    "--batch-size",
-    "64",
-    "--learning-rate",
-    "1e-3",
-    "--anneal-lr",
-    "--exploration-fraction",
-    "0.16",
-    "--end-e",
-    "0.01",
-    "--reward-scale",
-    "0.1",
-    "--seed",
-    "1",
-    "--no-cuda",
-    "--num-eval-envs",
-    "4",
-    "--eval-epsilon",
-    "0",
-]  # greedy eval envs beside training
+CARTPOLE_FLAGS = (
+    "--env-id CartPole-v1 --num-envs 4 --total-timesteps 40000 --buffer-size 60000"
+    " --learning-starts 1000 --train-frequency 2 --target-network-frequency 256"
+    " --batch-size 64 --learning-rate 1e-3 --anneal-lr --exploration-fraction 0.16"
+    " --end-e 0.01 --reward-scale 0.1 --seed 1 --no-cuda --num-eval-envs 4"
+    " --eval-epsilon 0"
+).split()  # greedy eval envs beside training
 
 
 @pytest.mark.slow

@@ -26,76 +26,24 @@ def one_thread(monkeypatch):
 # Tiny CartPole runs, each with its last checkpoint at its last step (the weights --save-model writes).
 # DQN trains with --end-e 0.05 and no --eval-epsilon, so its evaluations play at 0.05.
 TINY = {
-    "pqn_hadamax.py": [
-        "--num-envs",
-        "4",
-        "--num-steps",
-        "16",
-        "--num-minibatches",
-        "4",
-        "--total-timesteps",
-        "640",
-        "--checkpoint-every",
-        "640",
-    ],
-    "dqn_hadamax.py": [
-        "--num-envs",
-        "2",
-        "--total-timesteps",
-        "600",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "600",
-        "--batch-size",
-        "16",
-        "--target-network-frequency",
-        "100",
-        "--checkpoint-every",
-        "600",
-        "--end-e",
-        "0.05",
-    ],
-    "c51_hadamax.py": [
-        "--num-envs",
-        "2",
-        "--total-timesteps",
-        "600",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "600",
-        "--batch-size",
-        "16",
-        "--n-atoms",
-        "11",
-        "--target-network-frequency",
-        "100",
-        "--checkpoint-every",
-        "600",
-    ],
-    "rainbow_hadamax.py": [
-        "--num-envs",
-        "2",
-        "--total-timesteps",
-        "600",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "600",
-        "--batch-size",
-        "16",
-        "--n-atoms",
-        "11",
-        "--v-min",
-        "0",
-        "--v-max",
-        "100",
-        "--target-network-frequency",
-        "100",
-        "--checkpoint-every",
-        "600",
-    ],
+    "pqn_hadamax.py": (
+        "--num-envs 4 --num-steps 16 --num-minibatches 4 --total-timesteps 640 --checkpoint-every 640"
+    ).split(),
+    "dqn_hadamax.py": (
+        "--num-envs 2 --total-timesteps 600 --learning-starts 200 --buffer-size 600"
+        " --batch-size 16 --target-network-frequency 100 --checkpoint-every 600 --end-e"
+        " 0.05"
+    ).split(),
+    "c51_hadamax.py": (
+        "--num-envs 2 --total-timesteps 600 --learning-starts 200 --buffer-size 600"
+        " --batch-size 16 --n-atoms 11 --target-network-frequency 100 --checkpoint-every"
+        " 600"
+    ).split(),
+    "rainbow_hadamax.py": (
+        "--num-envs 2 --total-timesteps 600 --learning-starts 200 --buffer-size 600"
+        " --batch-size 16 --n-atoms 11 --v-min 0 --v-max 100 --target-network-frequency"
+        " 100 --checkpoint-every 600"
+    ).split(),
 }
 EVAL_EPSILON = {"pqn_hadamax.py": 0.0, "dqn_hadamax.py": 0.05, "c51_hadamax.py": 0.01, "rainbow_hadamax.py": 0.01}
 

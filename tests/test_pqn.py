@@ -99,30 +99,12 @@ def test_help_documents_every_flag(tmp_path):
     proc = run_script("pqn_hadamax.py", "--help", cwd=tmp_path, timeout=120)
     for field in pqn.Args.__dataclass_fields__:
         assert f"--{field.replace('_', '-')}" in proc.stdout
-    for flag in [
-        "--env-id",
-        "--seed",
-        "--total-timesteps",
-        "--num-envs",
-        "--num-steps",
-        "--num-minibatches",
-        "--update-epochs",
-        "--learning-rate",
-        "--anneal-lr",
-        "--gamma",
-        "--q-lambda",
-        "--start-e",
-        "--end-e",
-        "--exploration-fraction",
-        "--max-grad-norm",
-        "--cuda",
-        "--torch-deterministic",
-        "--track",
-        "--wandb-project-name",
-        "--capture-video",
-        "--save-model",
-        "--encoder",
-    ]:
+    for flag in (
+        "--env-id --seed --total-timesteps --num-envs --num-steps --num-minibatches"
+        " --update-epochs --learning-rate --anneal-lr --gamma --q-lambda --start-e"
+        " --end-e --exploration-fraction --max-grad-norm --cuda --torch-deterministic"
+        " --track --wandb-project-name --capture-video --save-model --encoder"
+    ).split():
         assert flag in proc.stdout
 
 
@@ -222,31 +204,11 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
 
 
 # The published PQN CartPole setting (SPEC 2) on the Hadamard MLP.
-CARTPOLE_FLAGS = [
-    "--env-id",
-    "CartPole-v1",
-    "--num-envs",
-    "32",
-    "--num-steps",
-    "64",
-    "--update-epochs",
-    "4",
-    "--num-minibatches",
-    "16",
-    "--learning-rate",
-    "1e-4",
-    "--q-lambda",
-    "0.95",
-    "--end-e",
-    "0.2",
-    "--exploration-fraction",
-    "0.2",
-    "--total-timesteps",
-    "300000",
-    "--seed",
-    "1",
-    "--no-cuda",
-]
+CARTPOLE_FLAGS = (
+    "--env-id CartPole-v1 --num-envs 32 --num-steps 64 --update-epochs 4"
+    " --num-minibatches 16 --learning-rate 1e-4 --q-lambda 0.95 --end-e 0.2"
+    " --exploration-fraction 0.2 --total-timesteps 300000 --seed 1 --no-cuda"
+).split()
 
 
 @pytest.mark.slow

@@ -969,48 +969,20 @@ def test_help_documents_every_flag(tmp_path):
     proc = run_script("rainbow_hadamax.py", "--help", cwd=tmp_path, timeout=120)
     for field in rb.Args.__dataclass_fields__:
         assert f"--{field.replace('_', '-')}" in proc.stdout
-    for flag in [
-        "--env-id",
-        "--seed",
-        "--total-timesteps",
-        "--learning-rate",
-        "--num-envs",
-        "--buffer-size",
-        "--gamma",
-        "--tau",
-        "--target-network-frequency",
-        "--batch-size",
-        "--learning-starts",
-        "--train-frequency",
-        "--n-step",
-        "--prioritized-replay-alpha",
-        "--prioritized-replay-beta",
-        "--prioritized-replay-eps",
-        "--n-atoms",
-        "--v-min",
-        "--v-max",
-    ]:
+    for flag in (
+        "--env-id --seed --total-timesteps --learning-rate --num-envs --buffer-size"
+        " --gamma --tau --target-network-frequency --batch-size --learning-starts"
+        " --train-frequency --n-step --prioritized-replay-alpha --prioritized-replay-beta"
+        " --prioritized-replay-eps --n-atoms --v-min --v-max"
+    ).split():
         assert flag in proc.stdout
 
 
 TRAIN_TAGS = {"charts/SPS", "charts/beta", "losses/loss", "losses/q_values"}
-SMOKE = [
-    "--env-id",
-    "Pong-v5",
-    "--no-cuda",
-    "--num-envs",
-    "2",
-    "--num-eval-envs",
-    "1",
-    "--total-timesteps",
-    "64",
-    "--learning-starts",
-    "32",
-    "--buffer-size",
-    "1000",
-    "--batch-size",
-    "4",
-]
+SMOKE = (
+    "--env-id Pong-v5 --no-cuda --num-envs 2 --num-eval-envs 1 --total-timesteps 64"
+    " --learning-starts 32 --buffer-size 1000 --batch-size 4"
+).split()
 
 
 def test_atari_smoke_run_logs_the_tags(tmp_path):
@@ -1113,33 +1085,12 @@ def test_script_runs_alone_in_an_empty_folder(tmp_path):
 
 # CartPole-v1 on the Hadamard MLP. Discounted returns reach 1 / (1 - 0.99) = 100, hence the support [0, 100];
 # the rest is scaled down from Atari's defaults to a 30k-step task.
-CARTPOLE_FLAGS = [
-    "--env-id",
-    "CartPole-v1",
-    "--seed",
-    "1",
-    "--no-cuda",
-    "--total-timesteps",
-    "20000",
-    "--learning-starts",
-    "1000",
-    "--train-frequency",
-    "2",
-    "--target-network-frequency",
-    "500",
-    "--learning-rate",
-    "1e-3",
-    "--v-min",
-    "0",
-    "--v-max",
-    "100",
-    "--buffer-size",
-    "20000",
-    "--num-eval-envs",
-    "4",
-    "--eval-epsilon",
-    "0",
-]  # greedy eval envs beside training
+CARTPOLE_FLAGS = (
+    "--env-id CartPole-v1 --seed 1 --no-cuda --total-timesteps 20000"
+    " --learning-starts 1000 --train-frequency 2 --target-network-frequency 500"
+    " --learning-rate 1e-3 --v-min 0 --v-max 100 --buffer-size 20000 --num-eval-envs"
+    " 4 --eval-epsilon 0"
+).split()  # greedy eval envs beside training
 
 
 @pytest.mark.slow
@@ -1160,34 +1111,12 @@ def test_rainbow_learns_cartpole(tmp_path, monkeypatch):
 # --------------------------------------------------------------------------------------------------
 # Checkpoints, resume, divergence, determinism, representation tracking (as the other scripts)
 # --------------------------------------------------------------------------------------------------
-RESUMABLE = [
-    "--env-id",
-    "CartPole-v1",
-    "--num-envs",
-    "2",
-    "--num-eval-envs",
-    "1",
-    "--total-timesteps",
-    "2000",
-    "--learning-starts",
-    "200",
-    "--buffer-size",
-    "1000",
-    "--batch-size",
-    "16",
-    "--n-atoms",
-    "11",
-    "--v-min",
-    "0",
-    "--v-max",
-    "100",
-    "--target-network-frequency",
-    "100",
-    "--checkpoint-every",
-    "500",
-    "--no-cuda",
-    "--torch-deterministic",
-]
+RESUMABLE = (
+    "--env-id CartPole-v1 --num-envs 2 --num-eval-envs 1 --total-timesteps 2000"
+    " --learning-starts 200 --buffer-size 1000 --batch-size 16 --n-atoms 11 --v-min 0"
+    " --v-max 100 --target-network-frequency 100 --checkpoint-every 500 --no-cuda"
+    " --torch-deterministic"
+).split()
 
 
 def test_a_killed_run_resumes_to_the_same_weights_and_replay_memory(tmp_path):

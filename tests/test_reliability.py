@@ -71,94 +71,27 @@ def test_rng_states_round_trip():
 
 # Per-script runs for the kill-and-resume test: small CartPole runs with several checkpoints.
 RESUMABLE = {
-    "pqn_hadamax.py": [
-        "--env-id",
-        "CartPole-v1",
-        "--num-envs",
-        "4",
-        "--num-steps",
-        "16",
-        "--num-minibatches",
-        "4",
-        "--total-timesteps",
-        "1280",
-        "--checkpoint-every",
-        "320",
-        "--exploration-fraction",
-        "0.5",
-    ],
-    "dqn_hadamax.py": [
-        "--env-id",
-        "CartPole-v1",
-        "--num-envs",
-        "2",
-        "--num-eval-envs",
-        "1",
-        "--total-timesteps",
-        "2000",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "1000",
-        "--batch-size",
-        "16",
-        "--target-network-frequency",
-        "100",
-        "--checkpoint-every",
-        "500",
-        "--exploration-fraction",
-        "0.2",
-    ],
-    "c51_hadamax.py": [
-        "--env-id",
-        "CartPole-v1",
-        "--num-envs",
-        "2",
-        "--num-eval-envs",
-        "1",
-        "--total-timesteps",
-        "2000",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "1000",
-        "--batch-size",
-        "16",
-        "--n-atoms",
-        "11",
-        "--target-network-frequency",
-        "100",
-        "--checkpoint-every",
-        "500",
-        "--exploration-fraction",
-        "0.2",
-    ],
-    "rainbow_hadamax.py": [
-        "--env-id",
-        "CartPole-v1",
-        "--num-envs",
-        "2",
-        "--num-eval-envs",
-        "1",
-        "--total-timesteps",
-        "2000",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "1000",
-        "--batch-size",
-        "16",
-        "--n-atoms",
-        "11",
-        "--v-min",
-        "0",
-        "--v-max",
-        "100",
-        "--target-network-frequency",
-        "100",
-        "--checkpoint-every",
-        "500",
-    ],
+    "pqn_hadamax.py": (
+        "--env-id CartPole-v1 --num-envs 4 --num-steps 16 --num-minibatches 4"
+        " --total-timesteps 1280 --checkpoint-every 320 --exploration-fraction 0.5"
+    ).split(),
+    "dqn_hadamax.py": (
+        "--env-id CartPole-v1 --num-envs 2 --num-eval-envs 1 --total-timesteps 2000"
+        " --learning-starts 200 --buffer-size 1000 --batch-size 16"
+        " --target-network-frequency 100 --checkpoint-every 500 --exploration-fraction"
+        " 0.2"
+    ).split(),
+    "c51_hadamax.py": (
+        "--env-id CartPole-v1 --num-envs 2 --num-eval-envs 1 --total-timesteps 2000"
+        " --learning-starts 200 --buffer-size 1000 --batch-size 16 --n-atoms 11"
+        " --target-network-frequency 100 --checkpoint-every 500 --exploration-fraction"
+        " 0.2"
+    ).split(),
+    "rainbow_hadamax.py": (
+        "--env-id CartPole-v1 --num-envs 2 --num-eval-envs 1 --total-timesteps 2000"
+        " --learning-starts 200 --buffer-size 1000 --batch-size 16 --n-atoms 11 --v-min 0"
+        " --v-max 100 --target-network-frequency 100 --checkpoint-every 500"
+    ).split(),
 }
 
 
@@ -198,82 +131,25 @@ def test_a_killed_run_resumes_to_the_same_weights(tmp_path, script):
 
 # Per-script runs for the divergence test: one checkpoint, at the end (total steps = --checkpoint-every).
 DIVERGING = {
-    "pqn_hadamax.py": [
-        "--env-id",
-        "CartPole-v1",
-        "--num-envs",
-        "4",
-        "--num-steps",
-        "16",
-        "--num-minibatches",
-        "4",
-        "--checkpoint-every",
-        "640",
-        "--total-timesteps",
-        "640",
-        "--no-cuda",
-    ],
-    "dqn_hadamax.py": [
-        "--env-id",
-        "CartPole-v1",
-        "--num-envs",
-        "2",
-        "--num-eval-envs",
-        "1",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "1000",
-        "--batch-size",
-        "16",
-        "--checkpoint-every",
-        "640",
-        "--total-timesteps",
-        "640",
-        "--no-cuda",
-    ],
-    "c51_hadamax.py": [
-        "--env-id",
-        "CartPole-v1",
-        "--num-envs",
-        "2",
-        "--num-eval-envs",
-        "1",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "1000",
-        "--batch-size",
-        "16",
-        "--n-atoms",
-        "11",
-        "--checkpoint-every",
-        "640",
-        "--total-timesteps",
-        "640",
-        "--no-cuda",
-    ],
-    "rainbow_hadamax.py": [
-        "--env-id",
-        "CartPole-v1",
-        "--num-envs",
-        "2",
-        "--num-eval-envs",
-        "1",
-        "--learning-starts",
-        "200",
-        "--buffer-size",
-        "1000",
-        "--batch-size",
-        "16",
-        "--n-atoms",
-        "11",
-        "--checkpoint-every",
-        "640",
-        "--total-timesteps",
-        "640",
-        "--no-cuda",
-    ],
+    "pqn_hadamax.py": (
+        "--env-id CartPole-v1 --num-envs 4 --num-steps 16 --num-minibatches 4"
+        " --checkpoint-every 640 --total-timesteps 640 --no-cuda"
+    ).split(),
+    "dqn_hadamax.py": (
+        "--env-id CartPole-v1 --num-envs 2 --num-eval-envs 1 --learning-starts 200"
+        " --buffer-size 1000 --batch-size 16 --checkpoint-every 640 --total-timesteps 640"
+        " --no-cuda"
+    ).split(),
+    "c51_hadamax.py": (
+        "--env-id CartPole-v1 --num-envs 2 --num-eval-envs 1 --learning-starts 200"
+        " --buffer-size 1000 --batch-size 16 --n-atoms 11 --checkpoint-every 640"
+        " --total-timesteps 640 --no-cuda"
+    ).split(),
+    "rainbow_hadamax.py": (
+        "--env-id CartPole-v1 --num-envs 2 --num-eval-envs 1 --learning-starts 200"
+        " --buffer-size 1000 --batch-size 16 --n-atoms 11 --checkpoint-every 640"
+        " --total-timesteps 640 --no-cuda"
+    ).split(),
 }
 
 
@@ -441,21 +317,10 @@ def test_run_script_many_gives_what_separate_runs_give(tmp_path):
     cases = [
         ["--no-cuda", "--eval-epsilon", "1.5"],
         ["--no-such-flag"],
-        [
-            "--env-id",
-            "CartPole-v1",
-            "--no-cuda",
-            "--total-timesteps",
-            "64",
-            "--num-envs",
-            "2",
-            "--num-steps",
-            "4",
-            "--num-minibatches",
-            "1",
-            "--num-eval-envs",
-            "1",
-        ],
+        (
+            "--env-id CartPole-v1 --no-cuda --total-timesteps 64 --num-envs 2 --num-steps 4"
+            " --num-minibatches 1 --num-eval-envs 1"
+        ).split(),
     ]
     forked = run_script_many("pqn_hadamax.py", cases, tmp_path / "forked")
     for i, (flags, proc) in enumerate(zip(cases, forked)):

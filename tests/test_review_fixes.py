@@ -103,25 +103,10 @@ def test_rainbow_acting_under_no_grad_reuses_the_noisy_weights():
 def test_replay_sampling_and_actions_draw_independent_streams(tmp_path, script):
     """A run's replay sampler and its action generator are two streams spawned from the seed (both were PCG64 of
     the seed itself, one stream). A PCG64's increment never changes with draws: the checkpoint shows the streams."""
-    flags = [
-        "--env-id",
-        "CartPole-v1",
-        "--num-envs",
-        "2",
-        "--total-timesteps",
-        "400",
-        "--learning-starts",
-        "100",
-        "--buffer-size",
-        "400",
-        "--batch-size",
-        "8",
-        "--checkpoint-every",
-        "400",
-        "--no-cuda",
-        "--seed",
-        "5",
-    ]
+    flags = (
+        "--env-id CartPole-v1 --num-envs 2 --total-timesteps 400 --learning-starts 100"
+        " --buffer-size 400 --batch-size 8 --checkpoint-every 400 --no-cuda --seed 5"
+    ).split()
     if script == "c51_hadamax.py":
         flags += ["--n-atoms", "11"]
     run_script(script, *flags, cwd=tmp_path)
