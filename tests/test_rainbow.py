@@ -1147,26 +1147,14 @@ def test_a_killed_run_resumes_to_the_same_weights_and_replay_memory(tmp_path):
 
 def test_a_fresh_atari_game_after_a_resume_starts_new_episodes_in_the_memory():
     memory = make_memory(2, 50, stack=4, frame_shape=(84, 84), dtype=np.uint8)
-    rng = np.random.default_rng(0)
+    rng, no = np.random.default_rng(0), np.zeros(2, bool)
+
+    def step():
+        memory.add(rng.integers(0, 255, (2, 4, 84, 84), dtype=np.uint8), np.zeros(2), np.ones(2), no, no, None, no)
+
     for _ in range(10):
-        memory.add(
-            rng.integers(0, 255, (2, 4, 84, 84), dtype=np.uint8),
-            np.zeros(2),
-            np.ones(2),
-            np.zeros(2, bool),
-            np.zeros(2, bool),
-            None,
-            np.zeros(2, bool),
-        )
+        step()
     before = set(memory.sampleable())
     memory.start_new_episodes()  # the last n transitions per env can no longer complete: they stay out
-    memory.add(
-        rng.integers(0, 255, (2, 4, 84, 84), dtype=np.uint8),
-        np.zeros(2),
-        np.ones(2),
-        np.zeros(2, bool),
-        np.zeros(2, bool),
-        None,
-        np.zeros(2, bool),
-    )
+    step()
     assert set(memory.sampleable()) == before and (memory.history[:, 10] == 0).all()

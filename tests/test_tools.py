@@ -850,42 +850,12 @@ def test_a_request_is_checked_against_the_nodes_of_its_partition(flags, why):
 
 def test_sweep_presets_and_run_ids(tmp_path, fake_script):
     script = fake_script[0]
-    out = sweep(
-        tmp_path,
-        "--name",
-        "p",
-        "--scripts",
-        script,
-        "--games",
-        "atari10",
-        "--seeds",
-        1,
-        2,
-        3,
-        "--encoders",
-        "hadamax",
-        "nature",
-        "--dry-run",
-    ).stdout
+    grid = ["--name", "p", "--scripts", script, "--games", "atari10", "--seeds", 1, 2, 3]
+    grid += ["--encoders", "hadamax", "nature", "--dry-run"]
+    out = sweep(tmp_path, *grid).stdout
     assert "60 runs, 0 already done, 60 to run" in out
     assert "--env-id Phoenix-v5 --seed 3 --encoder nature" in out
-    out2 = sweep(
-        tmp_path,
-        "--name",
-        "p",
-        "--scripts",
-        script,
-        "--games",
-        "atari10",
-        "--seeds",
-        1,
-        2,
-        3,
-        "--encoders",
-        "hadamax",
-        "nature",
-        "--dry-run",
-    ).stdout
+    out2 = sweep(tmp_path, *grid).stdout
     assert out == out2  # deterministic run ids and order
     assert "57 runs" in sweep(tmp_path, "--name", "p", "--scripts", script, "--games", "atari57", "--dry-run").stdout
 
