@@ -446,3 +446,42 @@ def test_ablations_are_agents_of_their_own_and_several_pairs_are_compared(tmp_pa
     assert bad.returncode == 1 and bad.stderr.splitlines()[-1].startswith(
         "--compare pqn_hadamax_hadamax nobody: agents"
     )
+
+
+def test_runs_of_different_lengths_are_cut_at_one_step_and_scored_by_their_last_games(tmp_path, capsys):
+    """--max-step cuts a run's curve and its score's window; --last-games scores the mean of the last games up
+    to there (the scripts' return(100)); a final evaluation stays the run's own, with a warning."""
+    long_run = [(100 * i, float(i)) for i in range(1, 31)]  # games ending at steps 100..3000 scoring 1..30
+    write_fake_tb_run(tmp_path, "Breakout-v5", 1, "nature", long_run, total=3000, script="dqn_hadamax.py")
+    write_fake_tb_run(tmp_path, "Breakout-v5", 1, "hadamax", long_run[:20], total=2000, script="c51_hadamax.py")
+    runs = {r["label"]: r for r in ar.read_runs(tmp_path, "training", max_step=2000)}
+    assert list(runs["dqn_hadamax_nature"]["steps"]) == [100 * i for i in range(1, 21)]
+    assert runs["dqn_hadamax_nature"]["final"] == 19.0  # the 10% window: steps 1800, 1900, 2000
+    runs = {r["label"]: r for r in ar.read_runs(tmp_path, "training", max_step=2000, last_games=5)}
+    assert {label: (r["final"], r["games"]) for label, r in runs.items()} == {
+        "dqn_hadamax_nature": (18.0, 5),  # games 16..20
+        "c51_hadamax_hadamax": (18.0, 5),
+    }
+    assert ar.read_runs(tmp_path, "training", last_games=100)[0]["games"] in (20, 30)  # fewer games than asked
+    assert {r["final"] for r in ar.read_runs(tmp_path, "training", max_step=250, last_games=100)} == {1.5}
+    with pytest.raises(ValueError, match="no game"):
+        ar.read_run(next(tmp_path.iterdir()), "training", max_step=50)
+    dqn_run = next(p for p in tmp_path.iterdir() if "dqn_hadamax" in p.name)
+    (dqn_run / "eval.json").write_text(json.dumps({"episodic_returns": [7.0, 9.0]}))
+    capsys.readouterr()
+    final = ar.read_run(dqn_run, "final", max_step=2000)
+    assert (
+        final["final"] == 8.0 and "final evaluation is at step 3,000, after --max-step 2,000" in capsys.readouterr().err
+    )
+    out = subprocess.run(
+        [sys.executable, TOOLS / "atari_report.py", tmp_path, "--returns", "training", "--max-step", "2000"]
+        + ["--last-games", "5", "--resamples", "10"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert "18" in out
+    bad = subprocess.run(
+        [sys.executable, TOOLS / "atari_report.py", tmp_path, "--last-games", "0"], capture_output=True, text=True
+    )
+    assert bad.returncode == 2 and "--last-games must be 1 or more" in bad.stderr

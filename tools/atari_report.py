@@ -98,6 +98,10 @@ steps) and a warning says so: a resumed Atari run loses its games in flight, so 
 steps left after the resume ends nowhere in the last 10%, and the window before the resume scores the
 policy a little earlier on several games rather than on its last one alone. The agent label of a run is
 `{exp_name}_{encoder}` from its args.json, so one script run with two encoders gives two agents.
+Runs of different lengths at one budget: `--max-step N` cuts every run's returns (its curve and its score's
+window) after agent step N, and `--last-games K` scores each run by the mean of its last K games up to there
+instead of the 10% window (`--max-step 200000 --last-games 100 --returns training`: the scripts' return(100)
+at step 200k). A final evaluation cannot be cut: with --returns final it stays the one at the run's end.
 """
 
 from __future__ import annotations
@@ -557,8 +561,12 @@ def _not_a_purge_warning(record: logging.LogRecord) -> bool:
     return "out of order event.step" not in record.getMessage()
 
 
-def read_run(run_dir: Path, returns: str = "reference") -> dict:
-    """One TensorBoard run -> label, game, seed, final score and its return curve (of `returns`, see above)."""
+def read_run(
+    run_dir: Path, returns: str = "reference", max_step: int | None = None, last_games: int | None = None
+) -> dict:
+    """One TensorBoard run -> label, game, seed, final score and its return curve (of `returns`, see above), the
+    curve cut after agent step max_step and the score taken up to it; with last_games, the score is the mean of
+    the last that many games instead of the last 10% of steps."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     # A resumed run's new event file starts at its purge_step, which TensorBoard logs as an out-of-order
@@ -596,8 +604,21 @@ def read_run(run_dir: Path, returns: str = "reference") -> dict:
     events = acc.Scalars(tag) if tag in tags else []
     steps = np.array([e.step for e in events], dtype=float)
     values = np.array([e.value for e in events], dtype=float)
-    if returns != "final":
-        last = args.get("total_timesteps") or max(acc.Scalars(t)[-1].step for t in tags)
+    last = args.get("total_timesteps") or max(acc.Scalars(t)[-1].step for t in tags)
+    if max_step is not None:
+        steps, values = steps[steps <= max_step], values[steps <= max_step]
+        if returns == "final" and max_step < last:
+            print(
+                f"warning: {run_dir}: its final evaluation is at step {last:,}, after --max-step {max_step:,}",
+                file=sys.stderr,
+            )
+        last = min(last, max_step)
+        resumed_at = [step for step in resumed_at if step <= max_step]
+    if returns != "final" and not len(values):
+        raise ValueError(f"{run_dir}: no game of {tag} ended by step {last:,}")
+    if returns != "final" and last_games is not None:
+        final, games = float(values[-last_games:].mean()), int(min(len(values), last_games))
+    elif returns != "final":
         window = steps >= (1 - FINAL_FRACTION) * last
         if not window.any():
             # A resume loses the games in flight: a game longer than the steps left after it ends nowhere in
@@ -724,14 +745,16 @@ def resume_steps(run_dir: Path) -> list[int]:
     return steps
 
 
-def read_runs(root: Path, returns: str = "reference") -> list[dict]:
+def read_runs(
+    root: Path, returns: str = "reference", max_step: int | None = None, last_games: int | None = None
+) -> list[dict]:
     run_dirs = sorted({p.parent for p in Path(root).rglob("events.out.tfevents.*")})
     if not run_dirs:
         raise SystemExit(f"no TensorBoard event files under {root}")
     runs = []
     for d in run_dirs:
         try:
-            runs.append(read_run(d, returns))
+            runs.append(read_run(d, returns, max_step, last_games))
         except ValueError as e:  # e.g. a run still in its first episodes
             print(f"warning: skipped {e}", file=sys.stderr)
     return runs
@@ -994,6 +1017,18 @@ def main(argv=None) -> None:
         help=f"seed of the bootstrap's random draws (default {BOOTSTRAP_SEED}: the same report each time)",
     )
     p.add_argument(
+        "--max-step",
+        type=int,
+        help="runs folders: cut every run's returns after this agent step, and score it up to there (a budget shared "
+        "by runs of different lengths; a final evaluation stays the one at the run's end, with a warning)",
+    )
+    p.add_argument(
+        "--last-games",
+        type=int,
+        help="runs folders: score a run by the mean of its last N games (up to --max-step) instead of the last 10%% "
+        "of its steps (the scripts' return(100) progress figure with 100)",
+    )
+    p.add_argument(
         "--csv-runs-out",
         type=Path,
         help="write the per-run table (one row per game and seed: game,seed,agents...) as CSV",
@@ -1001,9 +1036,13 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if args.resamples < 1:
         p.error("--resamples must be 1 or more")
+    if args.max_step is not None and args.max_step < 1 or args.last_games is not None and args.last_games < 1:
+        p.error("--max-step and --last-games must be 1 or more")
+    if (args.max_step or args.last_games) and not args.source.is_dir():
+        p.error("--max-step and --last-games read TensorBoard runs: give a runs folder, not a scores CSV")
 
     if args.source.is_dir():
-        runs = read_runs(args.source, args.returns)
+        runs = read_runs(args.source, args.returns, args.max_step, args.last_games)
         if not runs:
             raise SystemExit(f"no run under {args.source} could be scored (--returns {args.returns})")
         scores = runs_to_scores(runs)
