@@ -485,3 +485,21 @@ def test_runs_of_different_lengths_are_cut_at_one_step_and_scored_by_their_last_
         [sys.executable, TOOLS / "atari_report.py", tmp_path, "--last-games", "0"], capture_output=True, text=True
     )
     assert bad.returncode == 2 and "--last-games must be 1 or more" in bad.stderr
+
+
+def test_several_runs_folders_are_read_as_one(tmp_path):
+    """Runs kept in two results folders (two sweeps) make one report; a CSV goes alone."""
+    first, second = tmp_path / "dqn", tmp_path / "c51"
+    first.mkdir(), second.mkdir()
+    write_fake_tb_run(first, "Breakout-v5", 1, "nature", [(900, 3.0), (1000, 5.0)], script="dqn_hadamax.py")
+    write_fake_tb_run(second, "Breakout-v5", 1, "nature", [(950, 9.0)], script="c51_hadamax.py")
+    out = tmp_path / "report"
+    cmd = [sys.executable, TOOLS / "atari_report.py", first, second, "--returns", "training", "--resamples", "10"]
+    subprocess.run(cmd + ["--out", out], capture_output=True, text=True, check=True)
+    runs = json.loads((out / "summary.json").read_text())["runs"]
+    assert {(r["agent"], r["score"]) for r in runs} == {("dqn_hadamax_nature", 4.0), ("c51_hadamax_nature", 9.0)}
+    assert is_png(out / "learning_curves.png")
+    csv = tmp_path / "scores.csv"
+    csv.write_text("game,a\nBreakout,3\n")
+    bad = subprocess.run(cmd[:2] + [csv, first], capture_output=True, text=True)
+    assert bad.returncode == 2 and "one scores CSV, or one or more folders" in bad.stderr

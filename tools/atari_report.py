@@ -2,7 +2,7 @@
 the probability of improvement and plots.
 
     python tools/atari_report.py SCORES.csv [--out DIR] [--compare A B] [--csv-out FILE] [--resamples N]
-    python tools/atari_report.py RUNS_DIR   [--out DIR] [--compare A B] [--csv-out FILE] [--returns final]
+    python tools/atari_report.py RUNS_DIR [RUNS_DIR ...] [--out DIR] [--compare A B] [--csv-out FILE] [--returns final]
 
 SCORES.csv has one row per game and one column per agent (raw game scores; an empty cell means the
 agent has no score for that game), e.g. `tools/paper_200M_scores.csv`. With a second column named
@@ -12,7 +12,7 @@ paired by them). `--csv-runs-out FILE` writes this format from a runs folder, a 
 of their seeds (the seed column holds a row's seed where all its runs share it, else the row's index).
 RUNS_DIR is any folder containing TensorBoard runs written by the training scripts
 (`runs/{env}__{exp_name}__{seed}__{time}/` with an `args.json` beside the event file); it is searched
-recursively, so a sweep folder works too.
+recursively, so a sweep folder works too; several folders give the runs of all of them.
 
 Metrics (paper appendix, SPEC section 4), per agent:
 - Z = (score - random) / (human - random) with this folder's `atari57_random_human.csv`. A game's
@@ -982,7 +982,9 @@ def plot_curves(
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("source", type=Path, help="scores CSV (game x agent) or a folder of TensorBoard runs")
+    p.add_argument(
+        "source", type=Path, nargs="+", help="a scores CSV (game x agent), or folders of TensorBoard runs (their union)"
+    )
     p.add_argument("--out", type=Path, help="write summary.json and PNG plots into this folder")
     p.add_argument(
         "--compare",
@@ -1038,19 +1040,23 @@ def main(argv=None) -> None:
         p.error("--resamples must be 1 or more")
     if args.max_step is not None and args.max_step < 1 or args.last_games is not None and args.last_games < 1:
         p.error("--max-step and --last-games must be 1 or more")
-    if (args.max_step or args.last_games) and not args.source.is_dir():
+    folders = all(source.is_dir() for source in args.source)
+    if not folders and len(args.source) > 1:
+        p.error("give one scores CSV, or one or more folders of TensorBoard runs")
+    if (args.max_step or args.last_games) and not folders:
         p.error("--max-step and --last-games read TensorBoard runs: give a runs folder, not a scores CSV")
 
-    if args.source.is_dir():
-        runs = read_runs(args.source, args.returns, args.max_step, args.last_games)
+    if folders:
+        runs = [r for source in args.source for r in read_runs(source, args.returns, args.max_step, args.last_games)]
         if not runs:
-            raise SystemExit(f"no run under {args.source} could be scored (--returns {args.returns})")
+            where = ", ".join(map(str, args.source))
+            raise SystemExit(f"no run under {where} could be scored (--returns {args.returns})")
         scores = runs_to_scores(runs)
         print(returns_line(runs) + "\n")
         if warning := commits_line(runs):
             print(warning + "\n")
     else:
-        runs, scores = [], read_scores_csv(args.source)
+        runs, scores = [], read_scores_csv(args.source[0])
     summary = aggregate(scores)
     intervals = interval_estimates(scores, args.resamples, args.bootstrap_seed)
     z = normalized(scores)
