@@ -503,3 +503,37 @@ def test_several_runs_folders_are_read_as_one(tmp_path):
     csv.write_text("game,a\nBreakout,3\n")
     bad = subprocess.run(cmd[:2] + [csv, first], capture_output=True, text=True)
     assert bad.returncode == 2 and "one scores CSV, or one or more folders" in bad.stderr
+
+
+def test_the_dqn_family_table_is_the_report_of_the_committed_runs():
+    """docs/results.md's DQN-family table at 200k steps says what the committed Breakout runs hold: the mean of
+    the last 100 training games that ended by step 200k (atari_report's --max-step 200000 --last-games 100) and
+    the mean of the final evaluation's games (their number beside it), to the printed precision; a row that
+    names no number says the run was not made, and there is then no committed run of that script and encoder."""
+    lines = (REPO / "docs/results.md").read_text().splitlines()
+    start = lines.index(
+        "| script | encoder | last 100 training games at 200k | final evaluation | wall time | machine, load |"
+    )
+    rows = {}
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        rows[(cells[0].strip("`"), cells[1].split()[0])] = cells[2:]
+    assert len(rows) == 6
+    runs = [
+        r
+        for folder in ("breakout_dqn_300k", "breakout_200k")
+        for r in ar.read_runs(REPO / "results/runs" / folder, "training", max_step=200_000, last_games=100)
+    ]
+    made = set()
+    for r in runs:
+        args = json.loads((Path(r["path"]) / "args.json").read_text())
+        key = (args["script"], args["encoder"])
+        made.add(key)
+        training_cell, final_cell = rows[key][:2]
+        assert r["games"] == 100 and float(training_cell) == round(r["final"], 1), key
+        final = ar.read_run(Path(r["path"]), "final")
+        assert final_cell.startswith(f"{final['final']:.1f} ({final['games']} games"), key
+    for key, cells in rows.items():
+        assert (key in made) == (cells[0] != "not run"), key
