@@ -104,3 +104,24 @@ def test_nature_dqn_learns_breakout_in_300k_steps(request, tmp_path):
     # evaluation (epsilon 0.01); random play scores 1.7
     assert np.mean(returns["charts/episodic_return"][-100:]) >= 10
     assert np.mean(returns["eval/final_episodic_return"]) >= 13
+
+
+def test_nature_c51_learns_breakout_in_100k_steps_with_dqns_target_period_and_optimizer(request, tmp_path):
+    """About 35 minutes. CleanRL's C51 and network with DQN's target period (1,000 steps) and optimizer (1e-4,
+    Adam epsilon 1e-8): with CleanRL's own C51 settings (10,000 steps, 2.5e-4, 0.01/32) the same run plays as
+    random play does at 100k steps (1.7) and still at 200k (2.1), so only these settings give a threshold that
+    tells a learning C51 from a broken one at this budget (docs/results.md, the DQN family at 200k)."""
+    returns = atari_run(
+        request,
+        tmp_path,
+        "c51_hadamax.py",
+        (
+            "--env-id Breakout-v5 --encoder nature --total-timesteps 100000 --learning-starts 20000"
+            " --exploration-fraction 0.6 --target-network-frequency 1000 --learning-rate 1e-4 --adam-eps 1e-8"
+            " --exp-name c51_100k_target1000_dqn_adam"
+        ).split(),
+        hours=2,
+    )
+    # measured (seed 1): 3.59 over the last 100 training games (DQN 3.9 at the same step); random play scores
+    # 1.7 and the run with C51's own settings 1.68, so the threshold sits between them
+    assert np.mean(returns["charts/episodic_return"][-100:]) >= 2.5
