@@ -604,7 +604,7 @@ def read_run(
     events = acc.Scalars(tag) if tag in tags else []
     steps = np.array([e.step for e in events], dtype=float)
     values = np.array([e.value for e in events], dtype=float)
-    last = args.get("total_timesteps") or max(acc.Scalars(t)[-1].step for t in tags)
+    last = args.get("total_timesteps") or max((acc.Scalars(t)[-1].step for t in tags), default=0)
     if max_step is not None:
         steps, values = steps[steps <= max_step], values[steps <= max_step]
         if returns == "final" and max_step < last:
