@@ -209,6 +209,9 @@ def apply_precision(precision: str, device) -> None:
 
 
 MATMUL_PROBE_S = 1.0  # the peak's matmul size is the largest that a probe says takes under this
+# Each precision's best-of stops once its timed products add up to this: at 10 s a precision the
+# worker took 26 s on a Zen 1 EPYC (AVX2 only, bf16 emulated), over --budget's PEAK_S of 20 s.
+PEAK_TIMED_S = 3.0
 
 
 def peak_matmul_size(probe_s: float, largest: int) -> int:
@@ -253,7 +256,7 @@ def worker_peak(spec, _env_id, _sizes) -> dict:
             sync(device)
             elapsed = time.perf_counter() - start
             best, timed_s = min(best, elapsed / 4), timed_s + elapsed
-            if timed_s > 10 * MATMUL_PROBE_S:
+            if timed_s > PEAK_TIMED_S:
                 break
         out[name] = 2 * n**3 / best / 1e9
     return out

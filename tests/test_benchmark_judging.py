@@ -55,6 +55,20 @@ def test_the_peak_matmul_shrinks_where_a_precision_is_emulated():
     assert speed.peak_matmul_size(2.0, 2048) == 256
 
 
+def test_the_peak_worker_times_each_precision_for_at_most_peak_timed_s(monkeypatch):
+    """On a fake clock where every timed stretch lasts one second (the 256 x 256 probe too, so the
+    products stay 256 x 256 and cheap), each precision's best-of stops at the first stretch past
+    PEAK_TIMED_S: the worker then ends within --budget's PEAK_S on a CPU whose real products are slow
+    (it took 26 s on a Zen 1 at 10 s a precision)."""
+    clock = iter(range(10_000))
+    monkeypatch.setattr(speed.time, "perf_counter", lambda: float(next(clock)))
+    peaks = speed.worker_peak({"device": "cpu"}, None, None)
+    assert set(peaks) == {"fp32", "bf16"}
+    stretches = next(clock) // 2 - 2  # two clock reads a stretch, less the two probes
+    assert stretches == 2 * (int(speed.PEAK_TIMED_S) + 1)
+    assert all(v == pytest.approx(2 * 256**3 / 0.25 / 1e9) for v in peaks.values())  # 4 products a second
+
+
 def test_peaks_that_disagree_are_named():
     (warning,) = speed.judge_conditions(PEAK, {"fp32": 40.0, "bf16": 390.0}, IDLE, IDLE, 2, 0.0)
     assert "fp32" in warning and "100 GFLOP/s before" in warning and "40 after" in warning and "60.0%" in warning
