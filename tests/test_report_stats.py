@@ -223,6 +223,13 @@ def test_per_game_interval_matches_exact_enumeration_and_is_none_for_one_run():
     assert np.quantile(exact, 0.965) <= hi <= np.quantile(exact, 0.985)
     assert ci["a"]["Breakout"] is None and ci["b"]["Pong"] == [1.0, 1.0]
     assert ar.per_game_intervals(scores, resamples=500, seed=3) == ar.per_game_intervals(scores, resamples=500, seed=3)
+    # a game's interval depends on its runs alone: not on the agent's other games or the report's other agents
+    # (50 resamples of 6 distinct runs, so that another stream of draws would move the ends)
+    many = [1.0, 2.0, 4.0, 8.0, 16.0, 32.0]
+    alone = ar.per_game_intervals({"a": {"Pong": many}}, resamples=50, seed=0)["a"]["Pong"]
+    crowded = {"c": {"Alien": [1.0, 9.0]}, "a": {"Asterix": [2.0, 3.0], "Pong": many}}
+    assert ar.per_game_intervals(crowded, resamples=50, seed=0)["a"]["Pong"] == alone
+    assert ar.per_game_intervals({"a": {"Pong": many}}, resamples=50, seed=1)["a"]["Pong"] != alone
     table = ar.per_game_table(scores, ci).splitlines()
     assert table[0] == "| game | random | human | a (runs) | b (runs) |"
     assert table[2] == "| Breakout | 1.7 | 30.5 | 5.0 (1) | - |"

@@ -326,20 +326,19 @@ def per_game_intervals(
     scores: dict[str, dict[str, list[float]]], resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED
 ) -> dict[str, dict[str, list[float] | None]]:
     """Per agent and game: the 95% percentile bootstrap interval of the mean raw score over its runs (the runs
-    resampled with replacement, from default_rng(seed), agents then games in sorted order), or None with one
-    run."""
-    rng = np.random.default_rng(seed)
+    resampled with replacement), or None with one run. Each (agent, game) draws from its own default_rng(seed),
+    so that its interval depends on its runs alone, not on which other agents or games share the report."""
     out: dict[str, dict[str, list[float] | None]] = {}
-    for agent in sorted(scores):
+    for agent, games in scores.items():
         out[agent] = {}
-        for game in sorted(scores[agent]):
-            runs = np.asarray(scores[agent][game], dtype=np.float64)
+        for game, values in games.items():
+            runs = np.asarray(values, dtype=np.float64)
             if len(runs) < 2:
                 out[agent][game] = None
                 continue
-            means = runs[rng.integers(0, len(runs), size=(resamples, len(runs)))].mean(axis=1)
-            out[agent][game] = percentile_interval(means)
-    return {a: out[a] for a in scores}
+            picks = np.random.default_rng(seed).integers(0, len(runs), size=(resamples, len(runs)))
+            out[agent][game] = percentile_interval(runs[picks].mean(axis=1))
+    return out
 
 
 def _improvement_probabilities(x: dict[str, np.ndarray], y: dict[str, np.ndarray]) -> np.ndarray:
