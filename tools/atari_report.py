@@ -970,7 +970,8 @@ def plot_curves(
         if raw or ax is axes.flat[0] or game_seeds != seeds[0]:
             ax.legend(fontsize=7)
     tags = sorted({r.get("curve_tag", r["tag"]) for r in runs if len(r["steps"])})
-    fig.suptitle(f"{', '.join(tags)} (mean over seeds, band: its 95% bootstrap interval over seeds)", fontsize=10)
+    sep = "\n" if ncols == 1 else " "  # one panel is too narrow for the title on one line
+    fig.suptitle(f"{', '.join(tags)}{sep}(mean over seeds, band: its 95% bootstrap interval over seeds)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
