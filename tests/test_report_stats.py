@@ -544,3 +544,107 @@ def test_the_dqn_family_table_is_the_report_of_the_committed_runs():
         assert final_cell.startswith(f"{final['final']:.1f} ({final['games']} games"), key
     for key, cells in rows.items():
         assert (key in made) == (cells[0] != "not run"), key
+
+
+ABLATION_AGENTS = {  # the README's and docs/results.md's names of issue 44's encoders: atari_report's labels
+    "Hadamax": "pqn_hadamax_hadamax",
+    "`--no-maxpool`": "pqn_hadamax_hadamax-no-maxpool",
+    "`--no-hadamard`": "pqn_hadamax_hadamax-no-hadamard",
+    "`--activation relu`": "pqn_hadamax_hadamax-relu",
+    "Nature CNN": "pqn_hadamax_nature",
+}
+
+
+def ablation_report(returns: str):
+    """The report docs/results.md's command makes of the Atari-3 Phoenix runs and results/runs/atari3_ablation:
+    {agent: [scores in seed order]} and {agent: the 95% interval of their mean or None}, on Phoenix."""
+    runs = [
+        r
+        for folder in ("atari3", "atari3_ablation")
+        for r in ar.read_runs(REPO / "results/runs" / folder, returns)
+        if r["game"] == "Phoenix"
+    ]
+    scores = ar.runs_to_scores(runs)
+    intervals = ar.per_game_intervals(scores)
+    return {a: s["Phoenix"] for a, s in scores.items()}, {a: i["Phoenix"] for a, i in intervals.items()}
+
+
+def test_the_readme_ablation_table_is_the_report_of_the_committed_runs():
+    """The README's ablation table (and docs/results.md's, to one decimal) is what tools/atari_report.py computes
+    from the committed Phoenix runs (its defaults: 2,000 resamples, seed 0): per encoder the number of seeds and
+    the mean greedy and training score [95% interval]; a variant not run yet has a row that says so and no
+    committed run."""
+    (finals, final_ci), (trainings, training_ci) = ablation_report("final"), ablation_report("training")
+    assert set(finals) == set(trainings) and set(finals) <= set(ABLATION_AGENTS.values())
+    # the README's table, and docs/results.md's with one more digit (its probability columns aside)
+    for page, digits in (("README.md", 0), ("docs/results.md", 1)):
+        header = "| encoder | seeds | greedy, 30 games | training, last 10% |"
+        lines = (REPO / page).read_text().splitlines()
+        start = next(i for i, line in enumerate(lines) if line.startswith(header))
+        rows = {}
+        for line in lines[start + 2 :]:
+            if not line.startswith("|"):
+                break
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            rows[cells[0]] = cells[1:4]
+        assert list(rows) == list(ABLATION_AGENTS), page
+
+        def cell(scores, ci):
+            return f"{np.mean(scores):,.{digits}f}" + (f" [{ci[0]:,.{digits}f}, {ci[1]:,.{digits}f}]" if ci else "")
+
+        for name, agent in ABLATION_AGENTS.items():
+            if agent not in finals:
+                assert rows[name] == ["0", "not run yet", ""], (page, name)
+                continue
+            assert len(finals[agent]) == len(trainings[agent]), agent
+            expected = [str(len(finals[agent])), cell(finals[agent], final_ci[agent])]
+            assert rows[name] == [*expected, cell(trainings[agent], training_ci[agent])], (page, name)
+
+
+def test_the_ablation_runs_table_is_the_committed_runs():
+    """docs/results.md's table of the ablation runs says what each run under results/runs/atari3_ablation holds,
+    to its printed precision (greedy and training score, wall time, load at start and end), and its mean rows
+    are the report's mean [95% interval] over each variant's seeds."""
+    header = "| variant | seed | final evaluation (30 games, epsilon 0) |"
+    lines = (REPO / "docs/results.md").read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(header))
+    rows, means = {}, {}
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if cells[0].endswith(", mean [95% interval]"):
+            means[cells[0].removesuffix(", mean [95% interval]")] = cells[1:4]
+        else:
+            rows[(cells[0], int(cells[1]))] = cells[2:]
+    run_dirs = sorted((REPO / "results/runs/atari3_ablation").iterdir())
+    assert run_dirs and len(rows) == len(run_dirs)
+    names = {agent: name for name, agent in ABLATION_AGENTS.items()}
+    number = lambda cell: float(cell.replace(",", ""))  # noqa: E731
+    for run_dir in run_dirs:
+        done = json.loads((run_dir / "done.json").read_text())
+        key = (names[done["label"]], done["seed"])
+        assert key in rows, f"{run_dir.name} has no row"
+        final_cell, training_cell, wall_cell, machine_load_cell = rows[key]
+        tb_run = next(p.parent for p in run_dir.rglob("events.out.tfevents.*"))
+        final = ar.read_run(tb_run, "final")
+        assert final["games"] == 30 and number(final_cell) == round(final["final"], 1), key
+        assert number(training_cell) == round(ar.read_run(tb_run, "training")["final"], 1), key
+        assert wall_cell == f"{done['wall_s'] / 3600:.1f} h", key
+        load = machine_load_cell.rsplit(", ", 1)[1]
+        assert load == f"{done['load_avg_start'][0]:.1f} / {done['load_avg_end'][0]:.1f}", key
+    (finals, final_ci), (trainings, training_ci) = ablation_report("final"), ablation_report("training")
+
+    def cell(scores, ci):
+        return f"{np.mean(scores):,.1f}" + (f" [{ci[0]:,.1f}, {ci[1]:,.1f}]" if ci else "")
+
+    variants = {names[json.loads((d / "done.json").read_text())["label"]] for d in run_dirs}
+    assert set(means) == variants
+    for name in variants:
+        agent = ABLATION_AGENTS[name]
+        seeds = sorted(s for (n, s) in rows if n == name)
+        seeds_cell = (
+            f"{seeds[0]}-{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1)) else ", ".join(map(str, seeds))
+        )
+        expected = [seeds_cell, cell(finals[agent], final_ci[agent]), cell(trainings[agent], training_ci[agent])]
+        assert means[name] == expected, name
