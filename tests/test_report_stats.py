@@ -3,6 +3,7 @@ checked against exact enumerations of every resample and hand-computed values, a
 that the Atari-3 tables (docs/results.md's of the runs, the README's of the report) hold what the committed
 runs under results/runs/atari3 do."""
 
+import functools
 import itertools
 import json
 import math
@@ -555,6 +556,7 @@ ABLATION_AGENTS = {  # the README's and docs/results.md's names of issue 44's en
 }
 
 
+@functools.cache  # both tests read the same 21 runs twice
 def ablation_report(returns: str):
     """The report docs/results.md's command makes of the Atari-3 Phoenix runs and results/runs/atari3_ablation:
     {agent: [scores in seed order]} and {agent: the 95% interval of their mean or None}, on Phoenix."""
