@@ -441,6 +441,7 @@ def main():
         if checkpoint:
             rb.start_new_episodes()
     start_step, start_time, last_print = global_step, time.time(), 0.0
+    eta_since = (start_step, start_time)  # then where learning starts: the steps before it are far faster
     for iteration in range(first_iteration, num_iterations + 1):
         # ALGO LOGIC: one epsilon-greedy step of every env, stored in the replay memory
         epsilon = linear_schedule(
@@ -504,12 +505,16 @@ def main():
                 writer.add_scalar(tag, value, global_step)
         if iteration % 100 == 0 or iteration == num_iterations:
             sps = int((global_step - start_step) / (time.time() - start_time))
+            if global_step <= args.learning_starts:
+                eta_since = (global_step, time.time())
             writer.add_scalar("charts/epsilon", epsilon, global_step)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             if time.time() - last_print > 10 or iteration == num_iterations:
                 last_print = time.time()
-                print_progress(global_step, args.total_timesteps, sps, recent_returns, f"epsilon {epsilon:.3f}")
+                print_progress(
+                    global_step, args.total_timesteps, sps, recent_returns, f"epsilon {epsilon:.3f}", eta_since
+                )
 
         if args.checkpoint_every and (crossed(global_step, n, args.checkpoint_every) or iteration == num_iterations):
             stop_if_diverged()
@@ -1292,10 +1297,24 @@ def format_duration(seconds: float) -> str:
     return (f"{days}d " if days else "") + time.strftime("%H:%M:%S", time.gmtime(rest))
 
 
-def print_progress(global_step: int, total_timesteps: int, sps: int, recent_returns: list[float], state: str):
-    """The progress line: steps, SPS, the mean return of the last 100 training games, `state`, the ETA."""
+def print_progress(
+    global_step: int,
+    total_timesteps: int,
+    sps: int,
+    recent_returns: list[float],
+    state: str,
+    eta_since: tuple[int, float] | None = None,
+):
+    """The progress line: steps, SPS, the mean return of the last 100 training games, `state`, the ETA.
+
+    The ETA runs at the rate since `eta_since` (a step and its time.time()) where given, else at `sps`: a replay
+    agent's steps before learning starts are several times faster than the rest, and would make it far too short.
+    """
     recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-    eta = (total_timesteps - global_step) / max(sps, 1)
+    rate = float(sps)
+    if eta_since is not None and global_step > eta_since[0] and time.time() > eta_since[1]:
+        rate = (global_step - eta_since[0]) / (time.time() - eta_since[1])
+    eta = (total_timesteps - global_step) / max(rate, 1.0)
     print(
         f"step {global_step:>10,}/{total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  {state}  "
         f"ETA {format_duration(eta)}",

@@ -1001,10 +1001,24 @@ def format_duration(seconds: float) -> str:
     return (f"{days}d " if days else "") + time.strftime("%H:%M:%S", time.gmtime(rest))
 
 
-def print_progress(global_step: int, total_timesteps: int, sps: int, recent_returns: list[float], state: str):
-    """The progress line: steps, SPS, the mean return of the last 100 training games, `state`, the ETA."""
+def print_progress(
+    global_step: int,
+    total_timesteps: int,
+    sps: int,
+    recent_returns: list[float],
+    state: str,
+    eta_since: tuple[int, float] | None = None,
+):
+    """The progress line: steps, SPS, the mean return of the last 100 training games, `state`, the ETA.
+
+    The ETA runs at the rate since `eta_since` (a step and its time.time()) where given, else at `sps`: a replay
+    agent's steps before learning starts are several times faster than the rest, and would make it far too short.
+    """
     recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-    eta = (total_timesteps - global_step) / max(sps, 1)
+    rate = float(sps)
+    if eta_since is not None and global_step > eta_since[0] and time.time() > eta_since[1]:
+        rate = (global_step - eta_since[0]) / (time.time() - eta_since[1])
+    eta = (total_timesteps - global_step) / max(rate, 1.0)
     print(
         f"step {global_step:>10,}/{total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  {state}  "
         f"ETA {format_duration(eta)}",

@@ -753,6 +753,7 @@ def main():
         if checkpoint:
             memory.start_new_episodes()
     start_step, start_time, last_print = global_step, time.time(), 0.0
+    eta_since = (start_step, start_time)  # then where learning starts: the steps before it are far faster
     while global_step < args.total_timesteps:
         iteration += 1
         # ALGO LOGIC: one step of every env, greedy on the noisy network, stored in the replay memory
@@ -832,6 +833,8 @@ def main():
                     writer.add_scalar(tag, value, global_step)
         if iteration % 100 == 0 or last_iteration:
             sps = int((global_step - start_step) / (time.time() - start_time))
+            if global_step <= args.learning_starts:
+                eta_since = (global_step, time.time())
             writer.add_scalar("charts/SPS", sps, global_step)
             if time.time() - last_print > 10 or last_iteration:
                 last_print = time.time()
@@ -841,6 +844,7 @@ def main():
                     sps,
                     recent_returns,
                     f"beta {beta:.3f}  gradient steps {gradient_steps:,}",
+                    eta_since,
                 )
 
         if args.checkpoint_every and (crossed(global_step, n, args.checkpoint_every) or last_iteration):
@@ -1784,10 +1788,24 @@ def format_duration(seconds: float) -> str:
     return (f"{days}d " if days else "") + time.strftime("%H:%M:%S", time.gmtime(rest))
 
 
-def print_progress(global_step: int, total_timesteps: int, sps: int, recent_returns: list[float], state: str):
-    """The progress line: steps, SPS, the mean return of the last 100 training games, `state`, the ETA."""
+def print_progress(
+    global_step: int,
+    total_timesteps: int,
+    sps: int,
+    recent_returns: list[float],
+    state: str,
+    eta_since: tuple[int, float] | None = None,
+):
+    """The progress line: steps, SPS, the mean return of the last 100 training games, `state`, the ETA.
+
+    The ETA runs at the rate since `eta_since` (a step and its time.time()) where given, else at `sps`: a replay
+    agent's steps before learning starts are several times faster than the rest, and would make it far too short.
+    """
     recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-    eta = (total_timesteps - global_step) / max(sps, 1)
+    rate = float(sps)
+    if eta_since is not None and global_step > eta_since[0] and time.time() > eta_since[1]:
+        rate = (global_step - eta_since[0]) / (time.time() - eta_since[1])
+    eta = (total_timesteps - global_step) / max(rate, 1.0)
     print(
         f"step {global_step:>10,}/{total_timesteps:,}  SPS {sps:>6,}  return(100) {recent:>8}  {state}  "
         f"ETA {format_duration(eta)}",

@@ -1,6 +1,7 @@
 """Shared reliability pieces: atomic checkpoints under a full disk, clear errors on bad resume files."""
 
 import errno
+import json
 import pickle
 
 import pytest
@@ -390,3 +391,49 @@ def test_precision_sets_tf32_on_a_gpu_and_leaves_the_cpu_alone():
         assert (cudnn.deterministic, cudnn.benchmark) == (True, False)
     finally:
         matmul.fp32_precision, conv.fp32_precision, cudnn.deterministic, cudnn.benchmark = saved
+
+
+def test_the_eta_runs_at_the_rate_since_eta_since(monkeypatch, capsys):
+    """At step 30,000 of 200,000, 50 SPS over the whole run but 10 steps/s over the 1,000 s since learning began
+    at step 20,000: the ETA is 170,000 steps at 10/s (a replay agent's warm-up would make it 4.7 h too short)."""
+    monkeypatch.setattr(pqn.time, "time", lambda: 5000.0)
+    pqn.print_progress(30_000, 200_000, 50, [1.0], "x", eta_since=(20_000, 4000.0))
+    pqn.print_progress(30_000, 200_000, 50, [1.0], "x")
+    pqn.print_progress(30_000, 200_000, 50, [1.0], "x", eta_since=(30_000, 5000.0))  # no time since: at sps
+    assert [line.rsplit("ETA ", 1)[1] for line in capsys.readouterr().out.splitlines()] == [
+        "04:43:20",
+        "00:56:40",
+        "00:56:40",
+    ]
+
+
+ETA_RECORDER = """
+import json, sys
+sys.path.insert(0, {root!r})
+import {module} as m
+real, calls = m.print_progress, []
+def recording(global_step, total_timesteps, sps, recent_returns, state, eta_since=None):
+    calls.append([global_step, eta_since[0]])
+    real(global_step, total_timesteps, sps, recent_returns, state, eta_since)
+m.print_progress = recording
+sys.argv = [{script!r}, *{flags!r}]
+m.main()
+json.dump(calls, open("calls.json", "w"))
+"""
+
+
+@pytest.mark.parametrize("script", ["dqn_hadamax.py", "c51_hadamax.py", "rainbow_hadamax.py"])
+def test_a_replay_agent_s_eta_counts_from_where_learning_starts(tmp_path, script):
+    """2 envs, progress every 100 iterations: the line at step 200 is in the warm-up (its ETA at the plain SPS), the
+    last one, at 400, counts from step 200, the last check before learning starts at 250."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    flags = "--env-id CartPole-v1 --no-cuda --num-envs 2 --total-timesteps 400 --learning-starts 250"
+    flags += " --buffer-size 400 --batch-size 8" + (" --n-atoms 11" if script != "dqn_hadamax.py" else "")
+    code = ETA_RECORDER.format(root=str(ROOT), module=script[:-3], script=script, flags=flags.split())
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert json.loads((tmp_path / "calls.json").read_text()) == [[200, 200], [400, 200]]
