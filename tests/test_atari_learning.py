@@ -125,3 +125,25 @@ def test_nature_c51_learns_breakout_in_100k_steps_with_dqns_target_period_and_op
     # measured (seed 1): 3.59 over the last 100 training games (DQN 3.9 at the same step); random play scores
     # 1.7 and the run with C51's own settings 1.68, so the threshold sits between them
     assert np.mean(returns["charts/episodic_return"][-100:]) >= 2.5
+
+
+def test_nature_rainbow_learns_breakout_in_100k_steps_with_dqns_target_period_and_optimizer(request, tmp_path):
+    """About 70 minutes. CleanRL's Rainbow and network with DQN's target period (1,000 steps) and optimizer (1e-4,
+    Adam epsilon 1e-8): with CleanRL's own Rainbow settings (8,000 steps, 6.25e-5, 1.5e-4) the same run plays as
+    random play does to about step 130k (1.97 at 100k) and learns only late (5.5 at 200k, a 3-hour run here), so
+    these settings give a threshold that tells a learning Rainbow from a broken one in a third of the time
+    (docs/results.md, the DQN family at 200k)."""
+    returns = atari_run(
+        request,
+        tmp_path,
+        "rainbow_hadamax.py",
+        (
+            "--env-id Breakout-v5 --encoder nature --total-timesteps 100000 --learning-starts 20000"
+            " --target-network-frequency 1000 --learning-rate 1e-4 --adam-eps 1e-8"
+            " --exp-name rainbow_100k_target1000_dqn_adam"
+        ).split(),
+        hours=3,
+    )
+    # measured (seed 1): 5.56 over the last 100 training games (DQN 3.88 at the same step); the run with
+    # Rainbow's own settings scored 1.97 there and random play scores 1.7, so the threshold sits between them
+    assert np.mean(returns["charts/episodic_return"][-100:]) >= 3
